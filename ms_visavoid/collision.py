@@ -1,0 +1,83 @@
+"""The arm's capsule envelope and the batched distances the task's collision check is made of.
+
+Each arm link's collision geometry in ``gen3.urdf`` is one capsule; reading them from the URDF keeps
+the physics, the rendering and this analytic check on the same numbers. Everything is batched in
+torch, so the check runs the same for one CPU environment or thousands of GPU sub-scenes.
+"""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import torch
+from transforms3d.euler import euler2mat
+
+from mani_skill.utils.geometry.rotation_conversions import quaternion_apply
+from mani_skill.utils.structs import Articulation
+
+
+def read_capsules(urdf_path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
+    """Per link with a capsule collision: its segment ends ``(a, b)`` in the link frame and its radius."""
+    capsules = {}
+    for link in ET.parse(urdf_path).getroot().iter("link"):
+        for collision in link.iter("collision"):
+            capsule = collision.find("geometry/capsule")
+            if capsule is None:
+                continue
+            origin = collision.find("origin")
+            xyz = np.array([float(v) for v in origin.get("xyz", "0 0 0").split()])
+            rpy = [float(v) for v in origin.get("rpy", "0 0 0").split()]
+            axis = euler2mat(*rpy, axes="sxyz")[:, 2]
+            half = float(capsule.get("length")) / 2
+            capsules[link.get("name")] = (xyz - axis * half, xyz + axis * half, float(capsule.get("radius")))
+    return capsules
+
+
+def point_segment_distance(p: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Distance from points ``p`` to segments ``ab``; all (..., 3), broadcast."""
+    ab = b - a
+    t = ((p - a) * ab).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-12)
+    closest = a + t.clamp(0, 1).unsqueeze(-1) * ab
+    return torch.linalg.norm(p - closest, dim=-1)
+
+
+def segment_segment_distance(a1, b1, a2, b2) -> torch.Tensor:
+    """Distance between segments ``a1b1`` and ``a2b2``; all (..., 3), broadcast (Ericson, RTCD 5.1.9)."""
+    d1, d2, r = b1 - a1, b2 - a2, a1 - a2
+    a = (d1 * d1).sum(-1).clamp_min(1e-12)
+    e = (d2 * d2).sum(-1).clamp_min(1e-12)
+    f = (d2 * r).sum(-1)
+    c = (d1 * r).sum(-1)
+    b = (d1 * d2).sum(-1)
+    denom = (a * e - b * b).clamp_min(1e-12)
+    s = ((b * f - c * e) / denom).clamp(0, 1)
+    t = (b * s + f) / e
+    # Where t leaves [0, 1], clamp it and recompute s for that end of the second segment.
+    t_clamped = t.clamp(0, 1)
+    s = torch.where(t != t_clamped, ((b * t_clamped - c) / a).clamp(0, 1), s)
+    p1 = a1 + s.unsqueeze(-1) * d1
+    p2 = a2 + t_clamped.unsqueeze(-1) * d2
+    return torch.linalg.norm(p1 - p2, dim=-1)
+
+
+class ArmCapsules:
+    """World-frame capsules of an articulation's links, batched over sub-scenes."""
+
+    def __init__(self, robot: Articulation, urdf_path: str | Path, link_names: list[str]):
+        capsules = read_capsules(urdf_path)
+        self.link_names = link_names
+        self.links = [robot.links_map[name] for name in link_names]
+        device = robot.device
+        self.a = torch.tensor(np.stack([capsules[n][0] for n in link_names]), dtype=torch.float32, device=device)
+        self.b = torch.tensor(np.stack([capsules[n][1] for n in link_names]), dtype=torch.float32, device=device)
+        self.radii = torch.tensor([capsules[n][2] for n in link_names], dtype=torch.float32, device=device)
+
+    def segments(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Segment ends in the sub-scene frame, each (N, L, 3)."""
+        p = torch.stack([link.pose.p for link in self.links], dim=1)
+        q = torch.stack([link.pose.q for link in self.links], dim=1)
+        a = p + quaternion_apply(q, self.a.expand_as(p))
+        b = p + quaternion_apply(q, self.b.expand_as(p))
+        return a, b

@@ -1,0 +1,58 @@
+"""Check that SAPIEN can render here, and say how to fix it when it cannot.
+
+``python -m ms_visavoid.render_check`` prints the device SAPIEN renders with (exit 0) or the fix (exit 1).
+"""
+
+from __future__ import annotations
+
+import functools
+import subprocess
+import sys
+
+CAMERA_OBS_MODES = ("sensor_data", "rgb", "depth", "segmentation", "rgbd", "albedo", "normal", "position")
+
+FIX = (
+    "SAPIEN found no Vulkan device to render the camera with. On a machine without a GPU install Mesa's "
+    "CPU Vulkan driver (lavapipe), version >= 24.3: run scripts/setup.sh (as root it installs it; on Debian 12 "
+    "from bookworm-backports: apt-get install -t bookworm-backports mesa-vulkan-drivers; on Debian 13 or "
+    "Ubuntu 24.10+: apt-get install mesa-vulkan-drivers). obs_mode='state' needs no renderer."
+)
+
+
+class RendererUnavailableError(RuntimeError):
+    """SAPIEN cannot create a render device; the message names the fix."""
+
+
+@functools.cache
+def probe(device: str = "cpu") -> tuple[bool, str]:
+    """Try to create a SAPIEN render system in a child process (a failing driver can abort the process)."""
+    code = f"import sapien; sapien.render.RenderSystem({device!r}); print(sapien.render.get_device_summary())"
+    try:
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    except subprocess.TimeoutExpired:
+        return False, "timed out creating a render system"
+    if out.returncode == 0:
+        return True, out.stdout.strip()
+    return False, (out.stderr.strip().splitlines() or ["unknown error"])[-1]
+
+
+def require_renderer(render_backend: str | None = None) -> None:
+    """Raise ``RendererUnavailableError`` with the fix when SAPIEN cannot render on ``render_backend``."""
+    import torch
+
+    if render_backend in (None, "cpu", "sapien_cpu") and not torch.cuda.is_available():
+        ok, detail = probe("cpu")
+        if not ok:
+            raise RendererUnavailableError(f"{FIX}\n(SAPIEN said: {detail})")
+
+
+def main(argv: list[str] | None = None) -> int:
+    quiet = "--quiet" in (argv if argv is not None else sys.argv[1:])
+    ok, detail = probe("cpu")
+    if not quiet:
+        print(("SAPIEN renders on the CPU:\n" + detail) if ok else f"{FIX}\n(SAPIEN said: {detail})")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,256 @@
+"""The Kinova Gen3 7-DOF arm (no gripper) as a ManiSkill agent, and the "agent pose" controller.
+
+The dissertation's *agent* is a virtual pose that the policy moves; the arm follows it through
+inverse kinematics. ``AgentPoseController`` is ManiSkill's end-effector delta-pose controller with
+three additions that make that mechanism explicit:
+
+- the agent is clamped to an axis-aligned box (the 2 m workspace) and kept within
+  ``max_decoupling`` metres of the tool point;
+- when the IK has no solution (or one outside the joint limits) the arm holds its last valid
+  joint target while the agent keeps moving: the arm and the agent are *decoupled*;
+- on a GPU backend the IK is a batched damped-least-squares solve (``dls_ik``), iterated to
+  convergence, so that failure is detected there too (ManiSkill's own GPU IK is a single step).
+"""
+
+from __future__ import annotations
+
+from copy import deepcopy
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import sapien
+import torch
+
+from mani_skill.agents.base_agent import BaseAgent, Keyframe
+from mani_skill.agents.controllers import PDJointPosControllerConfig
+from mani_skill.agents.controllers.pd_ee_pose import PDEEPoseController, PDEEPoseControllerConfig
+from mani_skill.agents.registration import register_agent
+from mani_skill.utils import common
+from mani_skill.utils.geometry.rotation_conversions import (
+    matrix_to_quaternion,
+    quaternion_to_axis_angle,
+    quaternion_to_matrix,
+)
+from mani_skill.utils.structs import Pose
+
+ASSET_DIR = Path(__file__).resolve().parent / "assets" / "kinova_gen3"
+if not ASSET_DIR.exists():  # a source checkout used without installing
+    ASSET_DIR = Path(__file__).resolve().parents[1] / "assets" / "kinova_gen3"
+URDF_PATH = ASSET_DIR / "gen3.urdf"
+"""The robot description: visuals (cylinders) and collisions (one capsule per link)."""
+KINEMATICS_URDF_PATH = ASSET_DIR / "gen3_kinematics.urdf"
+"""The same kinematic chain without geometry, for the IK solvers."""
+
+ARM_JOINTS = [f"joint_{i}" for i in range(1, 8)]
+ARM_LINKS = [
+    "base_link",
+    "shoulder_link",
+    "half_arm_1_link",
+    "half_arm_2_link",
+    "forearm_link",
+    "spherical_wrist_1_link",
+    "spherical_wrist_2_link",
+    "bracelet_link",
+]
+TCP_LINK = "tool_frame"
+"""The tool point: 6.46 cm beyond the flange along its axis, where the task measures the end-effector."""
+
+START_QPOS = np.array([0.03778069, -1.77997233, 0.0, 2.28200646, -0.04309277, 1.06915388, 0.0])
+"""Joint values that put the tool point at (-0.029, -0.015, 0.473) m in the base frame with the tool
+axis along +x (the dissertation's start pose), joint 3 at 0 as there; solved by
+``scripts/solve_start_pose.py`` for this URDF."""
+
+
+def dls_ik(
+    chain,
+    target: Pose,
+    q0: torch.Tensor,
+    lower: torch.Tensor,
+    upper: torch.Tensor,
+    iterations: int = 20,
+    damping: float = 1e-3,
+    pos_tol: float = 1e-3,
+    rot_tol: float = 1e-2,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Batched damped-least-squares IK on a pytorch_kinematics ``chain``.
+
+    Returns ``(qpos, success)``: joint values clamped to ``[lower, upper]`` after at most
+    ``iterations`` Gauss-Newton steps, and whether each row reached ``target`` within
+    ``pos_tol`` metres and ``rot_tol`` radians.
+    """
+    q = q0.clone()
+    target_rot = quaternion_to_matrix(target.q)
+    for _ in range(iterations):
+        m = chain.forward_kinematics(q).get_matrix()
+        pos_err = target.p - m[:, :3, 3]
+        rot_err = quaternion_to_axis_angle(matrix_to_quaternion(target_rot @ m[:, :3, :3].transpose(1, 2)))
+        err = torch.cat([pos_err, rot_err], dim=1)
+        j = chain.jacobian(q)
+        jt = j.transpose(1, 2)
+        dq = jt @ torch.linalg.solve(j @ jt + damping * torch.eye(6, device=q.device), err.unsqueeze(-1))
+        q = torch.clamp(q + dq.squeeze(-1), lower, upper)
+    m = chain.forward_kinematics(q).get_matrix()
+    pos_err = torch.linalg.norm(target.p - m[:, :3, 3], dim=1)
+    rot_err = torch.linalg.norm(
+        quaternion_to_axis_angle(matrix_to_quaternion(target_rot @ m[:, :3, :3].transpose(1, 2))), dim=1
+    )
+    return q, (pos_err < pos_tol) & (rot_err < rot_tol)
+
+
+class AgentPoseController(PDEEPoseController):
+    """End-effector delta-pose control of a virtual *agent* pose, with decoupling on IK failure.
+
+    Action (normalized to [-1, 1]): ``(dx, dy, dz, droll, dpitch, dyaw)``; translation scaled to
+    ``pos_upper`` metres, each rotation component to ``rot_upper`` radians (XYZ Euler angles in the
+    root frame). With ``use_target=True`` the controller's target pose is the agent.
+    """
+
+    config: AgentPoseControllerConfig
+
+    def _initialize_joints(self):
+        super()._initialize_joints()
+        limits = self.articulation.get_qlimits()[0, self.active_joint_indices].to(self.device)
+        self._qlow, self._qhigh = limits[:, 0], limits[:, 1]
+        self.ik_success = torch.ones(self.scene.num_envs, dtype=torch.bool, device=self.device)
+
+    def reset(self):
+        super().reset()
+        self.ik_success[self.scene._reset_mask] = True
+
+    def _clip_and_scale_action(self, action):
+        action = torch.clamp(action, -1.0, 1.0)
+        return torch.hstack([action[:, :3] * self.config.pos_upper, action[:, 3:] * self.config.rot_upper])
+
+    def limit_agent(self, agent: Pose) -> Pose:
+        """Clamp the agent to the workspace box and to ``max_decoupling`` metres from the tool point."""
+        low = torch.as_tensor(self.config.agent_low, device=self.device, dtype=agent.p.dtype)
+        high = torch.as_tensor(self.config.agent_high, device=self.device, dtype=agent.p.dtype)
+        p = torch.clamp(agent.p, low, high)
+        tcp = self.ee_pose_at_base.p
+        offset = p - tcp
+        dist = torch.linalg.norm(offset, dim=1, keepdim=True)
+        scale = torch.clamp(self.config.max_decoupling / dist.clamp_min(1e-9), max=1.0)
+        return Pose.create_from_pq(tcp + offset * scale, agent.q)
+
+    def solve_ik(self, target: Pose) -> tuple[torch.Tensor, torch.Tensor]:
+        """Joint targets for ``target`` (base frame) and a success mask; failures keep the current qpos."""
+        q0 = self.articulation.get_qpos()
+        if self.kinematics.use_gpu_ik:
+            q0 = q0[:, self.kinematics.active_ancestor_joint_idxs]
+            return dls_ik(self.kinematics.pk_chain, target, q0, self._qlow, self._qhigh)
+        kin = self.kinematics
+        q0 = q0[:, kin.pmodel_active_joint_indices].cpu().numpy()
+        qpos = self.qpos.clone()
+        success = torch.zeros(len(q0), dtype=torch.bool, device=self.device)
+        low, high = self._qlow.cpu().numpy(), self._qhigh.cpu().numpy()
+        for i in range(len(q0)):
+            result, ok, _ = kin.pmodel.compute_inverse_kinematics(
+                kin.end_link_idx,
+                target[i].sp,
+                initial_qpos=q0[i],
+                active_qmask=kin.qmask,
+                eps=self.config.ik_eps,
+                max_iterations=self.config.ik_iterations,
+                dt=self.config.ik_step,
+            )
+            q = result[kin.pmodel_controlled_joint_indices.cpu().numpy()]
+            if ok and np.all(q >= low) and np.all(q <= high):
+                qpos[i] = common.to_tensor(q, device=self.device)
+                success[i] = True
+        return qpos, success
+
+    def set_action(self, action):
+        action = self._preprocess_action(action)
+        self._step = 0
+        self._start_qpos = self.qpos
+        previous = self._target_pose if self.config.use_target else self.ee_pose_at_base
+        agent = self.compute_target_pose(previous, action)
+        if self.config.use_target:
+            agent = self.limit_agent(agent)
+        self._target_pose = agent
+        qpos, self.ik_success = self.solve_ik(agent)
+        # Decoupling: where the IK fails the arm holds its last valid joint target.
+        self._target_qpos = torch.where(self.ik_success[:, None], qpos, self._target_qpos)
+        self.set_drive_targets(self._target_qpos)
+
+
+@dataclass
+class AgentPoseControllerConfig(PDEEPoseControllerConfig):
+    agent_low: tuple[float, float, float] = (-1.0, -1.0, 0.0)
+    """Lower corner of the box the agent is clamped to, in the robot's base frame (m)."""
+    agent_high: tuple[float, float, float] = (1.0, 1.0, 2.0)
+    """Upper corner of that box (m)."""
+    max_decoupling: float = 0.3
+    """Largest distance (m) the agent may be from the tool point."""
+    ik_iterations: int = 100
+    """CPU IK (pinocchio CLIK) iteration cap; GPU IK uses ``dls_ik``'s defaults."""
+    ik_step: float = 0.5
+    """CPU IK step size (pinocchio's ``dt``)."""
+    ik_eps: float = 1e-4
+    """CPU IK convergence tolerance on the SE(3) error norm."""
+    controller_cls = AgentPoseController
+
+
+@register_agent()
+class KinovaGen3(BaseAgent):
+    """Kinova Gen3 7-DOF, spherical wrist, no gripper; primitive geometry (see ``assets/kinova_gen3``)."""
+
+    uid = "kinova_gen3"
+    urdf_path = str(URDF_PATH)
+    disable_self_collisions = True  # self-collision is checked analytically by the task (capsules)
+
+    keyframes = dict(
+        start=Keyframe(qpos=START_QPOS, pose=sapien.Pose()),
+        home=Keyframe(qpos=np.array([0.0, 0.26180, 3.14159, -2.26893, 0.0, 0.95993, 1.57080]), pose=sapien.Pose()),
+        retract=Keyframe(qpos=np.array([0.0, -0.34907, 3.14159, -2.54818, 0.0, -0.87266, 1.57080]), pose=sapien.Pose()),
+        zero=Keyframe(qpos=np.zeros(7), pose=sapien.Pose()),
+    )
+
+    arm_joint_names = ARM_JOINTS
+    tcp_link_name = TCP_LINK
+    # Critically damped for the links' inertia; gravity is compensated (ManiSkill disables it on the links).
+    arm_stiffness = [2000, 2000, 2000, 1500, 500, 500, 300]
+    arm_damping = [200, 200, 200, 150, 40, 40, 25]
+    arm_force_limit = [39, 39, 39, 39, 9, 9, 9]
+
+    pos_step = 0.01
+    """Largest agent translation per step (m): the dissertation's 1 cm."""
+    rot_step = float(np.deg2rad(2.0))
+    """Largest agent rotation per step and axis (rad): the dissertation's 2 degrees."""
+
+    def _after_init(self):
+        self.tcp = self.robot.links_map[self.tcp_link_name]
+
+    @property
+    def tcp_pose(self) -> Pose:
+        return self.tcp.pose
+
+    @property
+    def _controller_configs(self):
+        common_kwargs = dict(
+            stiffness=self.arm_stiffness,
+            damping=self.arm_damping,
+            force_limit=self.arm_force_limit,
+        )
+        pd_ee_delta_pose = AgentPoseControllerConfig(
+            joint_names=self.arm_joint_names,
+            pos_lower=-self.pos_step,
+            pos_upper=self.pos_step,
+            rot_lower=-self.rot_step,
+            rot_upper=self.rot_step,
+            ee_link=self.tcp_link_name,
+            urdf_path=str(KINEMATICS_URDF_PATH),
+            **common_kwargs,
+        )
+        pd_ee_target_delta_pose = deepcopy(pd_ee_delta_pose)
+        pd_ee_target_delta_pose.use_target = True
+        pd_joint_delta_pos = PDJointPosControllerConfig(
+            self.arm_joint_names, lower=-0.1, upper=0.1, use_delta=True, **common_kwargs
+        )
+        return dict(
+            pd_ee_target_delta_pose=pd_ee_target_delta_pose,
+            pd_ee_delta_pose=pd_ee_delta_pose,
+            pd_joint_delta_pos=pd_joint_delta_pos,
+        )
+
