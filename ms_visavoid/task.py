@@ -119,6 +119,7 @@ class Gen3ReachAvoidEnv(BaseEnv):
         obs_mode = kwargs.get("obs_mode") or "state"
         if any(m in CAMERA_OBS_MODES for m in obs_mode.split("+")) or kwargs.get("render_mode") in ("rgb_array", "sensors"):
             require_renderer(kwargs.get("render_backend"))
+        kwargs.setdefault("reward_mode", "dense")  # the dissertation's reward; ManiSkill's default is normalized
         if kwargs.get("render_backend") is None:
             kwargs["render_backend"] = "gpu" if torch.cuda.is_available() else "cpu"
         super().__init__(robot_uids=robot_uids, **kwargs)

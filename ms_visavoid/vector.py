@@ -1,0 +1,312 @@
+"""Many Gen3ReachAvoid environments as one batched, auto-resetting environment.
+
+ManiSkill refuses ``num_envs > 1`` on its CPU physics backend, so on CPUs the batch is made of
+single-scene environments, several per worker process (``num_workers`` is independent of
+``num_envs``); on a GPU it is one ManiSkill environment with ``num_envs`` sub-scenes. Both paths
+return the same thing: torch tensors batched over all environments, in the observation layout of
+``VisAvoidObservation``.
+
+Auto-reset: when row i ends, the returned observation is the first of its next episode, and
+``info["final_observation"]`` / ``info["final_info"]`` hold that step's observation and task info
+for every row (meaningful where ``terminated | truncated``). ``info["obstacle_pos"]`` is always the
+obstacle of the returned observation (the auxiliary head's label).
+
+Seeds: the k-th episode of row i is reset with seed ``seed + i + k * num_envs`` (CPU), so a run is
+reproducible and the episodes with seeds ``seed .. seed + E - 1`` are each played exactly once
+(ManiSkill-style fair evaluation; see ``eval/evaluate.py``).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+INFO_KEYS = (
+    "success", "fail", "collision_obstacle", "collision_workspace", "collision_self",
+    "target_pos", "obstacle_pos", "tcp_pos", "agent_pos", "d_target", "d_obstacle", "d_decoupling", "ik_success",
+    "reward_target", "reward_obstacle", "reward_decoupling", "reward_outcome",
+)  # fmt: skip
+"""The task-info entries carried through the batch (all small)."""
+
+
+def use_gpu(sim_backend: str) -> bool:
+    return sim_backend in ("physx_cuda", "gpu", "cuda") or (sim_backend == "auto" and torch.cuda.is_available())
+
+
+def make_task(model: str, num_envs: int = 1, task_kwargs: dict | None = None, sim_backend: str = "auto") -> gym.Env:
+    """One ``Gen3ReachAvoid-v1`` wrapped in ``VisAvoidObservation(model)``."""
+    import ms_visavoid  # noqa: F401  (registers the task)
+    from ms_visavoid.task import TASK_ID
+    from ms_visavoid.wrappers import REQUIRED_OBS_MODE, VisAvoidObservation
+
+    if model not in REQUIRED_OBS_MODE:
+        raise ValueError(f"model must be 'visual' or 'scalar', got {model!r}")
+    kwargs = dict(task_kwargs or {})
+    for fixed in ("obs_mode", "num_envs"):
+        if fixed in kwargs:
+            raise ValueError(f"task_kwargs may not set {fixed!r}: it follows from model / num_envs")
+    backend = "physx_cuda" if use_gpu(sim_backend) else "physx_cpu"
+    env = gym.make(TASK_ID, num_envs=num_envs, obs_mode=REQUIRED_OBS_MODE[model], sim_backend=backend, **kwargs)
+    return VisAvoidObservation(env, model)
+
+
+# ---------------------------------------------------------------------------- batching helpers
+def _rows(obs, idx):
+    return {k: v[idx] for k, v in obs.items()} if isinstance(obs, dict) else obs[idx]
+
+
+def _set_rows(obs, idx, new):
+    if isinstance(obs, dict):
+        for k in obs:
+            obs[k][idx] = new[k]
+    else:
+        obs[idx] = new
+
+
+def _cat(parts):
+    if isinstance(parts[0], dict):
+        return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+    return torch.cat(parts)
+
+
+def _clone(obs):
+    return {k: v.clone() for k, v in obs.items()} if isinstance(obs, dict) else obs.clone()
+
+
+def _to_numpy(tree):
+    # Tensors must not cross the pipe as tensors: torch pickles them as shared-memory handles, which
+    # costs milliseconds per message on this path.
+    if isinstance(tree, dict):
+        return {k: _to_numpy(v) for k, v in tree.items()}
+    if isinstance(tree, (tuple, list)):
+        return type(tree)(_to_numpy(v) for v in tree)
+    return tree.cpu().numpy() if isinstance(tree, torch.Tensor) else tree
+
+
+def _to_torch(tree, device):
+    if isinstance(tree, dict):
+        return {k: _to_torch(v, device) for k, v in tree.items()}
+    if isinstance(tree, (tuple, list)):
+        return type(tree)(_to_torch(v, device) for v in tree)
+    return torch.from_numpy(tree).to(device) if isinstance(tree, np.ndarray) else tree
+
+
+class EnvGroup:
+    """Environments stepped in this process with auto-reset: ``n`` CPU scenes, or one GPU env of ``n`` sub-scenes."""
+
+    def __init__(self, model: str, n: int, task_kwargs: dict | None = None, sim_backend: str = "auto"):
+        self.n = n
+        self.gpu = use_gpu(sim_backend)
+        self.envs = [make_task(model, n, task_kwargs, sim_backend)] if self.gpu else [
+            make_task(model, 1, task_kwargs, sim_backend) for _ in range(n)
+        ]
+        self.device = self.envs[0].unwrapped.device
+        self.seeds = np.zeros(n, dtype=np.int64)
+        self.stride = n
+        self.returns = torch.zeros(n, device=self.device)
+        self.lengths = torch.zeros(n, dtype=torch.int64, device=self.device)
+
+    def reset(self, seeds, stride: int | None = None):
+        self.seeds = np.asarray(seeds, dtype=np.int64).copy()
+        self.stride = stride or self.n
+        self.returns.zero_()
+        self.lengths.zero_()
+        if self.gpu:
+            obs, info = self.envs[0].reset(seed=[int(s) for s in self.seeds])
+            return obs, self._info(info)
+        results = [env.reset(seed=int(s)) for env, s in zip(self.envs, self.seeds)]
+        return _cat([r[0] for r in results]), self._info_cat([r[1] for r in results])
+
+    @staticmethod
+    def _info(info: dict) -> dict:
+        return {k: info[k] for k in INFO_KEYS}
+
+    def _info_cat(self, infos: list[dict]) -> dict:
+        return {k: torch.cat([i[k] for i in infos]) for k in INFO_KEYS}
+
+    def step(self, action: torch.Tensor):
+        action = torch.as_tensor(action, dtype=torch.float32, device=self.device)
+        if self.gpu:
+            obs, reward, terminated, truncated, info = self.envs[0].step(action)
+            info = self._info(info)
+        else:
+            results = [env.step(action[i : i + 1]) for i, env in enumerate(self.envs)]
+            obs = _cat([r[0] for r in results])
+            reward, terminated, truncated = (torch.cat([torch.as_tensor(r[k]).reshape(1) for r in results]) for k in (1, 2, 3))
+            info = self._info_cat([r[4] for r in results])
+        reward = reward.float()
+        terminated, truncated = terminated.bool(), truncated.bool()
+        self.returns += reward
+        self.lengths += 1
+        done = terminated | truncated
+        final_info = dict(info, episode_return=self.returns.clone(), episode_length=self.lengths.clone(),
+                          episode_seed=torch.as_tensor(self.seeds.copy()), timeout=truncated & ~terminated)
+        final_obs = _clone(obs)
+        obstacle_pos = info["obstacle_pos"].clone()
+        if done.any():
+            idx = done.nonzero().flatten()
+            self.seeds[idx.cpu().numpy()] += self.stride
+            if self.gpu:
+                new_obs, new_info = self.envs[0].reset(options=dict(env_idx=idx))
+                _set_rows(obs, idx, _rows(new_obs, idx))
+                obstacle_pos[idx] = new_info["obstacle_pos"][idx]
+            else:
+                for i in idx.tolist():
+                    new_obs, new_info = self.envs[i].reset(seed=int(self.seeds[i]))
+                    _set_rows(obs, i, _rows(new_obs, 0))
+                    obstacle_pos[i] = new_info["obstacle_pos"][0]
+            self.returns[idx] = 0
+            self.lengths[idx] = 0
+        info = dict(final_observation=final_obs, final_info=final_info, obstacle_pos=obstacle_pos)
+        return obs, reward, terminated, truncated, info
+
+    def close(self):
+        for env in self.envs:
+            env.close()
+
+
+def _worker(conn, model: str, n: int, task_kwargs: dict | None, threads: int):
+    torch.set_num_threads(threads)
+    try:
+        group = EnvGroup(model, n, task_kwargs, "physx_cpu")
+        conn.send(("ok", None))
+    except Exception as e:  # report construction errors to the parent, whole
+        conn.send(("error", f"{type(e).__name__}: {e}"))
+        return
+    while True:
+        cmd, arg = conn.recv()
+        try:
+            if cmd == "step":
+                out = group.step(torch.from_numpy(arg))
+            elif cmd == "reset":
+                out = group.reset(*arg)
+            elif cmd == "close":
+                group.close()
+                conn.send(("ok", None))
+                return
+            conn.send(("ok", _to_numpy(out)))
+        except Exception as e:
+            conn.send(("error", f"{type(e).__name__}: {e}"))
+
+
+class VisAvoidVecEnv:
+    """``num_envs`` environments as one batch; see the module docstring for the contract."""
+
+    def __init__(self, num_envs: int, model: str, seed: int = 0, num_workers: int = 0,
+                 task_kwargs: dict | None = None, sim_backend: str = "auto", worker_threads: int = 1):
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        self.num_envs, self.model, self.seed = num_envs, model, seed
+        self.gpu = use_gpu(sim_backend)
+        self.workers: list[tuple[Any, Any, int]] = []
+        self.local: EnvGroup | None = None
+        if self.gpu or num_workers == 0:
+            self.local = EnvGroup(model, num_envs, task_kwargs, sim_backend)
+            self.device = self.local.device
+        else:
+            self.device = torch.device("cpu")
+            ctx = mp.get_context("spawn")
+            # One rasteriser thread per worker: lavapipe otherwise starts one per core in every
+            # process and the workers fight over the cores. Set before the child imports SAPIEN.
+            saved = os.environ.get("LP_NUM_THREADS")
+            os.environ["LP_NUM_THREADS"] = str(worker_threads)
+            counts = np.diff(np.linspace(0, num_envs, min(num_workers, num_envs) + 1).round().astype(int))
+            for count in counts:
+                parent, child = ctx.Pipe()
+                proc = ctx.Process(target=_worker, args=(child, model, int(count), task_kwargs, worker_threads), daemon=True)
+                proc.start()
+                child.close()  # so that a dead worker reads as EOF here instead of a hang
+                self.workers.append((parent, proc, int(count)))
+            if saved is None:
+                del os.environ["LP_NUM_THREADS"]
+            else:
+                os.environ["LP_NUM_THREADS"] = saved
+            for parent, _, _ in self.workers:
+                self._receive(parent)
+        probe = self.local.envs[0] if self.local else None
+        self.single_action_space = gym.spaces.Box(-1.0, 1.0, (6,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (num_envs, 6), np.float32)
+        self.single_observation_space = probe.single_observation_space if probe else None
+
+    def _receive(self, conn):
+        try:
+            status, payload = conn.recv()
+        except EOFError:
+            self.close()
+            raise RuntimeError(
+                "an environment worker process exited. Workers use the 'spawn' start method, so the script that "
+                "makes them must guard its entry point with `if __name__ == \"__main__\":`; the worker's own "
+                "traceback is printed above."
+            ) from None
+        if status != "ok":
+            self.close()
+            raise RuntimeError(f"environment worker failed: {payload}")
+        return payload
+
+    def reset(self, seed: int | None = None):
+        if seed is not None:
+            self.seed = seed
+        seeds = self.seed + np.arange(self.num_envs)
+        if self.local:
+            return self.local.reset(seeds, self.num_envs)
+        start = 0
+        for conn, _, count in self.workers:
+            conn.send(("reset", (seeds[start : start + count], self.num_envs)))
+            start += count
+        parts = [_to_torch(self._receive(conn), self.device) for conn, _, _ in self.workers]
+        obs = _cat([p[0] for p in parts])
+        return obs, {k: torch.cat([p[1][k] for p in parts]) for k in parts[0][1]}
+
+    def step(self, action):
+        if self.local:
+            return self.local.step(action)
+        action = np.asarray(torch.as_tensor(action, dtype=torch.float32).cpu().numpy())
+        if action.shape != (self.num_envs, 6):
+            raise ValueError(f"action must have shape ({self.num_envs}, 6), got {action.shape}")
+        if not np.isfinite(action).all():
+            raise ValueError("the action has NaN or infinite values; nothing was applied")
+        start = 0
+        for conn, _, count in self.workers:
+            conn.send(("step", action[start : start + count]))
+            start += count
+        parts = [_to_torch(self._receive(conn), self.device) for conn, _, _ in self.workers]
+        obs = _cat([p[0] for p in parts])
+        reward, terminated, truncated = (torch.cat([p[k] for p in parts]) for k in (1, 2, 3))
+        info = {
+            "final_observation": _cat([p[4]["final_observation"] for p in parts]),
+            "final_info": {k: torch.cat([p[4]["final_info"][k] for p in parts]) for k in parts[0][4]["final_info"]},
+            "obstacle_pos": torch.cat([p[4]["obstacle_pos"] for p in parts]),
+        }
+        return obs, reward, terminated, truncated, info
+
+    def close(self):
+        if self.local:
+            self.local.close()
+            self.local = None
+        for conn, proc, _ in self.workers:
+            try:
+                conn.send(("close", None))
+                conn.recv()
+            except (BrokenPipeError, EOFError, OSError):
+                pass
+            proc.join(timeout=10)
+            if proc.is_alive():
+                proc.terminate()
+        self.workers = []
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
+
+
+def make_vec_env(num_envs: int, model: str, seed: int = 0, num_workers: int = 0,
+                 task_kwargs: dict | None = None, sim_backend: str = "auto") -> VisAvoidVecEnv:
+    """``num_envs`` auto-resetting environments: in ``num_workers`` CPU processes (0: this one), or one GPU scene."""
+    return VisAvoidVecEnv(num_envs, model, seed, num_workers, task_kwargs, sim_backend)

@@ -1,0 +1,103 @@
+"""The dissertation's agent state as an observation wrapper.
+
+``VisAvoidObservation(env, model="visual")`` needs ``obs_mode="segmentation"`` and gives a dict:
+
+- ``image``: uint8 (N, 1, 64, 64), one grey level per class (floor/walls 0, obstacle 85, arm 255);
+- ``state``: float32 (N, 23): target (3), agent position (3), agent quaternion wxyz with w >= 0 (4), joints
+  1, 2, 4, 5, 6, 7 divided by pi (6; joint 3 is the IK's free parameter), tool point (3), tool
+  quaternion wxyz (4). Positions are in the sub-scene frame.
+
+``VisAvoidObservation(env, model="scalar")`` needs ``obs_mode="state_dict"`` and gives a float32
+(N, 26) vector: the obstacle position (3) followed by the same 23 values.
+
+The obstacle position stays in ``info["obstacle_pos"]`` (the auxiliary head's label); the visual
+observation never contains it.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from ms_visavoid.robot import ARM_LINKS
+
+STATE_JOINTS = [0, 1, 3, 4, 5, 6]
+"""Joint indices in the state vector: every joint but joint 3 (index 2)."""
+GREY = {"workspace": 0, "obstacle": 85, "arm": 255}
+REQUIRED_OBS_MODE = {"visual": "segmentation", "scalar": "state_dict"}
+STATE_DIM = {"visual": 23, "scalar": 26}
+
+
+def canonical_quaternion(q: torch.Tensor) -> torch.Tensor:
+    """q and -q are one rotation: pick the one with w >= 0."""
+    return torch.where(q[:, :1] < 0, -q, q)
+
+
+def agent_state(obs: dict) -> torch.Tensor:
+    """The 23 values shared by both models, from a ManiSkill ``state_dict``/``segmentation`` observation."""
+    extra = obs["extra"]
+    agent, tcp = extra["agent_pose"], extra["tcp_pose"]
+    qpos = obs["agent"]["qpos"][:, STATE_JOINTS] / np.pi
+    return torch.cat(
+        [extra["target_pos"], agent[:, :3], canonical_quaternion(agent[:, 3:]), qpos, tcp[:, :3], canonical_quaternion(tcp[:, 3:])],
+        dim=1,
+    ).float()
+
+
+class VisAvoidObservation(gym.ObservationWrapper):
+    """The visual (image + 23-state) or scalar (26-state) observation of the dissertation."""
+
+    def __init__(self, env: gym.Env, model: Literal["visual", "scalar"] = "visual"):
+        super().__init__(env)
+        if model not in REQUIRED_OBS_MODE:
+            raise ValueError(f"VisAvoidObservation: model must be 'visual' or 'scalar', got {model!r}.")
+        base = env.unwrapped
+        needed = REQUIRED_OBS_MODE[model]
+        if base.obs_mode != needed:
+            raise ValueError(
+                f"VisAvoidObservation(model={model!r}) needs the task made with obs_mode={needed!r}, "
+                f"got obs_mode={base.obs_mode!r}."
+            )
+        self.model = model
+        n = base.num_envs
+        if model == "visual":
+            size = base.camera_size
+            self.grey = self._grey_lookup(base)
+            self.single_observation_space = gym.spaces.Dict(
+                image=gym.spaces.Box(0, 255, (1, size, size), np.uint8),
+                state=gym.spaces.Box(-np.inf, np.inf, (STATE_DIM["visual"],), np.float32),
+            )
+            self.observation_space = gym.spaces.Dict(
+                image=gym.spaces.Box(0, 255, (n, 1, size, size), np.uint8),
+                state=gym.spaces.Box(-np.inf, np.inf, (n, STATE_DIM["visual"]), np.float32),
+            )
+        else:
+            self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (STATE_DIM["scalar"],), np.float32)
+            self.observation_space = gym.spaces.Box(-np.inf, np.inf, (n, STATE_DIM["scalar"]), np.float32)
+
+    @staticmethod
+    def _grey_lookup(base) -> torch.Tensor:
+        """Segmentation id -> grey level: obstacles 85, arm links 255, everything else 0."""
+        ids = base.segmentation_id_map
+        lut = torch.zeros(max(ids) + 1, dtype=torch.uint8, device=base.device)
+        obstacle_names = {o.name for o in base.obstacles}
+        for seg_id, obj in ids.items():
+            name = getattr(obj, "name", "")
+            if name in obstacle_names:
+                lut[seg_id] = GREY["obstacle"]
+            elif name in ARM_LINKS or name in ("end_effector_link", "tool_frame"):
+                lut[seg_id] = GREY["arm"]
+        return lut
+
+    def observation(self, obs: dict):
+        state = agent_state(obs)
+        if self.model == "scalar":
+            obstacle = obs["extra"].get("obstacle_pos")
+            if obstacle is None:
+                obstacle = torch.zeros(len(state), 3, device=state.device)
+            return torch.cat([obstacle[:, :3].float(), state], dim=1)
+        seg = obs["sensor_data"]["policy_camera"]["segmentation"][..., 0].long()
+        return dict(image=self.grey[seg].unsqueeze(1), state=state)
