@@ -72,12 +72,13 @@ def dls_ik(
     damping: float = 1e-3,
     pos_tol: float = 1e-3,
     rot_tol: float = 1e-2,
+    position_only: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Batched damped-least-squares IK on a pytorch_kinematics ``chain``.
 
     Returns ``(qpos, success)``: joint values clamped to ``[lower, upper]`` after at most
     ``iterations`` Gauss-Newton steps, and whether each row reached ``target`` within
-    ``pos_tol`` metres and ``rot_tol`` radians.
+    ``pos_tol`` metres and ``rot_tol`` radians (``position_only``: the orientation is free).
     """
     q = q0.clone()
     target_rot = quaternion_to_matrix(target.q)
@@ -85,17 +86,18 @@ def dls_ik(
         m = chain.forward_kinematics(q).get_matrix()
         pos_err = target.p - m[:, :3, 3]
         rot_err = quaternion_to_axis_angle(matrix_to_quaternion(target_rot @ m[:, :3, :3].transpose(1, 2)))
-        err = torch.cat([pos_err, rot_err], dim=1)
-        j = chain.jacobian(q)
+        err = pos_err if position_only else torch.cat([pos_err, rot_err], dim=1)
+        j = chain.jacobian(q)[:, : err.shape[1]]
         jt = j.transpose(1, 2)
-        dq = jt @ torch.linalg.solve(j @ jt + damping * torch.eye(6, device=q.device), err.unsqueeze(-1))
+        eye = torch.eye(err.shape[1], device=q.device, dtype=q.dtype)
+        dq = jt @ torch.linalg.solve(j @ jt + damping * eye, err.unsqueeze(-1))
         q = torch.clamp(q + dq.squeeze(-1), lower, upper)
     m = chain.forward_kinematics(q).get_matrix()
     pos_err = torch.linalg.norm(target.p - m[:, :3, 3], dim=1)
     rot_err = torch.linalg.norm(
         quaternion_to_axis_angle(matrix_to_quaternion(target_rot @ m[:, :3, :3].transpose(1, 2))), dim=1
     )
-    return q, (pos_err < pos_tol) & (rot_err < rot_tol)
+    return q, (pos_err < pos_tol) & ((rot_err < rot_tol) | position_only)
 
 
 class AgentPoseController(PDEEPoseController):

@@ -59,6 +59,7 @@ class Gen3ReachAvoidEnv(BaseEnv):
       0.15 m before the target; its centre is offset from the pivot by a radius uniform in
       [0, 0.30] m at a uniform angle in the plane perpendicular to the segment. Obstacles that
       would touch the arm or the agent at the start are resampled.
+    - ``env.reset(options=dict(target_pos=..., obstacle_pos=...))`` fixes either instead (tests, demos).
 
     **Success Conditions:**
     - the tool point is within ``success_distance`` (0.10 m) of the target and nothing collides.
@@ -183,11 +184,16 @@ class Gen3ReachAvoidEnv(BaseEnv):
             self.agent.robot.set_qvel(torch.zeros_like(qpos))
             start = torch.tensor(START_TCP).expand(n, 3)
             target = self.sample_target(start)
+            if "target_pos" in options:  # a fixed scene, for tests and demos
+                target = torch.as_tensor(options["target_pos"], dtype=torch.float32).reshape(-1, 3).expand(n, 3)
             self.target.set_pose(Pose.create_from_pq(target))
             self._target_pos = getattr(self, "_target_pos", torch.zeros(self.num_envs, 3))
             self._target_pos[env_idx] = target
             if self.num_obstacles:
                 centres = self.sample_obstacles(start, target, self._start_segments(n))
+                if "obstacle_pos" in options:
+                    shape = (n, self.num_obstacles, 3)
+                    centres = torch.as_tensor(options["obstacle_pos"], dtype=torch.float32).reshape(-1, 3).expand(shape)
                 obstacle_pos = getattr(self, "_obstacle_pos", torch.zeros(self.num_envs, self.num_obstacles, 3))
                 obstacle_pos[env_idx] = centres
                 self._obstacle_pos = obstacle_pos
@@ -267,7 +273,8 @@ class Gen3ReachAvoidEnv(BaseEnv):
         i, j = self._self_pair_i, self._self_pair_j
         gap = segment_segment_distance(a[:, i], b[:, i], a[:, j], b[:, j]) - radii[i] - radii[j]
         self_collision = (gap <= 0).any(-1)
-        return dict(collision_obstacle=obstacle, collision_workspace=floor_or_wall, collision_self=self_collision)
+        return dict(collision_obstacle=obstacle, collision_workspace=floor_or_wall, collision_self=self_collision,
+                    arm_segments=torch.stack([a, b], dim=2))
 
     def evaluate(self) -> dict[str, Any]:
         tcp_pos = self.agent.tcp_pose.p
@@ -280,6 +287,7 @@ class Gen3ReachAvoidEnv(BaseEnv):
             d_obstacle = torch.full_like(d_target, float("inf"))
         d_decoupling = torch.linalg.norm(agent_pos - tcp_pos, dim=1)
         collisions = self.collisions(agent_pos)
+        arm_segments = collisions.pop("arm_segments")
         fail = collisions["collision_obstacle"] | collisions["collision_workspace"] | collisions["collision_self"]
         success = (d_target <= self.success_distance) & ~fail
         info = dict(
@@ -293,6 +301,7 @@ class Gen3ReachAvoidEnv(BaseEnv):
             d_target=d_target,
             d_obstacle=d_obstacle,
             d_decoupling=d_decoupling,
+            arm_segments=arm_segments,
             ik_success=getattr(self.agent.controller, "ik_success", torch.ones_like(success)).clone(),
         )
         if self.num_obstacles > 1:

@@ -28,7 +28,7 @@ import torch
 
 INFO_KEYS = (
     "success", "fail", "collision_obstacle", "collision_workspace", "collision_self",
-    "target_pos", "obstacle_pos", "tcp_pos", "agent_pos", "d_target", "d_obstacle", "d_decoupling", "ik_success",
+    "target_pos", "obstacle_pos", "tcp_pos", "agent_pos", "d_target", "d_obstacle", "d_decoupling", "ik_success", "arm_segments",
     "reward_target", "reward_obstacle", "reward_decoupling", "reward_outcome",
 )  # fmt: skip
 """The task-info entries carried through the batch (all small)."""

@@ -1,0 +1,108 @@
+"""The Gen3 description: forward kinematics against Kinova's DH table, named poses, asset files."""
+
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import ms_visavoid  # noqa: F401
+from ms_visavoid.robot import ASSET_DIR, START_QPOS, KinovaGen3
+
+# Kinova Gen3 user guide, classical DH (a = 0): (alpha, d, theta offset) for base, 1..7.
+DH = [
+    (np.pi, 0.0, 0.0),
+    (np.pi / 2, -(0.1564 + 0.1284), 0.0),
+    (np.pi / 2, -(0.0054 + 0.0064), np.pi),
+    (np.pi / 2, -(0.2104 + 0.2104), np.pi),
+    (np.pi / 2, -(0.0064 + 0.0064), np.pi),
+    (np.pi / 2, -(0.2084 + 0.1059), np.pi),
+    (np.pi / 2, 0.0, np.pi),
+    (np.pi, -(0.1059 + 0.0615), np.pi),
+]
+
+
+def dh_flange(q: np.ndarray) -> np.ndarray:
+    """Flange (end_effector_link) position from the DH table."""
+    t = np.eye(4)
+    for i, (alpha, d, offset) in enumerate(DH):
+        theta = offset + (q[i - 1] if i > 0 else 0.0)
+        ct, st, ca, sa = np.cos(theta), np.sin(theta), np.cos(alpha), np.sin(alpha)
+        t = t @ np.array([[ct, -st * ca, st * sa, 0], [st, ct * ca, -ct * sa, 0], [0, sa, ca, d], [0, 0, 0, 1]])
+    return t[:3, 3]
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = gym.make("Gen3ReachAvoid-v1", obs_mode="state")
+    e.reset(seed=0)
+    yield e.unwrapped
+    e.close()
+
+
+def sapien_link_position(env, q: np.ndarray, link: str) -> np.ndarray:
+    robot = env.agent.robot
+    robot.set_qpos(torch.as_tensor(q, dtype=torch.float32)[None])
+    return robot.links_map[link].pose.p[0].cpu().numpy().astype(np.float64)
+
+
+def test_dh_table_reproduces_published_zero_pose():
+    np.testing.assert_allclose(dh_flange(np.zeros(7)), [0, -0.0246, 1.1873], atol=2e-4)
+
+
+@pytest.mark.parametrize("name", ["zero", "home", "retract", "start"])
+def test_named_poses_match_dh(env, name):
+    q = KinovaGen3.keyframes[name].qpos
+    assert np.linalg.norm(sapien_link_position(env, q, "end_effector_link") - dh_flange(q)) < 1e-3
+
+
+def test_published_flange_positions(env):
+    expected = {"zero": (0, -0.0249, 1.1874), "home": (0.4567, 0.0014, 0.4337), "retract": (0.1221, 0.0014, 0.3284)}
+    for name, pos in expected.items():
+        got = sapien_link_position(env, KinovaGen3.keyframes[name].qpos, "end_effector_link")
+        np.testing.assert_allclose(got, pos, atol=1e-3, err_msg=name)
+
+
+def test_random_configurations_match_dh(env):
+    rng = np.random.default_rng(0)
+    low, high = env.agent.robot.get_qlimits()[0].cpu().numpy().T
+    errors = []
+    for _ in range(200):
+        q = rng.uniform(np.maximum(low, -np.pi), np.minimum(high, np.pi))
+        errors.append(np.linalg.norm(sapien_link_position(env, q, "end_effector_link") - dh_flange(q)))
+    assert max(errors) < 1e-3, max(errors)
+
+
+def test_start_configuration_is_the_dissertation_start_pose(env):
+    robot = env.agent.robot
+    robot.set_qpos(torch.as_tensor(START_QPOS, dtype=torch.float32)[None])
+    tool = robot.links_map["tool_frame"].pose
+    np.testing.assert_allclose(tool.p[0].numpy(), [-0.029, -0.015, 0.473], atol=1e-4)
+    w, x, y, z = tool.q[0].numpy()
+    tool_axis = [2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)]
+    np.testing.assert_allclose(tool_axis, [1, 0, 0], atol=1e-4)
+    assert START_QPOS[2] == 0.0
+
+
+def test_asset_folder_has_provenance_and_generated_files_are_current():
+    for name in ("README.md", "LICENSE", "gen3.urdf", "gen3_kinematics.urdf"):
+        assert (ASSET_DIR / name).is_file(), name
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("generate_urdf", Path(ASSET_DIR) / "generate_urdf.py")
+    if spec is None or not (Path(ASSET_DIR) / "generate_urdf.py").exists():
+        pytest.skip("generator not shipped in this install")
+    gen = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gen)
+    assert gen.urdf(True) == (ASSET_DIR / "gen3.urdf").read_text()
+    assert gen.urdf(False) == (ASSET_DIR / "gen3_kinematics.urdf").read_text()
+
+
+def test_urdf_masses_and_limits(env):
+    robot = env.agent.robot
+    masses = {link.name: float(link.mass[0]) for link in robot.links if float(link.mass[0]) > 0.01}
+    assert masses["base_link"] == pytest.approx(1.697, abs=1e-4)
+    assert masses["bracelet_link"] == pytest.approx(0.364, abs=1e-4)
+    limits = robot.get_qlimits()[0].cpu().numpy()
+    np.testing.assert_allclose(limits[[1, 3, 5]], [[-2.24, 2.24], [-2.57, 2.57], [-2.09, 2.09]], atol=1e-5)
