@@ -462,36 +462,17 @@ class TD3:
 def evaluate_policy(policy_fn: Callable[[Obs], torch.Tensor], envs: Any, episodes: int, seed: int | None = None) -> dict:
     """Play exactly ``episodes`` episodes with ``policy_fn`` (obs -> actions (N, 6)), each counted once.
 
-    Row i of the ``n`` environments counts its first ceil((episodes - i) / n) episodes and ignores any later ones
-    (rows keep stepping until every quota is met). With ms_visavoid.vector's seeding (row i's k-th episode is seeded
-    ``seed + i + k n``) those are exactly the episodes seeded ``seed .. seed + episodes - 1``, whatever the policy;
-    counting the first episodes to finish would over-represent short ones. Rates are fractions in [0, 1].
+    The one evaluation path of the project, ``ms_visavoid.evaluation.evaluate``: row i of the ``n`` environments
+    counts its first ceil((episodes - i) / n) episodes, which with ms_visavoid.vector's seeding are exactly the
+    episodes seeded ``seed .. seed + episodes - 1``, whatever the policy. Rates are fractions in [0, 1]; the
+    per-episode records are left out (this goes into log.jsonl).
     """
-    if episodes < 1:
-        raise ValueError(f"episodes must be >= 1, got {episodes}")
-    n = envs.num_envs
-    quota = np.array([len(range(i, episodes, n)) for i in range(n)])
-    counted = np.zeros(n, dtype=np.int64)
-    returns, lengths = torch.zeros(n), torch.zeros(n, dtype=torch.int64)
-    records: list[tuple[bool, bool, float, int]] = []
-    obs, _ = envs.reset(seed=seed)
-    while len(records) < episodes:
-        with torch.no_grad():
-            action = policy_fn(obs)
-        obs, reward, terminated, truncated, info = envs.step(action)
-        returns += reward.cpu().float()
-        lengths += 1
-        ended = (terminated | truncated).cpu()
-        final = info["final_info"]
-        for i in ended.nonzero().flatten().tolist():
-            if counted[i] < quota[i]:
-                records.append((bool(final["success"][i]), bool(final["fail"][i]), float(returns[i]), int(lengths[i])))
-                counted[i] += 1
-        returns[ended], lengths[ended] = 0.0, 0
-    success, fail, ret, length = (np.array(x) for x in zip(*records, strict=True))
-    return {"success_rate": float(success.mean()), "episodic_reward": float(ret.mean()),
-            "episodic_reward_std": float(ret.std()), "episode_length": float(length.mean()),
-            "fail_rate": float(fail.mean()), "episodes": episodes}
+    from ms_visavoid.evaluation import evaluate
+
+    result = evaluate(policy_fn, envs, episodes, seed=seed)
+    keys = ("success_rate", "episodic_reward", "episodic_reward_std", "episode_length", "fail_rate", "timeout_rate",
+            "episodes")
+    return {k: result[k] for k in keys}
 
 
 # ------------------------------------------------------------------------------------------------ checkpoints

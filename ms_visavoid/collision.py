@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from transforms3d.euler import euler2mat
 
-from mani_skill.utils.geometry.rotation_conversions import quaternion_apply
+from mani_skill.utils.geometry.rotation_conversions import quaternion_to_matrix
 from mani_skill.utils.structs import Articulation
 
 
@@ -70,14 +70,20 @@ class ArmCapsules:
         self.link_names = link_names
         self.links = [robot.links_map[name] for name in link_names]
         device = robot.device
+        self.gpu = device.type == "cuda"
         self.a = torch.tensor(np.stack([capsules[n][0] for n in link_names]), dtype=torch.float32, device=device)
         self.b = torch.tensor(np.stack([capsules[n][1] for n in link_names]), dtype=torch.float32, device=device)
         self.radii = torch.tensor([capsules[n][2] for n in link_names], dtype=torch.float32, device=device)
 
     def segments(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Segment ends in the sub-scene frame, each (N, L, 3)."""
-        p = torch.stack([link.pose.p for link in self.links], dim=1)
-        q = torch.stack([link.pose.q for link in self.links], dim=1)
-        a = p + quaternion_apply(q, self.a.expand_as(p))
-        b = p + quaternion_apply(q, self.b.expand_as(p))
+        if self.gpu:
+            p = torch.stack([link.pose.p for link in self.links], dim=1)
+            rot = quaternion_to_matrix(torch.stack([link.pose.q for link in self.links], dim=1))
+        else:  # one array from the CPU scenes' link poses: ManiSkill's Link.pose costs ~35 us a call here
+            poses = [obj.entity_pose.to_transformation_matrix() for link in self.links for obj in link._objs]
+            mats = torch.from_numpy(np.array(poses, dtype=np.float32)).reshape(len(self.links), -1, 4, 4).transpose(0, 1)
+            p, rot = mats[..., :3, 3], mats[..., :3, :3]
+        a = p + torch.einsum("nlij,lj->nli", rot, self.a)
+        b = p + torch.einsum("nlij,lj->nli", rot, self.b)
         return a, b

@@ -1,0 +1,177 @@
+"""Evaluate a policy over several seeds, as the dissertation's Table 3: JSON, Markdown, and an optional Rerun review.
+
+    python eval/evaluate.py --policy naive --episodes 1000 --seeds 0 1 2 3 4 --json results/naive.json --md results/naive.md
+    python eval/evaluate.py --policy runs/td3_visual_s0/best.pt --episodes 100 --seeds 0 --rerun review.rrd --rerun-episodes 5
+
+Seed ``s`` plays the episodes seeded ``s * 100_000 .. s * 100_000 + episodes - 1`` (disjoint across seeds), each
+exactly once, through ``ms_visavoid.evaluation.evaluate``. Overall figures are the mean and std (ddof=0) over seeds
+of the per-seed figures; rates in the JSON are fractions, in the Markdown percentages. Works offline.
+"""
+
+from __future__ import annotations
+
+import json
+import shlex
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import tyro
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+SEED_STRIDE = 100_000
+"""Seed s starts its episodes at s * SEED_STRIDE; at most this many episodes per seed."""
+METRICS = ("success_rate", "fail_rate", "timeout_rate", "episodic_reward", "episode_length")
+DISSERTATION = {
+    key: {"label": label, "success_rate": sr, "episodic_reward": er, "episode_length": el}
+    for key, label, sr, er, el in [
+        ("random", "Random", (0.0, 0.0), (-370.45, 3.08), (248.15, 0.75)),
+        ("naive", "Naive", (48.48, 1.6), (-41.49, 0.62), (44.82, 0.76)),
+        ("scalar", "Scalar", (84.4, 6.58), (-15.12, 4.92), (53.02, 10.61)),
+        ("visual", "Visual", (83.2, 3.56), (-12.06, 3.01), (44.22, 4.9)),
+    ]
+}
+"""Table 3 of the dissertation: mean and std over 5 seeds (success rate in %)."""
+
+
+@dataclass
+class Args:
+    policy: str = "naive"
+    """random, naive, naive-align, or a TD3 checkpoint (.pt) written by baselines/td3.py"""
+    episodes: int = 100
+    """episodes per seed"""
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2, 3, 4])
+    """evaluation seeds; seed s plays the episodes seeded s * 100000 + (0 .. episodes - 1)"""
+    json_path: Annotated[Path | None, tyro.conf.arg(name="json")] = None
+    """write the results as JSON here"""
+    md: Path | None = None
+    """write a Markdown table (Table 3 layout, the dissertation's numbers beside ours) here"""
+    rerun: Path | None = None
+    """write a Rerun recording (.rrd) of the first --rerun-episodes episodes of the first seed here"""
+    rerun_episodes: int = 5
+    """episodes to record with --rerun"""
+    rerun_rgb: bool = False
+    """also record the 512x512 render camera (needs --num-workers 0; about 20 ms per recorded step)"""
+    num_envs: int = 10
+    """parallel environments (at most --episodes)"""
+    num_workers: int | None = None
+    """worker processes stepping the environments; default 0 when recording, else 2"""
+    model: Literal["auto", "visual", "scalar"] = "auto"
+    """observation for random / naive (their actions do not depend on it): auto = visual when recording
+    (the camera image), else scalar (no rendering, faster); a checkpoint always uses its own model"""
+
+
+def git_commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return out.stdout.strip() if out.returncode == 0 and out.stdout.strip() else "unknown"
+
+
+def reference_key(policy: str, model: str) -> str:
+    """The Table 3 row a policy is compared with."""
+    if policy == "random":
+        return "random"
+    if policy.startswith("naive"):
+        return "naive"
+    return model
+
+
+def fmt(mean: float, std: float, digits: int = 2) -> str:
+    return f"{mean:.{digits}f} ± {std:.{digits}f}"
+
+
+def markdown(result: dict[str, Any]) -> str:
+    """Table 3's layout: our row, then the dissertation's row for the same kind of policy."""
+    ref = DISSERTATION[result["reference"]]
+
+    def rate(key: str) -> str:
+        return fmt(100 * result[key]["mean"], 100 * result[key]["std"])
+
+    n_seeds, episodes = len(result["seeds"]), result["episodes_per_seed"]
+    ours = [f"{result['policy']} (ours, {n_seeds} seed{'s' * (n_seeds > 1)} × {episodes} episodes)",
+            rate("success_rate"),
+            fmt(result["episodic_reward"]["mean"], result["episodic_reward"]["std"]),
+            fmt(result["episode_length"]["mean"], result["episode_length"]["std"])]
+    theirs = [f"{ref['label']} (dissertation, 5 seeds)", *(fmt(*ref[k]) for k in ("success_rate", "episodic_reward",
+                                                                                    "episode_length"))]
+    lines = ["| policy | success rate (%) | episodic reward | episode length |", "|---|---|---|---|",
+             "| " + " | ".join(ours) + " |", "| " + " | ".join(theirs) + " |", "",
+             f"Mean ± std over seeds (ddof=0). Failure rate {rate('fail_rate')} %, timeout rate {rate('timeout_rate')} %. "
+             f"Commit `{result['git_commit']}`; `{result['command']}`."]
+    return "\n".join(lines) + "\n"
+
+
+def run(args: Args, argv: list[str] | None = None) -> dict[str, Any]:
+    from ms_visavoid.evaluation import POLICY_NAMES, evaluate, load_any_policy, mean_std
+    from ms_visavoid.vector import make_vec_env
+
+    if not 1 <= args.episodes <= SEED_STRIDE:
+        raise ValueError(f"--episodes must be in 1 .. {SEED_STRIDE}, got {args.episodes}")
+    if not args.seeds:
+        raise ValueError("--seeds needs at least one seed")
+    t0 = time.time()
+    recording = args.rerun is not None
+    num_workers = args.num_workers if args.num_workers is not None else (0 if recording else 2)
+    if args.policy in POLICY_NAMES:
+        model = ("visual" if recording else "scalar") if args.model == "auto" else args.model
+    else:
+        checkpoint = load_any_policy(args.policy)
+        model = checkpoint.model
+    num_envs = max(1, min(args.num_envs, args.episodes))
+    recorder = None
+    if recording:
+        from ms_visavoid.viz import EpisodeRecorder
+
+        recorder = EpisodeRecorder(args.rerun, max_episodes=args.rerun_episodes, rgb=args.rerun_rgb)
+    per_seed = []
+    envs = make_vec_env(num_envs, model, seed=args.seeds[0] * SEED_STRIDE, num_workers=num_workers)
+    try:
+        for seed in args.seeds:
+            policy = load_any_policy(args.policy, seed, model=model) if args.policy in POLICY_NAMES else checkpoint
+            t_seed = time.time()
+            result = evaluate(policy, envs, args.episodes, recorder=recorder, seed=seed * SEED_STRIDE)
+            per_seed.append({"seed": seed, "first_episode_seed": seed * SEED_STRIDE, **result,
+                             "wall_time_s": time.time() - t_seed})
+            print(f"seed {seed}: success {result['success_rate']:.1%}, fail {result['fail_rate']:.1%}, "
+                  f"timeout {result['timeout_rate']:.1%}, return {result['episodic_reward']:.2f}, "
+                  f"length {result['episode_length']:.2f} ({time.time() - t_seed:.1f} s)")
+    finally:
+        envs.close()
+        if recorder is not None:
+            recorder.close()
+    argv = sys.argv[1:] if argv is None else argv
+    out = {
+        "policy": args.policy, "model": model, "seeds": list(args.seeds), "episodes_per_seed": args.episodes,
+        **{k: mean_std([s[k] for s in per_seed]) for k in METRICS},
+        "per_seed": per_seed,
+        "reference": reference_key(args.policy, model),
+        "dissertation": DISSERTATION[reference_key(args.policy, model)],
+        "num_envs": num_envs, "num_workers": num_workers, "rerun": str(args.rerun) if recording else None,
+        "command": shlex.join(["python", "eval/evaluate.py", *argv]), "git_commit": git_commit(),
+        "wall_time_s": time.time() - t0,
+    }
+    summary = {k: out[k] for k in METRICS}
+    print(json.dumps({"policy": args.policy, **summary, "wall_time_s": round(out["wall_time_s"], 1)}, indent=1))
+    if args.json_path is not None:
+        args.json_path.parent.mkdir(parents=True, exist_ok=True)
+        args.json_path.write_text(json.dumps(out, indent=1) + "\n")
+    if args.md is not None:
+        args.md.parent.mkdir(parents=True, exist_ok=True)
+        args.md.write_text(markdown(out))
+    return out
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    return run(tyro.cli(Args, args=argv), argv)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,170 @@
+"""One evaluation path for every policy: random, naive, or a trained TD3 checkpoint.
+
+``evaluate(policy, envs, episodes)`` plays exactly ``episodes`` deterministic episodes on a
+``VisAvoidVecEnv`` (or anything with its contract) and returns per-episode records and their
+aggregates. Counting is ManiSkill-style fair: row i of the ``n`` rows counts its first
+ceil((episodes - i) / n) episodes and ignores later ones, so with ``ms_visavoid.vector``'s seeding
+(row i's k-th episode is seeded ``seed + i + k n``) the counted episodes are exactly those seeded
+``seed .. seed + episodes - 1``, whatever the policy and whatever ``n``. Counting the first episodes
+to finish would over-represent short ones.
+
+A recorder (``ms_visavoid.viz.EpisodeRecorder``, or anything with its four methods) sees every step
+of the episodes it selects:
+
+- ``begin(envs, policy, seed)`` once per ``evaluate`` call;
+- ``select(episode) -> mask``: ``episode`` (N,) is the index (0 .. episodes - 1) of each row's
+  current episode, -1 where the row's episode is not counted; the mask says which rows to record;
+- ``record_step(rows, episode, obs, action, reward, info, prediction, done)`` after each step:
+  ``obs`` the post-step observation (``info["final_observation"]``), ``info`` the pre-reset step
+  info of every row (``info["final_info"]``), ``prediction`` the policy's obstacle estimate (N, 3)
+  from the observation it acted on (None if it has no ``predict_obstacle``), ``done`` a dict of
+  (N,) bool masks ``terminated``, ``truncated``;
+- ``end()`` when the episodes are played.
+
+Policies are callables ``obs -> (N, 6)`` actions; see ``ms_visavoid.policies``.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import sys
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+
+POLICY_NAMES = ("random", "naive", "naive-align")
+"""Policies ``load_any_policy`` knows by name; anything else is a checkpoint path."""
+
+
+class Recorder(Protocol):
+    def begin(self, envs: Any, policy: Any, seed: int | None) -> None: ...
+
+    def select(self, episode: np.ndarray) -> np.ndarray: ...
+
+    def record_step(self, rows: np.ndarray, episode: np.ndarray, obs: Any, action: torch.Tensor, reward: torch.Tensor,
+                    info: dict, prediction: torch.Tensor | None, done: dict[str, torch.Tensor]) -> None: ...
+
+    def end(self) -> None: ...
+
+
+def episode_quotas(episodes: int, num_envs: int) -> np.ndarray:
+    """Episodes row i counts: ceil((episodes - i) / num_envs), 0 for rows past ``episodes``."""
+    return np.array([len(range(i, episodes, num_envs)) for i in range(num_envs)], dtype=np.int64)
+
+
+def summarize(records: list[dict[str, Any]]) -> dict[str, float]:
+    """Rates (fractions in [0, 1]) and means of a list of episode records, with the std where useful."""
+    success, fail, timeout, ret, length = (np.array([r[k] for r in records], dtype=np.float64)
+                                           for k in ("success", "fail", "timeout", "return", "length"))
+    return {"success_rate": float(success.mean()), "fail_rate": float(fail.mean()), "timeout_rate": float(timeout.mean()),
+            "episodic_reward": float(ret.mean()), "episodic_reward_std": float(ret.std()),
+            "episode_length": float(length.mean()), "episode_length_std": float(length.std()), "episodes": len(records)}
+
+
+@torch.no_grad()
+def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed: int | None = None) -> dict[str, Any]:
+    """Play ``episodes`` episodes of ``policy`` on ``envs`` (reset with ``seed``; None: the env's own), each counted once.
+
+    Returns ``summarize``'s aggregates plus ``records``: one dict per episode, in seed order, with ``episode``
+    (0-based index), ``seed``, ``success``, ``fail``, ``timeout`` (truncated without success or failure),
+    ``return`` and ``length``. The policy should be deterministic (no exploration noise).
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    n = envs.num_envs
+    quota = episode_quotas(episodes, n)
+    counted = np.zeros(n, dtype=np.int64)
+    returns, lengths = torch.zeros(n, dtype=torch.float64), torch.zeros(n, dtype=torch.int64)
+    records: list[dict[str, Any] | None] = [None] * episodes
+    predict = getattr(policy, "predict_obstacle", None)
+    rows = np.arange(n)
+    obs, _ = envs.reset(seed=seed)
+    base_seed = int(envs.seed)
+    if recorder is not None:
+        recorder.begin(envs, policy, base_seed)
+    try:
+        while (counted < quota).any():
+            episode = np.where(counted < quota, rows + counted * n, -1)
+            recorded = recorder.select(episode) if recorder is not None else None
+            action = policy(obs)
+            prediction = predict(obs) if recorded is not None and recorded.any() and predict is not None else None
+            obs, reward, terminated, truncated, info = envs.step(action)
+            returns += reward.cpu().double()
+            lengths += 1
+            terminated, truncated = terminated.cpu().bool(), truncated.cpu().bool()
+            ended = (terminated | truncated).numpy()
+            final = info["final_info"]
+            if recorded is not None and recorded.any():
+                recorder.record_step(recorded, episode, info["final_observation"], action, reward, final, prediction,
+                                     {"terminated": terminated, "truncated": truncated})
+            for i in np.flatnonzero(ended & (counted < quota)):
+                j = int(episode[i])
+                env_seed = final.get("episode_seed")
+                records[j] = {"episode": j, "seed": int(env_seed[i]) if env_seed is not None else base_seed + j,
+                              "success": bool(final["success"][i]), "fail": bool(final["fail"][i]),
+                              "timeout": bool(truncated[i] & ~terminated[i]),
+                              "return": float(returns[i]), "length": int(lengths[i])}
+                counted[i] += 1
+            done = torch.from_numpy(ended)
+            returns[done], lengths[done] = 0.0, 0
+    finally:
+        if recorder is not None:
+            recorder.end()
+    return {**summarize(records), "records": records}
+
+
+# ------------------------------------------------------------------------------------------------ policies
+def find_td3_file() -> Path:
+    """``baselines/td3.py`` beside the ``ms_visavoid`` package (a source checkout or an editable install)."""
+    package_parent = Path(__file__).resolve().parent.parent
+    candidates = [package_parent / "baselines" / "td3.py", Path.cwd() / "baselines" / "td3.py"]
+    for path in candidates:
+        if path.is_file():
+            return path
+    raise FileNotFoundError(
+        "cannot find baselines/td3.py (looked at " + ", ".join(str(p) for p in candidates) + "); checkpoints need it: "
+        "run from a source checkout of ms_visavoid, or install it with `pip install -e .` from that checkout."
+    )
+
+
+def load_td3():
+    """baselines/td3.py as a module (imported once, by file path: ``baselines`` is not a package)."""
+    name = "ms_visavoid_td3"
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, find_td3_file())
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        try:
+            spec.loader.exec_module(module)
+        except BaseException:
+            del sys.modules[name]
+            raise
+    return sys.modules[name]
+
+
+def load_any_policy(spec: str, seed: int = 0, model: str = "visual"):
+    """"random" (seeded with ``seed``), "naive", "naive-align", or a TD3 checkpoint path (its own model).
+
+    ``model`` is the observation the named policies read ("visual" or "scalar"; their actions do not depend on it).
+    """
+    from ms_visavoid.policies import NaivePolicy, RandomPolicy
+
+    if spec == "random":
+        return RandomPolicy(model, seed)
+    if spec in ("naive", "naive-align"):
+        return NaivePolicy(model, align=spec == "naive-align")
+    path = Path(spec)
+    if path.suffix != ".pt" and not path.exists():
+        raise ValueError(f"unknown policy {spec!r}: use one of {', '.join(POLICY_NAMES)} or a checkpoint path (.pt)")
+    return load_td3().load_policy(path)
+
+
+def mean_std(values: list[float]) -> dict[str, float]:
+    """Mean and (population) std of per-seed values; NaN for an empty list."""
+    if not values:
+        return {"mean": math.nan, "std": math.nan}
+    a = np.asarray(values, dtype=np.float64)
+    return {"mean": float(a.mean()), "std": float(a.std())}

@@ -1,0 +1,62 @@
+"""VisAvoidVecEnv: batched, auto-resetting, the same from worker processes as in-process."""
+
+import pytest
+import torch
+
+from ms_visavoid.policies import NaivePolicy
+from ms_visavoid.vector import make_vec_env
+
+
+def rollout(envs, steps=60, seed=7):
+    obs, info = envs.reset(seed=seed)
+    policy = NaivePolicy(envs.model)
+    trace, ends = [], []
+    for _ in range(steps):
+        obs, reward, terminated, truncated, info = envs.step(policy(obs))
+        trace.append(reward.clone())
+        done = terminated | truncated
+        for i in done.nonzero().flatten().tolist():
+            fi = info["final_info"]
+            ends.append((i, int(fi["episode_seed"][i]), int(fi["episode_length"][i]), bool(fi["success"][i])))
+    return obs, torch.stack(trace), ends, info
+
+
+@pytest.mark.parametrize("model", ["visual", "scalar"])
+def test_workers_match_in_process(model):
+    local = make_vec_env(3, model, seed=7, num_workers=0)
+    obs_a, trace_a, ends_a, info_a = rollout(local)
+    local.close()
+    workers = make_vec_env(3, model, seed=7, num_workers=2)
+    obs_b, trace_b, ends_b, info_b = rollout(workers)
+    workers.close()
+    torch.testing.assert_close(trace_a, trace_b)
+    assert ends_a == ends_b and len(ends_a) > 0
+    if model == "visual":
+        assert obs_b["image"].shape == (3, 1, 64, 64) and obs_b["image"].dtype == torch.uint8
+        assert obs_b["state"].shape == (3, 23) and obs_b["state"].dtype == torch.float32
+        torch.testing.assert_close(obs_a["image"], obs_b["image"])
+    else:
+        assert obs_b.shape == (3, 26)
+        # after an auto-reset the obstacle label belongs to the new episode's observation
+        torch.testing.assert_close(info_b["obstacle_pos"], obs_b[:, :3])
+    assert trace_b.dtype == torch.float32
+
+
+def test_auto_reset_seeds_follow_the_schedule():
+    envs = make_vec_env(2, "scalar", seed=100, num_workers=0)
+    _, _, ends, info = rollout(envs, steps=120, seed=100)
+    envs.close()
+    for row, seed, _, _ in ends:
+        assert (seed - 100 - row) % 2 == 0  # row i plays seeds 100 + i, 100 + i + 2, ...
+    seeds_row0 = [s for r, s, _, _ in ends if r == 0]
+    assert seeds_row0 == sorted(seeds_row0) and seeds_row0[0] == 100
+
+
+def test_worker_errors_are_reported():
+    with pytest.raises(RuntimeError, match="unknown argument"):
+        make_vec_env(2, "scalar", num_workers=2, task_kwargs=dict(not_an_argument=1))
+    envs = make_vec_env(2, "scalar", num_workers=2)
+    envs.reset(seed=0)
+    with pytest.raises(ValueError, match="NaN"):
+        envs.step(torch.full((2, 6), float("nan")))
+    envs.close()
