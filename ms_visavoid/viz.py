@@ -77,7 +77,7 @@ def default_blueprint(rgb: bool = False) -> rrb.Blueprint:
         row_shares=[2, 2, 2],
     )
     scene = rrb.Spatial3DView(origin="/world", name="scene",
-                              eye_controls=rrb.EyeControls3D(position=[1.1, -1.1, 1.2], look_target=[0.0, 0.0, 0.35],
+                              eye_controls=rrb.EyeControls3D(position=[1.5, -1.3, 1.3], look_target=[0.15, 0.0, 0.35],
                                                              eye_up=[0.0, 0.0, 1.0]))
     return rrb.Blueprint(
         rrb.Horizontal(left, scene, column_shares=[2, 3]),

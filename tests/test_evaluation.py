@@ -1,0 +1,351 @@
+"""Tests of ms_visavoid.evaluation (the one evaluation path), ms_visavoid.viz (Rerun review), eval/evaluate.py and
+eval/plot.py. The task runs in this process (num_workers=0) on a few short episodes."""
+
+from __future__ import annotations
+
+import importlib.util
+import io
+import json
+import re
+import subprocess
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from ms_visavoid import evaluation
+from ms_visavoid.evaluation import episode_quotas, evaluate, load_any_policy
+from ms_visavoid.policies import NaivePolicy, RandomPolicy
+from ms_visavoid.vector import make_vec_env
+
+REPO = Path(__file__).resolve().parents[1]
+RERUN = Path(sys.executable).parent / "rerun"
+
+
+def load_script(name: str):
+    spec = importlib.util.spec_from_file_location(f"eval_{name}", REPO / "eval" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def visual_envs():
+    envs = make_vec_env(2, "visual", seed=0, num_workers=0)
+    yield envs
+    envs.close()
+
+
+@pytest.fixture(scope="module")
+def scalar_envs():
+    envs = make_vec_env(2, "scalar", seed=0, num_workers=0)
+    yield envs
+    envs.close()
+
+
+# ---------------------------------------------------------------------------------------------- the count rule
+class SeededFakeEnv:
+    """ms_visavoid.vector's contract on a toy: row i's k-th episode has seed ``seed + i + k n``, lasts 2 + seed % 3
+    steps (so rows finish at different rates) and succeeds when its seed is even."""
+
+    def __init__(self, num_envs):
+        self.num_envs, self.seed = num_envs, 0
+
+    def reset(self, seed=None):
+        self.seed = self.seed if seed is None else seed
+        self.seeds = self.seed + torch.arange(self.num_envs)
+        self.t = torch.zeros(self.num_envs, dtype=torch.int64)
+        return self._obs(), {}
+
+    def _obs(self):
+        return torch.stack([self.seeds.float(), self.t.float()], 1)
+
+    def step(self, action):
+        self.t += 1
+        terminated = self.t >= 2 + self.seeds % 3
+        truncated = torch.zeros_like(terminated)
+        success = terminated & (self.seeds % 2 == 0)
+        final_info = {"success": success, "fail": terminated & ~success, "episode_seed": self.seeds.clone()}
+        final_obs = self._obs()
+        self.seeds = torch.where(terminated, self.seeds + self.num_envs, self.seeds)
+        self.t[terminated] = 0
+        reward = torch.ones(self.num_envs)
+        return self._obs(), reward, terminated, truncated, {"final_observation": final_obs, "final_info": final_info}
+
+
+class ListRecorder:
+    """Records what evaluate hands a recorder; wants episodes 1 and 2 only."""
+
+    def __init__(self):
+        self.calls, self.steps = [], defaultdict(list)
+
+    def begin(self, envs, policy, seed):
+        self.calls.append(("begin", seed))
+
+    def select(self, episode):
+        return (episode == 1) | (episode == 2)
+
+    def record_step(self, rows, episode, obs, action, reward, info, prediction, done):
+        assert prediction is not None and prediction.shape == (len(rows), 3)
+        for i in np.flatnonzero(rows):
+            self.steps[int(episode[i])].append((int(info["episode_seed"][i]), int(obs[i, 1]), bool(done["terminated"][i])))
+
+    def end(self):
+        self.calls.append(("end", None))
+
+
+class ZeroPolicy:
+    def __call__(self, obs):
+        return torch.zeros(len(obs), 6)
+
+    def predict_obstacle(self, obs):
+        return torch.zeros(len(obs), 3)
+
+
+def test_quotas_and_fixed_episode_set_whatever_the_batch():
+    assert episode_quotas(7, 3).tolist() == [3, 2, 2]
+    assert episode_quotas(2, 4).tolist() == [1, 1, 0, 0]
+    results = [evaluate(ZeroPolicy(), SeededFakeEnv(n), episodes=7, seed=100) for n in (1, 3, 4)]
+    for result in results:
+        # exactly the episodes seeded 100 .. 106 (the first 7 to finish on 3 rows would repeat the short ones)
+        assert [r["seed"] for r in result["records"]] == list(range(100, 107))
+        assert [r["length"] for r in result["records"]] == [2 + s % 3 for s in range(100, 107)]
+        assert result["success_rate"] == pytest.approx(4 / 7) and result["fail_rate"] == pytest.approx(3 / 7)
+        assert result["timeout_rate"] == 0 and result["episodes"] == 7
+        assert result["episode_length"] == pytest.approx(np.mean([2 + s % 3 for s in range(100, 107)]))
+        assert [r["return"] for r in result["records"]] == [float(r["length"]) for r in result["records"]]
+
+    recorder = ListRecorder()
+    evaluate(ZeroPolicy(), SeededFakeEnv(3), episodes=7, recorder=recorder, seed=100)
+    assert recorder.calls == [("begin", 100), ("end", None)]
+    assert sorted(recorder.steps) == [1, 2]
+    for j, steps in recorder.steps.items():
+        length = 2 + (100 + j) % 3
+        # every step of the selected episode, with its post-step observation, the last one terminal
+        assert steps == [(100 + j, t + 1, t + 1 == length) for t in range(length)]
+
+
+# ---------------------------------------------------------------------------------------------- determinism
+def test_naive_evaluation_is_deterministic_and_independent_of_batch_and_model(visual_envs, scalar_envs):
+    a = evaluate(NaivePolicy("scalar"), scalar_envs, 3, seed=0)
+    b = evaluate(NaivePolicy("scalar"), scalar_envs, 3, seed=0)
+    assert a == b
+    assert [r["seed"] for r in a["records"]] == [0, 1, 2]
+    other = evaluate(NaivePolicy("scalar"), scalar_envs, 3, seed=500)
+    assert [r["return"] for r in other["records"]] != [r["return"] for r in a["records"]]
+    # the visual observation (rendered camera) gives the same episodes
+    visual = evaluate(NaivePolicy("visual"), visual_envs, 3, seed=0)
+    assert visual["records"] == a["records"]
+    # one env instead of two: the same episodes, each once
+    single = make_vec_env(1, "scalar", seed=0, num_workers=0)
+    try:
+        assert evaluate(NaivePolicy("scalar"), single, 3, seed=0)["records"] == a["records"]
+    finally:
+        single.close()
+
+
+def test_random_evaluation_is_deterministic_per_seed(scalar_envs):
+    a = evaluate(load_any_policy("random", 3, model="scalar"), scalar_envs, 2, seed=0)
+    b = evaluate(load_any_policy("random", 3, model="scalar"), scalar_envs, 2, seed=0)
+    assert a == b
+    c = evaluate(load_any_policy("random", 4, model="scalar"), scalar_envs, 2, seed=1000)
+    assert [r["return"] for r in c["records"]] != [r["return"] for r in a["records"]]
+    assert all(r["length"] > 0 for r in a["records"])
+
+
+# ---------------------------------------------------------------------------------------------- policies
+def test_load_any_policy_names_checkpoints_and_errors(tmp_path, monkeypatch):
+    assert isinstance(load_any_policy("random", 0), RandomPolicy)
+    naive, aligned = load_any_policy("naive", 0, model="scalar"), load_any_policy("naive-align", 0)
+    assert isinstance(naive, NaivePolicy) and not naive.align and naive.model == "scalar"
+    assert aligned.align and aligned.model == "visual"
+
+    td3 = evaluation.load_td3()
+    torch.manual_seed(0)
+    agent = td3.TD3("visual", hidden_dim=16, feature_dim=8)
+    path = tmp_path / "tiny.pt"
+    td3.atomic_torch_save(td3.checkpoint_payload(td3.Args(), agent, td3.TrainState(), np.random.default_rng(0)), path)
+    policy = load_any_policy(str(path), 0)
+    obs = {"image": torch.zeros(2, 1, 64, 64, dtype=torch.uint8), "state": torch.zeros(2, 23)}
+    assert policy.model == "visual" and policy(obs).shape == (2, 6) and policy.predict_obstacle(obs).shape == (2, 3)
+
+    with pytest.raises(ValueError, match="unknown policy 'nave'"):
+        load_any_policy("nave", 0)
+    with pytest.raises(FileNotFoundError, match="missing.pt"):
+        load_any_policy(str(tmp_path / "missing.pt"), 0)
+    monkeypatch.setattr(evaluation, "__file__", str(tmp_path / "site" / "ms_visavoid" / "evaluation.py"))
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(FileNotFoundError, match=r"cannot find baselines/td3.py.*pip install -e"):
+        evaluation.find_td3_file()
+
+
+# ---------------------------------------------------------------------------------------------- eval/evaluate.py
+def test_evaluate_cli_writes_every_field(tmp_path):
+    cli = load_script("evaluate")
+    out, md = tmp_path / "naive.json", tmp_path / "naive.md"
+    argv = ["--policy", "naive", "--episodes", "2", "--seeds", "3", "5", "--num-envs", "2", "--num-workers", "0",
+            "--json", str(out), "--md", str(md)]
+    cli.main(argv)
+    result = json.loads(out.read_text())
+    for key in ("policy", "model", "seeds", "episodes_per_seed", "per_seed", "command", "git_commit", "wall_time_s",
+                "num_envs", "num_workers", "dissertation"):
+        assert key in result, key
+    assert result["command"] == "python eval/evaluate.py " + " ".join(argv)
+    assert result["git_commit"] == "unknown" or len(result["git_commit"]) == 40
+    assert [s["seed"] for s in result["per_seed"]] == [3, 5]
+    for metric in ("success_rate", "fail_rate", "timeout_rate", "episodic_reward", "episode_length"):
+        values = [s[metric] for s in result["per_seed"]]
+        assert result[metric] == pytest.approx({"mean": np.mean(values), "std": np.std(values)})
+    for s in result["per_seed"]:
+        assert [r["seed"] for r in s["records"]] == [s["seed"] * 100_000, s["seed"] * 100_000 + 1]
+        assert s["success_rate"] + s["fail_rate"] + s["timeout_rate"] == pytest.approx(1.0)
+        assert s["episodic_reward"] == pytest.approx(np.mean([r["return"] for r in s["records"]]))
+    assert result["per_seed"][0]["records"] != result["per_seed"][1]["records"]
+    text = md.read_text()
+    assert "| policy | success rate (%) | episodic reward | episode length |" in text
+    assert "| Naive (dissertation, 5 seeds) | 48.48 ± 1.60 | -41.49 ± 0.62 | 44.82 ± 0.76 |" in text
+    sr = result["success_rate"]
+    assert f"| naive (ours, 2 seeds × 2 episodes) | {100 * sr['mean']:.2f} ± {100 * sr['std']:.2f} |" in text
+
+
+# ---------------------------------------------------------------------------------------------- Rerun recording
+class PredictingNaive(NaivePolicy):
+    """The naive policy with a stub obstacle estimate: 5 cm above the target."""
+
+    def predict_obstacle(self, obs):
+        return obs["state"][:, 0:3] + torch.tensor([0.0, 0.0, 0.05])
+
+
+def read_rrd(path: Path) -> dict[str, list[dict]]:
+    """Entity path -> its temporal rows (dicts of column values), sorted by the step timeline."""
+    from rerun.chunk import RrdReader
+
+    rows = defaultdict(list)
+    for chunk in RrdReader(path).stream().filter(is_static=False):
+        rows[chunk.entity_path].extend(chunk.to_record_batch().to_pylist())
+    return {k: sorted(v, key=lambda r: r["step"]) for k, v in rows.items()}
+
+
+def column(rows: list[dict], name: str) -> np.ndarray:
+    return np.array([r[name] for r in rows], dtype=np.float64)
+
+
+def test_recording_holds_the_episodes_and_reads_back(tmp_path, visual_envs):
+    from ms_visavoid.viz import EpisodeRecorder, arm_radii
+
+    path = tmp_path / "review.rrd"
+    with EpisodeRecorder(path, max_episodes=2) as recorder:
+        result = evaluate(PredictingNaive("visual"), visual_envs, 3, recorder=recorder, seed=0)
+    assert result["records"] == evaluate(PredictingNaive("visual"), visual_envs, 3, seed=0)["records"]
+    lengths = [r["length"] for r in result["records"][:2]]  # only the first 2 of 3 episodes are recorded
+    total = sum(lengths)
+    verify = subprocess.run([str(RERUN), "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120)
+    assert verify.returncode == 0, verify.stderr
+
+    data = read_rrd(path)
+    reward = data["/metrics/reward/total"]
+    assert [r["step"] for r in reward] == list(range(total))
+    assert [r["episode"] for r in reward] == [0] * lengths[0] + [1] * lengths[1]
+    assert [r["episode_step"] for r in reward] == [*range(lengths[0]), *range(lengths[1])]
+    values = column(reward, "Scalars:scalars")[:, 0]
+    assert values[: lengths[0]].sum() == pytest.approx(result["records"][0]["return"], abs=1e-4)
+    assert values[lengths[0]:].sum() == pytest.approx(result["records"][1]["return"], abs=1e-4)
+    terms = sum(column(data[f"/metrics/reward/{k}"], "Scalars:scalars")[:, 0]
+                for k in ("target", "obstacle", "decoupling", "outcome"))
+    np.testing.assert_allclose(terms, values, atol=1e-5)
+    for name in ("distance/target", "distance/obstacle", "distance/decoupling", "distance/obstacle_prediction_error"):
+        assert len(data[f"/metrics/{name}"]) == total, name
+    assert np.array(data["/metrics/action"][0]["Scalars:scalars"]).shape == (6,)
+
+    images = np.array([r["SegmentationImage:buffer"][0] for r in data["/camera/segmentation"]], dtype=np.uint8)
+    assert images.shape == (total, 64 * 64)
+    assert set(np.unique(images)) <= {0, 85, 255} and {85, 255} <= set(np.unique(images))
+
+    # one target and one obstacle per episode, at its first step
+    target, obstacle = data["/world/target"], data["/world/obstacle"]
+    assert [r["step"] for r in target] == [r["step"] for r in obstacle] == [0, lengths[0]]
+    assert all(r["Ellipsoids3D:half_sizes"] == [pytest.approx([0.075] * 3)] for r in obstacle)
+    tool = np.array([r["Points3D:positions"][0] for r in data["/world/tool_point"]])
+    assert tool.shape == (total, 3) and len(data["/world/agent"]) == total
+    prediction = np.array([r["Ellipsoids3D:centers"][0] for r in data["/world/obstacle_predicted"]])
+    d_target = column(data["/metrics/distance/target"], "Scalars:scalars")[:, 0]
+    d_obstacle = column(data["/metrics/distance/obstacle"], "Scalars:scalars")[:, 0]
+    error = column(data["/metrics/distance/obstacle_prediction_error"], "Scalars:scalars")[:, 0]
+    for e, (start, length) in enumerate(zip([0, lengths[0]], lengths, strict=True)):
+        sl = slice(start, start + length)
+        goal = np.array(target[e]["Points3D:positions"][0])
+        centre = np.array(obstacle[e]["Ellipsoids3D:centers"][0])
+        np.testing.assert_allclose(prediction[sl] - goal, np.tile([0, 0, 0.05], (length, 1)), atol=1e-5)
+        np.testing.assert_allclose(np.linalg.norm(tool[sl] - goal, axis=1), d_target[sl], atol=1e-4)
+        np.testing.assert_allclose(np.linalg.norm(tool[sl] - centre, axis=1), d_obstacle[sl], atol=1e-4)
+        np.testing.assert_allclose(np.linalg.norm(prediction[sl] - centre, axis=1), error[sl], atol=1e-4)
+        # the trajectory: the episode's whole path once, at its first step
+        strip = data["/world/trajectory/tool_point"][e]
+        assert strip["step"] == start
+        np.testing.assert_allclose(np.array(strip["LineStrips3D:strips"][0]), tool[sl], atol=1e-6)
+        assert len(data["/world/trajectory/agent"][e]["LineStrips3D:strips"][0]) == length
+
+    arm = data["/world/arm"]
+    assert len(arm) == total and np.array(arm[0]["LineStrips3D:strips"]).shape == (8, 2, 3)
+    np.testing.assert_allclose(arm[0]["LineStrips3D:radii"], arm_radii(), atol=1e-6)
+
+    events = [r["TextLog:text"][0] for r in data["/events"]]
+    outcome = ["success" if r["success"] else "collision" if r["fail"] else "timeout" for r in result["records"][:2]]
+    assert len(events) == 4
+    assert events[0] == "episode 0 (seed 0): start" and events[2] == "episode 1 (seed 1): start"
+    for e, text in enumerate(events[1::2]):
+        ret = result["records"][e]["return"]
+        assert re.fullmatch(rf"episode {e} \(seed {e}\): {outcome[e]}( \(obstacle\)| \(workspace\)| \(self\))? after "
+                            rf"{lengths[e]} steps, return {ret:.2f}", text), text
+
+
+def test_recording_render_camera_on_in_process_envs(tmp_path, visual_envs):
+    from PIL import Image
+
+    from ms_visavoid.viz import EpisodeRecorder
+
+    path = tmp_path / "rgb.rrd"
+    with EpisodeRecorder(path, max_episodes=1, rgb=True) as recorder:
+        result = evaluate(NaivePolicy("visual"), visual_envs, 1, recorder=recorder, seed=7)
+    assert all("step" not in env.__dict__ for env in visual_envs.local.envs)  # the render tap is removed
+    data = read_rrd(path)
+    rgb = data["/camera/rgb"]
+    assert len(rgb) == result["records"][0]["length"] == len(data["/camera/segmentation"])
+    assert rgb[0]["EncodedImage:media_type"] == ["image/jpeg"]
+    first, last = (Image.open(io.BytesIO(bytes(r["EncodedImage:blob"][0]))) for r in (rgb[0], rgb[-1]))
+    assert first.size == (512, 512) and first.mode == "RGB"
+    assert not np.array_equal(np.asarray(first), np.asarray(last))  # the arm moved
+    assert "/world/obstacle_predicted" not in data  # the naive policy has no estimate
+
+
+# ---------------------------------------------------------------------------------------------- eval/plot.py
+def test_plot_aggregates_runs_and_writes_the_figures(tmp_path):
+    plot = load_script("plot")
+    grid, mean, low, high = plot.aggregate([(np.array([0, 10, 20]), np.array([0.0, 1.0, 2.0])),
+                                            (np.array([0, 20, 30]), np.array([2.0, 4.0, 9.0]))], "minmax")
+    assert grid.tolist() == [0, 10, 20]  # where both runs are defined
+    assert mean.tolist() == [1.0, 2.0, 3.0] and low.tolist() == [0.0, 1.0, 2.0] and high.tolist() == [2.0, 3.0, 4.0]
+    runs = []
+    for k, model in enumerate(["visual", "visual", "scalar"]):
+        run = tmp_path / f"td3_{model}_s{k}"
+        run.mkdir()
+        lines = [{"kind": "eval", "step": s, "success_rate": s / 400 + k / 10, "episodic_reward": -50 + s / 10,
+                  "episode_length": 100 - s / 10} for s in (100, 200, 300)]
+        lines += [{"kind": "train", "step": s, "aux_loss": 1.0 / s if model == "visual" else None} for s in (50, 150, 250)]
+        (run / "log.jsonl").write_text("".join(json.dumps(line) + "\n" for line in lines))
+        runs.append(run)
+    baseline = {m: {"mean": v, "std": 0.01} for m, v in
+                (("success_rate", 0.48), ("episodic_reward", -41.0), ("episode_length", 44.0))}
+    (tmp_path / "naive.json").write_text(json.dumps(baseline))
+    out = tmp_path / "figs"
+    written = plot.main(plot.Args(runs=runs, out=out, naive=tmp_path / "naive.json"))
+    names = {p.name for p in written}
+    assert names == {"success_rate.png", "episodic_reward.png", "episode_length.png", "figure24.png", "aux_loss.png"}
+    assert all((out / n).stat().st_size > 5000 for n in names)
+    assert plot.run_model(runs[2]) == "scalar"
+    with pytest.raises(ValueError, match="one label per run"):
+        plot.main(plot.Args(runs=runs, out=out, labels=["a"]))
