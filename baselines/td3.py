@@ -86,8 +86,11 @@ class Args:
     """steps between evaluations (one more at the end if the last step was not evaluated)"""
     eval_episodes: int = 100
     """episodes per evaluation, deterministic actions, on min(eval_episodes, num_envs) separate environments"""
-    eval_seed_offset: int = 10_000
-    """every evaluation resets its environments with seed + eval_seed_offset: the same episodes each time"""
+    eval_seed_offset: int = 1_500_000_000
+    """every evaluation resets its environments with seed + eval_seed_offset: the same episodes each time, far from
+    the training seeds and from eval/evaluate.py's (10^9 + ...), so best.pt is not chosen on the reported episodes"""
+    num_obstacles: int = 1
+    """obstacles per scene (0: the easy variant used by the learning test)"""
     log_freq: int = 10_000
     """steps between loss lines in log.jsonl"""
     buffer_size: int = 200_000
@@ -670,7 +673,8 @@ EnvFn = Callable[[Args, int, int], Any]
 def make_envs(args: Args, num_envs: int, seed: int):
     from ms_visavoid.vector import make_vec_env
 
-    return make_vec_env(num_envs, args.model, seed=seed, num_workers=args.num_workers)
+    return make_vec_env(num_envs, args.model, seed=seed, num_workers=args.num_workers,
+                        task_kwargs=dict(num_obstacles=args.num_obstacles))
 
 
 def replace_rows(obs: Obs, final_obs: Obs, rows: torch.Tensor) -> Obs:

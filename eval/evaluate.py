@@ -3,7 +3,8 @@
     python eval/evaluate.py --policy naive --episodes 1000 --seeds 0 1 2 3 4 --json results/naive.json --md results/naive.md
     python eval/evaluate.py --policy runs/td3_visual_s0/best.pt --episodes 100 --seeds 0 --rerun review.rrd --rerun-episodes 5
 
-Seed ``s`` plays the episodes seeded ``s * 100_000 .. s * 100_000 + episodes - 1`` (disjoint across seeds), each
+Seed ``s`` plays the episodes seeded ``EVAL_SEED_BASE + s * 100_000 + (0 .. episodes - 1)`` (disjoint across seeds,
+and from the seeds training uses: training draws from 0 .. ~10^7, in-training evaluation from 1.5 * 10^9), each
 exactly once, through ``ms_visavoid.evaluation.evaluate``. Overall figures are the mean and std (ddof=0) over seeds
 of the per-seed figures; rates in the JSON are fractions, in the Markdown percentages. Works offline.
 """
@@ -26,7 +27,9 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 SEED_STRIDE = 100_000
-"""Seed s starts its episodes at s * SEED_STRIDE; at most this many episodes per seed."""
+"""Seed s starts its episodes at EVAL_SEED_BASE + s * SEED_STRIDE; at most this many episodes per seed."""
+EVAL_SEED_BASE = 1_000_000_000
+"""Final-evaluation episode seeds start here, far from the training seeds (no scene is trained on and scored)."""
 METRICS = ("success_rate", "fail_rate", "timeout_rate", "episodic_reward", "episode_length")
 DISSERTATION = {
     key: {"label": label, "success_rate": sr, "episodic_reward": er, "episode_length": el}
@@ -47,7 +50,7 @@ class Args:
     episodes: int = 100
     """episodes per seed"""
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2, 3, 4])
-    """evaluation seeds; seed s plays the episodes seeded s * 100000 + (0 .. episodes - 1)"""
+    """evaluation seeds; seed s plays the episodes seeded 10^9 + s * 100000 + (0 .. episodes - 1)"""
     json_path: Annotated[Path | None, tyro.conf.arg(name="json")] = None
     """write the results as JSON here"""
     md: Path | None = None
@@ -132,13 +135,13 @@ def run(args: Args, argv: list[str] | None = None) -> dict[str, Any]:
 
         recorder = EpisodeRecorder(args.rerun, max_episodes=args.rerun_episodes, rgb=args.rerun_rgb)
     per_seed = []
-    envs = make_vec_env(num_envs, model, seed=args.seeds[0] * SEED_STRIDE, num_workers=num_workers)
+    envs = make_vec_env(num_envs, model, seed=EVAL_SEED_BASE + args.seeds[0] * SEED_STRIDE, num_workers=num_workers)
     try:
         for seed in args.seeds:
             policy = load_any_policy(args.policy, seed, model=model) if args.policy in POLICY_NAMES else checkpoint
             t_seed = time.time()
-            result = evaluate(policy, envs, args.episodes, recorder=recorder, seed=seed * SEED_STRIDE)
-            per_seed.append({"seed": seed, "first_episode_seed": seed * SEED_STRIDE, **result,
+            result = evaluate(policy, envs, args.episodes, recorder=recorder, seed=EVAL_SEED_BASE + seed * SEED_STRIDE)
+            per_seed.append({"seed": seed, "first_episode_seed": EVAL_SEED_BASE + seed * SEED_STRIDE, **result,
                              "wall_time_s": time.time() - t_seed})
             print(f"seed {seed}: success {result['success_rate']:.1%}, fail {result['fail_rate']:.1%}, "
                   f"timeout {result['timeout_rate']:.1%}, return {result['episodic_reward']:.2f}, "

@@ -100,6 +100,28 @@ def dls_ik(
     return q, (pos_err < pos_tol) & ((rot_err < rot_tol) | position_only)
 
 
+def quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Hamilton product of wxyz quaternions, batched."""
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack([
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ], -1)  # fmt: skip
+
+
+def quat_from_euler_xyz(e: torch.Tensor) -> torch.Tensor:
+    """wxyz quaternion of R = Rx(e0) Ry(e1) Rz(e2), as ManiSkill's ``euler_angles_to_matrix(e, "XYZ")``."""
+    c, s = torch.cos(e / 2), torch.sin(e / 2)
+    zero = torch.zeros_like(c[:, 0])
+    qx = torch.stack([c[:, 0], s[:, 0], zero, zero], -1)
+    qy = torch.stack([c[:, 1], zero, s[:, 1], zero], -1)
+    qz = torch.stack([c[:, 2], zero, zero, s[:, 2]], -1)
+    return quat_mul(quat_mul(qx, qy), qz)
+
+
 class AgentPoseController(PDEEPoseController):
     """End-effector delta-pose control of a virtual *agent* pose, with decoupling on IK failure.
 
@@ -119,6 +141,21 @@ class AgentPoseController(PDEEPoseController):
     def reset(self):
         super().reset()
         self.ik_success[self.scene._reset_mask] = True
+
+    @property
+    def ee_pose_at_base(self) -> Pose:
+        if self.scene.gpu_sim_enabled:
+            return super().ee_pose_at_base
+        # CPU: SAPIEN's own pose algebra; ManiSkill's batched Pose inverse and product cost ~0.5 ms here.
+        poses = [root.entity_pose.inv() * ee.entity_pose for root, ee in zip(self.root_link._objs, self.ee_link._objs)]
+        raw = torch.from_numpy(np.array([np.concatenate([p.p, p.q]) for p in poses], dtype=np.float32))
+        return Pose.create(raw.to(self.device))
+
+    def compute_target_pose(self, prev_ee_pose_at_base: Pose, action: torch.Tensor) -> Pose:
+        if self.config.frame != "root_translation:root_aligned_body_rotation" or not self.config.use_delta:
+            return super().compute_target_pose(prev_ee_pose_at_base, action)
+        q = quat_mul(quat_from_euler_xyz(action[:, 3:6]), prev_ee_pose_at_base.q)
+        return Pose.create_from_pq(prev_ee_pose_at_base.p + action[:, :3], q / torch.linalg.norm(q, dim=1, keepdim=True))
 
     def _clip_and_scale_action(self, action):
         action = torch.clamp(action, -1.0, 1.0)

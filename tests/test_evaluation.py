@@ -201,7 +201,8 @@ def test_evaluate_cli_writes_every_field(tmp_path):
         values = [s[metric] for s in result["per_seed"]]
         assert result[metric] == pytest.approx({"mean": np.mean(values), "std": np.std(values)})
     for s in result["per_seed"]:
-        assert [r["seed"] for r in s["records"]] == [s["seed"] * 100_000, s["seed"] * 100_000 + 1]
+        first = 1_000_000_000 + s["seed"] * 100_000
+        assert [r["seed"] for r in s["records"]] == [first, first + 1]
         assert s["success_rate"] + s["fail_rate"] + s["timeout_rate"] == pytest.approx(1.0)
         assert s["episodic_reward"] == pytest.approx(np.mean([r["return"] for r in s["records"]]))
     assert result["per_seed"][0]["records"] != result["per_seed"][1]["records"]
