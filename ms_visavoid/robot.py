@@ -173,11 +173,15 @@ class AgentPoseController(PDEEPoseController):
         return Pose.create_from_pq(tcp + offset * scale, agent.q)
 
     def solve_ik(self, target: Pose) -> tuple[torch.Tensor, torch.Tensor]:
-        """Joint targets for ``target`` (base frame) and a success mask; failures keep the current qpos."""
+        """Joint targets for ``target`` (base frame) and a success mask; failures keep the current qpos.
+
+        A solution is a failure too when it leaves the joint limits or lies more than
+        ``max_joint_step`` from the current configuration."""
         q0 = self.articulation.get_qpos()
         if self.kinematics.use_gpu_ik:
             q0 = q0[:, self.kinematics.active_ancestor_joint_idxs]
-            return dls_ik(self.kinematics.pk_chain, target, q0, self._qlow, self._qhigh)
+            q, ok = dls_ik(self.kinematics.pk_chain, target, q0, self._qlow, self._qhigh)
+            return q, ok & ((q - q0).abs().amax(dim=1) <= self.config.max_joint_step)
         kin = self.kinematics
         q0 = q0[:, kin.pmodel_active_joint_indices].cpu().numpy()
         qpos = self.qpos.clone()
@@ -194,7 +198,8 @@ class AgentPoseController(PDEEPoseController):
                 dt=self.config.ik_step,
             )
             q = result[kin.pmodel_controlled_joint_indices.cpu().numpy()]
-            if ok and np.all(q >= low) and np.all(q <= high):
+            near = np.abs(q - qpos[i].cpu().numpy()).max() <= self.config.max_joint_step
+            if ok and near and np.all(q >= low) and np.all(q <= high):
                 qpos[i] = common.to_tensor(q, device=self.device)
                 success[i] = True
         return qpos, success
@@ -222,6 +227,10 @@ class AgentPoseControllerConfig(PDEEPoseControllerConfig):
     """Upper corner of that box (m)."""
     max_decoupling: float = 0.3
     """Largest distance (m) the agent may be from the tool point."""
+    max_joint_step: float = float("inf")
+    """Largest joint change (rad) accepted from one IK solve (off by default, as the original, whose arm goes to
+    any IK solution and fails if it collides on the way; 0.25 would keep the arm on one IK branch, at the cost
+    of about a quarter of the naive policy's successes, measured)."""
     ik_iterations: int = 100
     """CPU IK (pinocchio CLIK) iteration cap; GPU IK uses ``dls_ik``'s defaults."""
     ik_step: float = 0.5

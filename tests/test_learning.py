@@ -5,6 +5,7 @@ minutes on this project's 2-core CPU machines. The run directory is kept under p
 """
 
 import importlib.util
+import sys
 from pathlib import Path
 
 import pytest
@@ -15,6 +16,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def load_td3():
     spec = importlib.util.spec_from_file_location("td3", ROOT / "baselines" / "td3.py")
     module = importlib.util.module_from_spec(spec)
+    sys.modules["td3"] = module  # dataclasses look their module up there
     spec.loader.exec_module(module)
     return module
 

@@ -1,0 +1,100 @@
+"""TD3 throughput on this machine: collection steps/s and gradient updates/s, and which one bounds training.
+
+    python eval/bench_td3.py [--json eval/results/bench_td3.json]
+
+Measures in one run: (1) collection with the actor in the loop (25 environments in 2 CPU worker
+processes, as `baselines/td3.py` defaults), per model; (2) gradient updates/s of the full TD3 step
+(auxiliary steps + critic update, actor and targets every 2nd) at batch 128 from a filled buffer, per
+model; (3) from those, the share of a training second spent in the learner at replay ratio 0.04.
+Collection and updates run one after the other in the training loop, so
+time per 25 transitions = 25 / collection rate + 1 / update rate.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import multiprocessing as mp
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+spec = importlib.util.spec_from_file_location("td3", ROOT / "baselines" / "td3.py")
+td3 = importlib.util.module_from_spec(spec)
+sys.modules["td3"] = td3
+spec.loader.exec_module(td3)
+
+from ms_visavoid.vector import make_vec_env  # noqa: E402
+
+
+def collection_rate(model: str, num_envs: int, num_workers: int, steps: int) -> float:
+    envs = make_vec_env(num_envs, model, seed=0, num_workers=num_workers)
+    agent = td3.TD3(model)
+    obs, _ = envs.reset()
+    for _ in range(5):
+        obs, *_ = envs.step(agent.act(obs))
+    iters = max(1, steps // num_envs)
+    start = time.perf_counter()
+    for _ in range(iters):
+        with torch.no_grad():
+            action = agent.act(obs)
+        obs, *_ = envs.step(action)
+    rate = iters * num_envs / (time.perf_counter() - start)
+    envs.close()
+    return rate
+
+
+def update_rate(model: str, batch_size: int, updates: int) -> float:
+    rng = np.random.default_rng(0)
+    buffer = td3.ReplayBuffer(4096, model)
+    n = 4096
+    if model == "visual":
+        obs = {"image": torch.randint(0, 256, (n, 1, 64, 64), dtype=torch.uint8), "state": torch.randn(n, 23)}
+        next_obs = {"image": torch.randint(0, 256, (n, 1, 64, 64), dtype=torch.uint8), "state": torch.randn(n, 23)}
+    else:
+        obs, next_obs = torch.randn(n, 26), torch.randn(n, 26)
+    buffer.add(obs, torch.rand(n, 6) * 2 - 1, torch.randn(n), next_obs, torch.zeros(n), torch.randn(n, 3), torch.randn(n, 3))
+    agent = td3.TD3(model)
+    for _ in range(5):
+        agent.update(buffer.sample(batch_size, rng))
+    start = time.perf_counter()
+    for _ in range(updates):
+        agent.update(buffer.sample(batch_size, rng))
+    return updates / (time.perf_counter() - start)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--steps", type=int, default=2500, help="collected transitions per model")
+    parser.add_argument("--updates", type=int, default=100, help="timed gradient updates per model")
+    parser.add_argument("--num-envs", type=int, default=25)
+    parser.add_argument("--num-workers", type=int, default=2)
+    parser.add_argument("--json", type=Path, default=ROOT / "eval" / "results" / "bench_td3.json")
+    args = parser.parse_args()
+    out = {"command": " ".join(sys.argv), "torch_threads": torch.get_num_threads(), "models": {}}
+    for model in ("scalar", "visual"):
+        collect = collection_rate(model, args.num_envs, args.num_workers, args.steps)
+        updates = update_rate(model, 128, args.updates)
+        seconds_per_25 = 25 / collect + 1 / updates
+        row = {
+            "collection_steps_per_s": round(collect, 1),
+            "updates_per_s_batch128": round(updates, 1),
+            "training_steps_per_s_at_replay_ratio_0.04": round(25 / seconds_per_25, 1),
+            "learner_share_at_replay_ratio_0.04": round((1 / updates) / seconds_per_25, 3),
+        }
+        out["models"][model] = row
+        print(model, row, flush=True)
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(out, indent=2) + "\n")
+    print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    mp.set_start_method("spawn", force=True)
+    main()
