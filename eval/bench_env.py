@@ -115,7 +115,8 @@ def profile_step(steps: int) -> dict[str, float]:
 
     total = cum("ms_visavoid/task.py", "step")
     parts = {
-        "render (take_picture + get_picture)": cum("render_camera.py", "take_picture") + cum("render_camera.py", "get_picture"),
+        "render (take_picture + get_picture)": cum("render_camera.py", "take_picture")
+        + cum("render_camera.py", "get_picture"),
         "physics (scene.step)": cum("mani_skill/envs/scene.py", "step"),
         "controller (agent pose + IK)": cum("ms_visavoid/robot.py", "set_action"),
         "task (evaluate: collisions, reward terms)": cum("ms_visavoid/task.py", "evaluate"),
@@ -159,7 +160,8 @@ def main():
     out = dict(
         steps_per_s=results,
         profile_ms_per_step={k: round(v, 3) for k, v in profile.items()},
-        machine=dict(cpus=os.cpu_count(), processor=platform.processor() or platform.machine(), python=platform.python_version(),
+        machine=dict(cpus=os.cpu_count(), processor=platform.processor() or platform.machine(),
+                     python=platform.python_version(),
                      torch=torch.__version__),
         command=" ".join(sys.argv),
     )

@@ -6,7 +6,6 @@
 from __future__ import annotations
 
 import functools
-import subprocess
 import sys
 
 CAMERA_OBS_MODES = ("sensor_data", "rgb", "depth", "segmentation", "rgbd", "albedo", "normal", "position")
@@ -25,15 +24,21 @@ class RendererUnavailableError(RuntimeError):
 
 @functools.cache
 def probe(device: str = "cpu") -> tuple[bool, str]:
-    """Try to create a SAPIEN render system in a child process (a failing driver can abort the process)."""
-    code = f"import sapien; sapien.render.RenderSystem({device!r}); print(sapien.render.get_device_summary())"
+    """Try to create a SAPIEN render system on ``device``; (works, device summary or SAPIEN's error)."""
+    import sapien
+
     try:
-        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    except subprocess.TimeoutExpired:
-        return False, "timed out creating a render system"
-    if out.returncode == 0:
-        return True, out.stdout.strip()
-    return False, (out.stderr.strip().splitlines() or ["unknown error"])[-1]
+        sapien.render.RenderSystem(device)
+    except RuntimeError as e:
+        return False, str(e)
+    return True, sapien.render.get_device_summary()
+
+
+def renderer_available() -> bool:
+    """Whether SAPIEN can render here (a GPU, or a CPU Vulkan driver)."""
+    import torch
+
+    return torch.cuda.is_available() or probe("cpu")[0]
 
 
 def require_renderer(render_backend: str | None = None) -> None:

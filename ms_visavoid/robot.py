@@ -14,6 +14,10 @@ three additions that make that mechanism explicit:
 
 from __future__ import annotations
 
+import functools
+import os
+import tempfile
+import xml.etree.ElementTree as ET
 from copy import deepcopy
 from dataclasses import dataclass
 from pathlib import Path
@@ -60,6 +64,18 @@ START_QPOS = np.array([0.03778069, -1.77997233, 0.0, 2.28200646, -0.04309277, 1.
 """Joint values that put the tool point at (-0.029, -0.015, 0.473) m in the base frame with the tool
 axis along +x (the dissertation's start pose), joint 3 at 0 as there; solved by
 ``scripts/solve_start_pose.py`` for this URDF."""
+
+
+@functools.cache
+def collision_only_urdf() -> str:
+    """``gen3.urdf`` without its visuals, for scenes with no renderer (SAPIEN's loader needs one for materials)."""
+    root = ET.parse(URDF_PATH).getroot()
+    for link in root.iter("link"):
+        for visual in link.findall("visual"):
+            link.remove(visual)
+    path = Path(tempfile.gettempdir()) / f"ms_visavoid_gen3_no_visuals_{os.getpid()}.urdf"
+    ET.ElementTree(root).write(path)
+    return str(path)
 
 
 def dls_ik(
@@ -147,7 +163,8 @@ class AgentPoseController(PDEEPoseController):
         if self.scene.gpu_sim_enabled:
             return super().ee_pose_at_base
         # CPU: SAPIEN's own pose algebra; ManiSkill's batched Pose inverse and product cost ~0.5 ms here.
-        poses = [root.entity_pose.inv() * ee.entity_pose for root, ee in zip(self.root_link._objs, self.ee_link._objs)]
+        pairs = zip(self.root_link._objs, self.ee_link._objs, strict=True)
+        poses = [root.entity_pose.inv() * ee.entity_pose for root, ee in pairs]
         raw = torch.from_numpy(np.array([np.concatenate([p.p, p.q]) for p in poses], dtype=np.float32))
         return Pose.create(raw.to(self.device))
 
@@ -266,6 +283,11 @@ class KinovaGen3(BaseAgent):
     """Largest agent translation per step (m): the dissertation's 1 cm."""
     rot_step = float(np.deg2rad(2.0))
     """Largest agent rotation per step and axis (rad): the dissertation's 2 degrees."""
+
+    def _load_articulation(self, initial_pose=None):
+        if not self.scene.can_render():
+            self.urdf_path = collision_only_urdf()
+        super()._load_articulation(initial_pose)
 
     def _after_init(self):
         self.tcp = self.robot.links_map[self.tcp_link_name]

@@ -18,13 +18,12 @@ import torch
 from mani_skill.envs.sapien_env import BaseEnv
 from mani_skill.sensors.camera import CameraConfig
 from mani_skill.utils import sapien_utils
-from mani_skill.utils.building import actors
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs import Pose
 from mani_skill.utils.structs.types import SimConfig
 
 from ms_visavoid.collision import ArmCapsules, point_segment_distance, segment_segment_distance
-from ms_visavoid.render_check import CAMERA_OBS_MODES, require_renderer
+from ms_visavoid.render_check import CAMERA_OBS_MODES, renderer_available, require_renderer
 from ms_visavoid.robot import ARM_LINKS, START_QPOS, URDF_PATH, KinovaGen3
 
 TASK_ID = "Gen3ReachAvoid-v1"
@@ -118,11 +117,13 @@ class Gen3ReachAvoidEnv(BaseEnv):
         self.camera_size = int(camera_size)
 
         obs_mode = kwargs.get("obs_mode") or "state"
-        if any(m in CAMERA_OBS_MODES for m in obs_mode.split("+")) or kwargs.get("render_mode") in ("rgb_array", "sensors"):
+        needs_camera = any(m in CAMERA_OBS_MODES for m in obs_mode.split("+")) or kwargs.get("render_mode") is not None
+        if needs_camera:
             require_renderer(kwargs.get("render_backend"))
         kwargs.setdefault("reward_mode", "dense")  # the dissertation's reward; ManiSkill's default is normalized
         if kwargs.get("render_backend") is None:
-            kwargs["render_backend"] = "gpu" if torch.cuda.is_available() else "cpu"
+            # Without a renderer, state-only use still works: SAPIEN then gets no render system at all.
+            kwargs["render_backend"] = ("gpu" if torch.cuda.is_available() else "cpu") if renderer_available() else "none"
         super().__init__(robot_uids=robot_uids, **kwargs)
 
     # ------------------------------------------------------------------ configuration
@@ -147,12 +148,25 @@ class Gen3ReachAvoidEnv(BaseEnv):
             if hasattr(controller.config, "max_decoupling"):
                 controller.config.max_decoupling = self.max_decoupling
 
+    def _build(self, name: str, color, body_type: str, pose, *, half_size=None, radius=None, collision: bool = True):
+        """A box (``half_size``) or sphere (``radius``) actor; visuals only where a renderer exists."""
+        builder = self.scene.create_actor_builder()
+        if collision:
+            builder.add_box_collision(half_size=half_size) if radius is None else builder.add_sphere_collision(radius=radius)
+        if self.scene.can_render():
+            material = sapien.render.RenderMaterial(base_color=color)
+            if radius is None:
+                builder.add_box_visual(half_size=half_size, material=material)
+            else:
+                builder.add_sphere_visual(radius=radius, material=material)
+        builder.initial_pose = pose
+        return builder.build_kinematic(name) if body_type == "kinematic" else builder.build_static(name)
+
     def _load_scene(self, options: dict):
         half = 1.0
-        floor = actors.build_box(self.scene, [half, half, 0.05], [0.55, 0.55, 0.55, 1], "floor", body_type="static",
-                                 initial_pose=sapien.Pose([0, 0, -0.05]))
+        floor = self._build("floor", [0.55, 0.55, 0.55, 1], "static", sapien.Pose([0, 0, -0.05]), half_size=[half, half, 0.05])
         walls = [
-            actors.build_box(self.scene, size, [0.8, 0.8, 0.8, 1], f"wall_{i}", body_type="static", initial_pose=sapien.Pose(p))
+            self._build(f"wall_{i}", [0.8, 0.8, 0.8, 1], "static", sapien.Pose(p), half_size=size)
             for i, (size, p) in enumerate([
                 ([0.025, half, half], [half + 0.025, 0, half]),
                 ([0.025, half, half], [-half - 0.025, 0, half]),
@@ -164,12 +178,12 @@ class Gen3ReachAvoidEnv(BaseEnv):
         # Obstacles carry no physics shape: contact is decided analytically on the same capsules
         # (project choice: the episode ends at the first touch, so no contact response is needed).
         self.obstacles = [
-            actors.build_sphere(self.scene, self.obstacle_radius, [0.85, 0.15, 0.1, 1], f"obstacle_{i}",
-                                body_type="kinematic", add_collision=False, initial_pose=sapien.Pose([0, 0, 3 + i]))
+            self._build(f"obstacle_{i}", [0.85, 0.15, 0.1, 1], "kinematic", sapien.Pose([0, 0, 3 + i]),
+                        radius=self.obstacle_radius, collision=False)
             for i in range(self.num_obstacles)
         ]
-        self.target = actors.build_sphere(self.scene, 0.02, [0.1, 0.8, 0.2, 1], "target", body_type="kinematic",
-                                          add_collision=False, initial_pose=sapien.Pose([0, 0, 3]))
+        self.target = self._build("target", [0.1, 0.8, 0.2, 1], "kinematic", sapien.Pose([0, 0, 3]), radius=0.02,
+                                  collision=False)
         self._hidden_objects.append(self.target)
         self.arm = ArmCapsules(self.agent.robot, URDF_PATH, ARM_LINKS)
         pairs = torch.tensor(SELF_COLLISION_PAIRS, device=self.device).T

@@ -28,7 +28,8 @@ import torch
 
 INFO_KEYS = (
     "success", "fail", "collision_obstacle", "collision_workspace", "collision_self",
-    "target_pos", "obstacle_pos", "tcp_pos", "agent_pos", "d_target", "d_obstacle", "d_decoupling", "ik_success", "arm_segments",
+    "target_pos", "obstacle_pos", "tcp_pos", "agent_pos", "d_target", "d_obstacle", "d_decoupling", "ik_success",
+    "arm_segments",
     "reward_target", "reward_obstacle", "reward_decoupling", "reward_outcome",
 )  # fmt: skip
 """The task-info entries carried through the batch (all small)."""
@@ -119,7 +120,7 @@ class EnvGroup:
         if self.gpu:
             obs, info = self.envs[0].reset(seed=[int(s) for s in self.seeds])
             return obs, self._info(info)
-        results = [env.reset(seed=int(s)) for env, s in zip(self.envs, self.seeds)]
+        results = [env.reset(seed=int(s)) for env, s in zip(self.envs, self.seeds, strict=True)]
         return _cat([r[0] for r in results]), self._info_cat([r[1] for r in results])
 
     @staticmethod

@@ -42,7 +42,8 @@ def agent_state(obs: dict) -> torch.Tensor:
     agent, tcp = extra["agent_pose"], extra["tcp_pose"]
     qpos = obs["agent"]["qpos"][:, STATE_JOINTS] / np.pi
     return torch.cat(
-        [extra["target_pos"], agent[:, :3], canonical_quaternion(agent[:, 3:]), qpos, tcp[:, :3], canonical_quaternion(tcp[:, 3:])],
+        [extra["target_pos"], agent[:, :3], canonical_quaternion(agent[:, 3:]), qpos,
+         tcp[:, :3], canonical_quaternion(tcp[:, 3:])],
         dim=1,
     ).float()
 

@@ -31,7 +31,7 @@ fi
 echo "[setup] installing ms_visavoid with the dev extra (editable)"
 "$PY" -m pip install -q -e ".[dev]"
 
-probe() { "$PY" -W ignore::RuntimeWarning -m ms_visavoid.render_check --quiet; }
+probe() { "$PY" -W ignore::RuntimeWarning -m ms_visavoid.render_check --quiet 2>/dev/null; }
 
 if probe; then
   echo "[setup] SAPIEN renderer works"
@@ -60,7 +60,9 @@ fi
 case "${ID:-}:${VERSION_CODENAME:-}" in
   debian:bookworm)
     if ! grep -rqs "bookworm-backports" /etc/apt/sources.list /etc/apt/sources.list.d/; then
-      mirror=$(grep -rhoE 'https?://[^ ]+/debian/?( |$)' /etc/apt/sources.list /etc/apt/sources.list.d/ 2>/dev/null | grep -v security | head -n1 | tr -d ' ')
+      # the mirror of the existing bookworm entry (one-line or deb822 format)
+      mirror=$( (grep -rhoE 'https?://[^ ]+/debian/?( |$)' /etc/apt/sources.list /etc/apt/sources.list.d/ 2>/dev/null || true) \
+        | grep -v security | head -n1 | tr -d ' ') || true
       mirror=${mirror:-http://deb.debian.org/debian}
       echo "[setup] adding bookworm-backports from $mirror"
       echo "deb $mirror bookworm-backports main" | $SUDO tee /etc/apt/sources.list.d/bookworm-backports.list >/dev/null

@@ -70,7 +70,8 @@ def test_gym_make_with_module_prefix_needs_no_import():
     import subprocess
     import sys
 
-    code = "import gymnasium as gym; e = gym.make('ms_visavoid:Gen3ReachAvoid-v1', obs_mode='state'); e.reset(seed=0); print('ok')"
+    code = ("import gymnasium as gym; e = gym.make('ms_visavoid:Gen3ReachAvoid-v1', obs_mode='state'); "
+            "e.reset(seed=0); print('ok')")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.stdout.strip().endswith("ok"), out.stderr[-2000:]
 
@@ -126,7 +127,7 @@ def test_seeded_reset_and_rollout_are_deterministic(state_env):
         return out
 
     a, b, c = run(5), run(5), run(6)
-    assert all(torch.equal(x, y) for x, y in zip(a, b))
+    assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
     assert not torch.equal(a[0], c[0])
 
 
@@ -257,3 +258,20 @@ def test_every_sampled_target_is_reachable(state_env):
     goal = Pose.create_from_pq(target, torch.tensor([1.0, 0, 0, 0]).expand(n, 4))
     _, ok = dls_ik(chain, goal, q0, low, high, iterations=200, damping=1e-2, position_only=True)
     assert ok.all(), target[~ok]
+
+
+def test_missing_renderer_is_a_clear_error_and_state_still_works():
+    import subprocess
+    import sys
+
+    code = (
+        "import gymnasium as gym, ms_visavoid\n"
+        "from ms_visavoid.render_check import RendererUnavailableError\n"
+        "e = gym.make('Gen3ReachAvoid-v1', obs_mode='state'); e.reset(seed=0); e.step(e.action_space.sample())\n"
+        "try:\n    gym.make('Gen3ReachAvoid-v1', obs_mode='segmentation')\n"
+        "except RendererUnavailableError as err:\n    print('RAISED', err)\n"
+    )
+    env = dict(__import__("os").environ, VK_ICD_FILENAMES="/nonexistent.json", VK_DRIVER_FILES="/nonexistent.json")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env)
+    assert "RAISED" in out.stdout, out.stderr[-2000:]
+    assert "mesa-vulkan-drivers" in out.stdout and "scripts/setup.sh" in out.stdout
