@@ -12,6 +12,7 @@ import math
 from typing import Any
 
 import numpy as np
+import pytorch_kinematics as pk
 import sapien
 import torch
 
@@ -24,7 +25,7 @@ from mani_skill.utils.structs.types import SimConfig
 
 from ms_visavoid.collision import ArmCapsules, point_segment_distance, segment_segment_distance
 from ms_visavoid.render_check import CAMERA_OBS_MODES, renderer_available, require_renderer
-from ms_visavoid.robot import ARM_LINKS, START_QPOS, URDF_PATH, KinovaGen3
+from ms_visavoid.robot import ARM_LINKS, KINEMATICS_URDF_PATH, START_QPOS, URDF_PATH, KinovaGen3
 
 TASK_ID = "Gen3ReachAvoid-v1"
 START_TCP = (-0.029, -0.015, 0.473)
@@ -217,9 +218,15 @@ class Gen3ReachAvoidEnv(BaseEnv):
                 self._obstacle_pos = torch.zeros(self.num_envs, 0, 3)
 
     def _start_segments(self, n: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """The arm's capsule segments at the start configuration (the same for every sub-scene)."""
+        """The arm's capsule segments at the start configuration, by forward kinematics of the URDF (the
+        simulated link poses are not updated yet at reset on a GPU backend)."""
         if not hasattr(self, "_start_capsules"):
-            self._start_capsules = [s[:1].clone() for s in self.arm.segments()]
+            chain = pk.build_chain_from_urdf(KINEMATICS_URDF_PATH.read_bytes())
+            frames = chain.forward_kinematics(torch.as_tensor(START_QPOS, dtype=torch.float32)[None])
+            mats = torch.stack([frames[name].get_matrix()[0] for name in ARM_LINKS]).to(self.device)
+            a = mats[:, :3, 3] + torch.einsum("lij,lj->li", mats[:, :3, :3], self.arm.a)
+            b = mats[:, :3, 3] + torch.einsum("lij,lj->li", mats[:, :3, :3], self.arm.b)
+            self._start_capsules = (a[None], b[None])
         return tuple(s.expand(n, -1, -1) for s in self._start_capsules)
 
     @staticmethod

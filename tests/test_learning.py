@@ -1,7 +1,7 @@
 """A policy that learns: TD3's scalar model on the easy variant (no obstacle). Slow: run with `pytest -m slow`.
 
 Budget: 120,000 environment steps (8 environments in 2 workers, replay ratio 0.5, Adam 1e-3, batch 256,
-gamma 0.98: faster-learning settings than the dissertation's), about 9 minutes on this project's 2-core CPU
+gamma 0.98: faster-learning settings than the dissertation's), about 9.5 minutes on this project's 2-core CPU
 machines. Success is the deterministic policy's rate over 40 evaluation episodes, evaluated every 20,000 steps;
 the test asks that it reaches 90% within the budget. Measured here: 7.5%, 57.5%, 55%, 90% at 20k-80k steps.
 """

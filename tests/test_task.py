@@ -275,3 +275,12 @@ def test_missing_renderer_is_a_clear_error_and_state_still_works():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env)
     assert "RAISED" in out.stdout, out.stderr[-2000:]
     assert "mesa-vulkan-drivers" in out.stdout and "scripts/setup.sh" in out.stdout
+
+
+def test_start_capsules_from_kinematics_match_the_simulated_arm(state_env):
+    base = state_env.unwrapped
+    state_env.reset(seed=0)
+    a, b = base.arm.segments()
+    a0, b0 = base._start_segments(1)
+    torch.testing.assert_close(a0, a, atol=1e-4, rtol=0)
+    torch.testing.assert_close(b0, b, atol=1e-4, rtol=0)
