@@ -61,6 +61,8 @@ class Args:
     """episodes to record with --rerun"""
     rerun_rgb: bool = False
     """also record the 512x512 render camera (needs --num-workers 0; about 20 ms per recorded step)"""
+    print_episodes: bool = False
+    """print every episode's outcome, return and length"""
     num_envs: int = 10
     """parallel environments (at most --episodes)"""
     num_workers: int | None = None
@@ -143,6 +145,11 @@ def run(args: Args, argv: list[str] | None = None) -> dict[str, Any]:
             result = evaluate(policy, envs, args.episodes, recorder=recorder, seed=EVAL_SEED_BASE + seed * SEED_STRIDE)
             per_seed.append({"seed": seed, "first_episode_seed": EVAL_SEED_BASE + seed * SEED_STRIDE, **result,
                              "wall_time_s": time.time() - t_seed})
+            if args.print_episodes:
+                for r in result["records"]:
+                    outcome = "success" if r["success"] else "collision" if r["fail"] else "timeout"
+                    print(f"  episode {r['episode']:4d} (seed {r['seed']}): {outcome:9s} return {r['return']:8.2f}, "
+                          f"length {r['length']:3d}")
             print(f"seed {seed}: success {result['success_rate']:.1%}, fail {result['fail_rate']:.1%}, "
                   f"timeout {result['timeout_rate']:.1%}, return {result['episodic_reward']:.2f}, "
                   f"length {result['episode_length']:.2f} ({time.time() - t_seed:.1f} s)")
