@@ -284,3 +284,21 @@ def test_start_capsules_from_kinematics_match_the_simulated_arm(state_env):
     a0, b0 = base._start_segments(1)
     torch.testing.assert_close(a0, a, atol=1e-4, rtol=0)
     torch.testing.assert_close(b0, b, atol=1e-4, rtol=0)
+
+
+def test_arm_tracks_the_agent_without_oscillation(state_env):
+    env = VisAvoidObservation(state_env, "scalar")
+    obs, _ = env.reset(seed=0, options=CLEAR)
+    naive, lags = NaivePolicy("scalar"), []
+    for _ in range(20):  # full speed towards the target (1 cm a step)
+        obs, _, _, _, info = env.step(naive(obs))
+        assert bool(info["ik_success"][0])
+        lags.append(float(info["d_decoupling"][0]))
+    assert max(lags) < 0.02  # within the dead band while moving at full speed
+    settle = []
+    for _ in range(15):
+        _, _, _, _, info = env.step(torch.zeros(1, 6))
+        settle.append(float(info["d_decoupling"][0]))
+    assert all(b <= a + 1e-4 for a, b in zip(settle, settle[1:], strict=False))  # no overshoot back and forth
+    assert settle[-1] < 2e-3
+    assert state_env.unwrapped.agent.robot.get_qvel().abs().max() < 0.05
