@@ -28,7 +28,7 @@ def test_visual_smoke_run_checkpoints_resumes_and_evaluates(tmp_path):
     evals = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines() if '"eval"' in line]
     assert [e["step"] for e in evals] == [1000, 2000]
     losses = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines() if '"aux_loss"' in line]
-    assert losses and all(l["aux_loss"] > 0 for l in losses)
+    assert losses and all(line["aux_loss"] > 0 for line in losses)
 
     policy = td3.load_policy(run / "best.pt")
     obs = {"image": torch.zeros(3, 1, 64, 64, dtype=torch.uint8), "state": torch.zeros(3, 23)}
