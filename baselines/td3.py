@@ -42,6 +42,7 @@ import json
 import math
 import os
 import random
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -530,6 +531,27 @@ def load_policy(path: str | Path, device: torch.device | str = "cpu") -> Policy:
     return Policy(actor.to(device), device)
 
 
+POLICY_KEYS = ("format", "args", "model", "net_kwargs", "actor", "global_step", "wall_time", "num_updates",
+               "eval_history", "segments")
+"""What ``export_policy`` keeps of a checkpoint: the actor and its provenance (no critics, optimisers or RNG)."""
+
+
+def export_policy(checkpoint: str | Path, out: str | Path) -> dict[str, Any]:
+    """Write the actor of a training checkpoint (and how it was trained) to ``out``, small enough to ship.
+
+    The file is read by ``load_policy`` (and so by eval/evaluate.py) like the checkpoint itself; it cannot resume
+    training. Returns what was written.
+    """
+    ckpt = load_checkpoint(checkpoint)
+    missing = [k for k in POLICY_KEYS if k not in ckpt and k != "segments"]
+    if missing:
+        raise ValueError(f"{checkpoint}: not a training checkpoint of baselines/td3.py (missing {missing})")
+    policy = {k: ckpt[k] for k in POLICY_KEYS if k in ckpt}
+    policy["source"] = str(checkpoint)
+    atomic_torch_save(policy, Path(out))
+    return policy
+
+
 @dataclass
 class TrainState:
     """The loop's counters, saved in every checkpoint."""
@@ -540,6 +562,42 @@ class TrainState:
     best_return: float = -math.inf
     last_eval_step: int = -1
     eval_history: list[dict] = field(default_factory=list)
+    segments: list[dict] = field(default_factory=list)
+    """one entry per start or resume: step, commit, command, machine (what a model card needs)"""
+
+
+def git_commit() -> str:
+    """The commit of this file's checkout (with "+dirty" if it has uncommitted changes), or "unknown"."""
+    import subprocess
+
+    repo = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, timeout=10)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=repo, capture_output=True,
+                               text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    if head.returncode != 0:
+        return "unknown"
+    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+
+
+def machine_info(device: torch.device) -> str:
+    """CPU model and core count (and the GPU, if training on one), torch version."""
+    import platform
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    info = f"{cpu}, {os.cpu_count()} cores"
+    if device.type == "cuda":
+        info += f", {torch.cuda.get_device_name(device)}"
+    return f"{info}; torch {torch.__version__}"
 
 
 def rng_state(replay_rng: np.random.Generator) -> dict[str, Any]:
@@ -585,7 +643,8 @@ def restore(run_dir: Path, args: Args, agent: TD3, buffer: ReplayBuffer, rng: np
         print(f"resume: changed since the checkpoint (saved, now): {changed}")
     agent.load_state_dict(ckpt)
     set_rng_state(ckpt["rng"], rng)
-    state = TrainState(**{f.name: ckpt[f.name] for f in dataclasses.fields(TrainState)})
+    defaults = TrainState()
+    state = TrainState(**{f.name: ckpt.get(f.name, getattr(defaults, f.name)) for f in dataclasses.fields(TrainState)})
     replay = run_dir / ckpt["replay_file"]
     if replay.is_file():
         step = buffer.load(replay)
@@ -795,6 +854,8 @@ def main(args: Args | None = None, env_fn: EnvFn = make_envs) -> dict[str, Any]:
         log_path.unlink(missing_ok=True)
         state, train_seed = TrainState(), args.seed
 
+    state.segments.append({"step": state.global_step, "commit": git_commit(), "machine": machine_info(device),
+                           "argv": list(sys.argv), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
     envs = env_fn(args, args.num_envs, train_seed)
     try:
         eval_envs = env_fn(args, min(args.eval_episodes, args.num_envs), args.seed + args.eval_seed_offset)

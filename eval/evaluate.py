@@ -2,6 +2,7 @@
 
     python eval/evaluate.py --policy naive --episodes 1000 --seeds 0 1 2 3 4 --json results/naive.json --md results/naive.md
     python eval/evaluate.py --policy runs/td3_visual_s0/best.pt --episodes 100 --seeds 0 --rerun review.rrd --rerun-episodes 5
+    python eval/evaluate.py --policy 'baselines/policies/visual_s{seed}.pt' --episodes 100 --seeds 0 1 2
 
 Seed ``s`` plays the episodes seeded ``EVAL_SEED_BASE + s * 100_000 + (0 .. episodes - 1)`` (disjoint across seeds,
 and from the seeds training uses: training draws from 0 .. ~10^7, in-training evaluation from 1.5 * 10^9), each
@@ -46,7 +47,8 @@ DISSERTATION = {
 @dataclass
 class Args:
     policy: str = "naive"
-    """random, naive, naive-align, or a TD3 checkpoint (.pt) written by baselines/td3.py"""
+    """random, naive, naive-align, or a TD3 checkpoint (.pt) written by baselines/td3.py; a path with {seed} in it
+    names one model per seed (seed s evaluates the model trained with seed s, as Table 3)"""
     episodes: int = 100
     """episodes per seed"""
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2, 3, 4])
@@ -125,11 +127,16 @@ def run(args: Args, argv: list[str] | None = None) -> dict[str, Any]:
     t0 = time.time()
     recording = args.rerun is not None
     num_workers = args.num_workers if args.num_workers is not None else (0 if recording else 2)
+    per_seed_models = "{seed}" in args.policy
     if args.policy in POLICY_NAMES:
         model = ("visual" if recording else "scalar") if args.model == "auto" else args.model
     else:
-        checkpoint = load_any_policy(args.policy)
-        model = checkpoint.model
+        checkpoints = {seed: load_any_policy(args.policy.replace("{seed}", str(seed)))
+                       for seed in (args.seeds if per_seed_models else args.seeds[:1])}
+        models = {c.model for c in checkpoints.values()}
+        if len(models) > 1:
+            raise ValueError(f"{args.policy} names models of different kinds ({sorted(models)}): evaluate them apart")
+        model = models.pop()
     num_envs = max(1, min(args.num_envs, args.episodes))
     recorder = None
     if recording:
@@ -140,10 +147,14 @@ def run(args: Args, argv: list[str] | None = None) -> dict[str, Any]:
     envs = make_vec_env(num_envs, model, seed=EVAL_SEED_BASE + args.seeds[0] * SEED_STRIDE, num_workers=num_workers)
     try:
         for seed in args.seeds:
-            policy = load_any_policy(args.policy, seed, model=model) if args.policy in POLICY_NAMES else checkpoint
+            if args.policy in POLICY_NAMES:
+                policy = load_any_policy(args.policy, seed, model=model)
+            else:
+                policy = checkpoints[seed if per_seed_models else args.seeds[0]]
             t_seed = time.time()
             result = evaluate(policy, envs, args.episodes, recorder=recorder, seed=EVAL_SEED_BASE + seed * SEED_STRIDE)
-            per_seed.append({"seed": seed, "first_episode_seed": EVAL_SEED_BASE + seed * SEED_STRIDE, **result,
+            per_seed.append({"seed": seed, "policy": args.policy.replace("{seed}", str(seed)),
+                             "first_episode_seed": EVAL_SEED_BASE + seed * SEED_STRIDE, **result,
                              "wall_time_s": time.time() - t_seed})
             if args.print_episodes:
                 for r in result["records"]:

@@ -350,3 +350,44 @@ def test_plot_aggregates_runs_and_writes_the_figures(tmp_path):
     assert plot.run_model(runs[2]) == "scalar"
     with pytest.raises(ValueError, match="one label per run"):
         plot.main(plot.Args(runs=runs, out=out, labels=["a"]))
+
+
+# ---------------------------------------------------------------------------------------------- shipped policies
+def test_exported_policies_evaluate_per_seed_and_carry_a_model_card(tmp_path):
+    """export_policy keeps the actor only (same actions, a fraction of the bytes); eval/evaluate.py's {seed}
+    template evaluates model s on evaluation seed s; the card quotes the training command and that row."""
+    td3, cli = evaluation.load_td3(), load_script("evaluate")
+    spec = importlib.util.spec_from_file_location("export_policy", REPO / "baselines" / "export_policy.py")
+    export = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = export
+    spec.loader.exec_module(export)
+    obs = torch.randn(4, 26)
+    for seed in (0, 1):
+        torch.manual_seed(seed)
+        agent = td3.TD3("scalar", hidden_dim=16)
+        args = td3.Args(model="scalar", seed=seed, replay_ratio=0.25, run_dir=tmp_path / f"run{seed}")
+        state = td3.TrainState(global_step=1000 * (seed + 1), wall_time=61.0,
+                               segments=[{"step": 0, "commit": "abc123", "machine": "test cpu", "argv": [], "started": ""}])
+        td3.atomic_torch_save(td3.checkpoint_payload(args, agent, state, np.random.default_rng(0)), tmp_path / f"c{seed}.pt")
+        export.main([str(tmp_path / f"c{seed}.pt"), str(tmp_path / "policies" / f"scalar_s{seed}")])
+        shipped = tmp_path / "policies" / f"scalar_s{seed}.pt"
+        assert shipped.stat().st_size < (tmp_path / f"c{seed}.pt").stat().st_size / 3
+        torch.testing.assert_close(td3.load_policy(shipped)(obs), agent.actor(obs))
+    template = str(tmp_path / "policies" / "scalar_s{seed}.pt")
+    out = tmp_path / "scalar.json"
+    result = cli.main(["--policy", template, "--episodes", "1", "--seeds", "0", "1", "--num-envs", "1", "--num-workers",
+                       "0", "--json", str(out)])
+    assert result["model"] == "scalar" and result["reference"] == "scalar"
+    assert [r["policy"] for r in result["per_seed"]] == [template.format(seed=s) for s in (0, 1)]
+
+    export.main([str(tmp_path / "c1.pt"), str(tmp_path / "policies" / "scalar_s1"), "--eval", str(out)])
+    card = (tmp_path / "policies" / "scalar_s1.md").read_text()
+    assert f"python baselines/td3.py --model scalar --seed 1 --run-dir {tmp_path / 'run1'} --replay-ratio 0.25\n" in card
+    assert "commit `abc123`; test cpu" in card and "0 h 01 min 01 s" in card
+    row = result["per_seed"][1]
+    assert f"| 1 | {100 * row['success_rate']:.1f} | {100 * row['fail_rate']:.1f} |" in card
+    with pytest.raises(ValueError, match="no evaluation seed 2"):
+        export.eval_row(out, 2, tmp_path / "policies" / "scalar_s2.pt")
+    torch.save({"format": td3.CHECKPOINT_FORMAT, "actor": {}}, tmp_path / "partial.pt")
+    with pytest.raises(ValueError, match="not a training checkpoint"):
+        td3.export_policy(tmp_path / "partial.pt", tmp_path / "x.pt")

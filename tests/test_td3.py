@@ -426,7 +426,10 @@ def test_training_loop_writes_its_files_and_resumes(tmp_path):
     assert summary["buffer_size"] == 320  # the saved buffer was restored
     log = td3.read_log(run_dir / "log.jsonl")
     assert [r["step"] for r in log if r["kind"] == "eval"] == [80, 160, 200, 240, 320]
-    assert td3.load_checkpoint(run_dir / "latest.pt")["global_step"] == 320
+    latest = td3.load_checkpoint(run_dir / "latest.pt")
+    assert latest["global_step"] == 320
+    assert [seg["step"] for seg in latest["segments"]] == [0, 200]  # the start and the resume, for the model card
+    assert all(seg["commit"] and "cores" in seg["machine"] for seg in latest["segments"])
     assert all(json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines())
 
 

@@ -1,0 +1,132 @@
+"""Ship a trained TD3 policy: the actor of a run's checkpoint as a small .pt, and its model card (.md).
+
+    python baselines/export_policy.py runs/visual_s0/best.pt baselines/policies/visual_s0
+    python eval/evaluate.py --policy 'baselines/policies/visual_s{seed}.pt' --seeds 0 1 2 --episodes 100 \
+        --json eval/results/visual.json --md eval/results/visual.md
+    python baselines/export_policy.py runs/visual_s0/best.pt baselines/policies/visual_s0 --eval eval/results/visual.json
+
+The card holds what a user needs to trust or redo the model: the training command (rebuilt from the checkpoint's
+arguments), the commit and machine of every training segment (start and each resume), steps, updates, wall time,
+the in-training evaluations, and, with ``--eval``, the final evaluation of this model from eval/evaluate.py's JSON
+(the per-seed row whose evaluation seed is the model's training seed). The weights do not depend on ``--eval``:
+exporting twice writes the same actor.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shlex
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import tyro
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+
+@dataclass
+class Args:
+    checkpoint: tyro.conf.Positional[Path]
+    """best.pt or latest.pt of a baselines/td3.py run"""
+    out: tyro.conf.Positional[Path]
+    """output path without suffix: writes OUT.pt and OUT.md"""
+    eval: Path | None = None
+    """eval/evaluate.py JSON that evaluated OUT.pt (its row for the training seed goes into the card)"""
+    commit: str | None = None
+    """the training commit, for checkpoints written before td3.py recorded it (ignored when recorded)"""
+    machine: str | None = None
+    """the training machine, for checkpoints written before td3.py recorded it (ignored when recorded)"""
+
+
+def training_command(saved_args: dict[str, Any], td3) -> str:
+    """``python baselines/td3.py`` with every argument that differs from td3.Args' defaults."""
+    defaults = td3.args_to_dict(td3.Args())
+    words = ["python", "baselines/td3.py"]
+    for key, value in saved_args.items():
+        if key == "resume" or defaults.get(key) == value:
+            continue
+        flag = "--" + key.replace("_", "-")
+        if isinstance(value, bool):
+            words.append(flag if value else f"--no-{key.replace('_', '-')}")
+        else:
+            words += [flag, str(value)]
+    return shlex.join(words)
+
+
+def hms(seconds: float) -> str:
+    s = int(round(seconds))
+    return f"{s // 3600} h {s % 3600 // 60:02d} min {s % 60:02d} s"
+
+
+def eval_row(eval_json: Path, seed: int, policy_path: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    result = json.loads(eval_json.read_text())
+    rows = [r for r in result["per_seed"] if r["seed"] == seed]
+    if not rows:
+        raise ValueError(f"{eval_json} has no evaluation seed {seed} (it has {result['seeds']}): evaluate this model "
+                         f"with --seeds {seed}")
+    expected = result["policy"].replace("{seed}", str(seed))
+    if Path(expected).resolve() != policy_path.resolve():
+        raise ValueError(f"{eval_json} evaluated {expected}, not {policy_path}")
+    return result, rows[0]
+
+
+def model_card(policy: dict[str, Any], out: Path, td3, args: Args) -> str:
+    saved = policy["args"]
+    segments = policy.get("segments") or [{"step": 0, "commit": args.commit or "unknown", "machine": args.machine or
+                                           "unknown", "argv": None, "started": None}]
+    evals = policy["eval_history"]
+    name = out.name
+    lines = [f"# {name}: TD3 {saved['model']} policy for Gen3ReachAvoid-v1", "",
+             f"Actor of `{policy['source']}` (training seed {saved['seed']}), exported by `baselines/export_policy.py`. "
+             f"Load with `ms_visavoid.evaluation.load_any_policy('{out.with_suffix('.pt')}')` or pass the path to "
+             "`eval/evaluate.py --policy`.", "",
+             "## Training", "",
+             "```", training_command(saved, td3), "```", "",
+             "| | |", "|---|---|",
+             f"| checkpoint step | {policy['global_step']:,} environment steps ({policy['num_updates']:,} updates) |",
+             f"| planned steps | {saved['total_timesteps']:,} |",
+             f"| wall time to this checkpoint | {hms(policy['wall_time'])} (training loop, environments included) |",
+             f"| replay ratio, batch, learning rates | {saved['replay_ratio']}, {saved['batch_size']}, actor "
+             f"{saved['actor_lr']:g}, critic {saved['critic_lr']:g} |"]
+    for i, seg in enumerate(segments):
+        what = "start" if i == 0 else "resume"
+        lines.append(f"| {what} at step {seg['step']:,} | commit `{seg['commit']}`; {seg['machine']} |")
+    lines += ["", "In-training evaluations (100 fixed episodes, seeds 1.5e9 + training seed + ..., "
+              "disjoint from the final evaluation; best.pt is the best mean return):", "",
+              "| step | success (%) | return | length |", "|---|---|---|---|"]
+    lines += [f"| {r['step']:,} | {100 * r['success_rate']:.0f} | {r['episodic_reward']:.2f} | {r['episode_length']:.1f} |"
+              for r in evals]
+    lines.append("")
+    if args.eval is not None:
+        result, row = eval_row(args.eval, saved["seed"], out.with_suffix(".pt"))
+        lines += ["## Evaluation", "",
+                  f"`{result['command']}` (commit `{result['git_commit']}`), evaluation seed {row['seed']}: episodes "
+                  f"seeded {row['first_episode_seed']:,} + 0 .. {result['episodes_per_seed'] - 1}.", "",
+                  "| episodes | success (%) | collision (%) | timeout (%) | return | length |", "|---|---|---|---|---|---|",
+                  f"| {row['episodes']} | {100 * row['success_rate']:.1f} | {100 * row['fail_rate']:.1f} | "
+                  f"{100 * row['timeout_rate']:.1f} | {row['episodic_reward']:.2f} | {row['episode_length']:.2f} |", ""]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> Path:
+    from ms_visavoid.evaluation import load_td3
+
+    args = tyro.cli(Args, args=argv)
+    td3 = load_td3()
+    out = args.out.with_suffix("") if args.out.suffix in (".pt", ".md") else args.out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    policy = td3.export_policy(args.checkpoint, out.with_suffix(".pt"))
+    card = model_card(policy, out, td3, dataclasses.replace(args, out=out))
+    out.with_suffix(".md").write_text(card)
+    size = out.with_suffix(".pt").stat().st_size
+    print(f"wrote {out.with_suffix('.pt')} ({size / 1e6:.2f} MB) and {out.with_suffix('.md')}")
+    return out
+
+
+if __name__ == "__main__":
+    main()
