@@ -436,10 +436,12 @@ class TD3:
         losses.update(critic_loss=critic_loss.item(), q1_mean=q1.mean().item(), q2_mean=q2.mean().item())
 
         if self.num_updates % self.policy_frequency == 0:
+            self.qf1.requires_grad_(False)  # the actor's loss needs no critic gradients (a visual critic's are costly)
             actor_loss = -self.qf1(batch.obs, self.actor(batch.obs)).mean()
             self.actor_optimizer.zero_grad()
             actor_loss.backward()
             self.actor_optimizer.step()
+            self.qf1.requires_grad_(True)
             for online, target_net in ((self.actor, self.actor_target), (self.qf1, self.qf1_target),
                                        (self.qf2, self.qf2_target)):
                 soft_update(target_net, online, self.tau)
