@@ -45,6 +45,8 @@ class Args:
     """one group label per run directory (default: the run's model)"""
     band: Literal["minmax", "std"] = "minmax"
     """the band around the mean over runs"""
+    x: Literal["step", "wall_time"] = "step"
+    """horizontal axis: environment steps, or the training loop's wall time in hours (what a setting buys per hour)"""
 
 
 def read_log(path: Path) -> list[dict]:
@@ -70,8 +72,12 @@ def run_model(run_dir: Path) -> str:
     return run_dir.name
 
 
-def series(records: list[dict], kind: str, key: str) -> tuple[np.ndarray, np.ndarray]:
-    rows = sorted((r["step"], r[key]) for r in records if r.get("kind") == kind and r.get(key) is not None)
+X_LABELS = {"step": "environment steps", "wall_time": "wall time (hours)"}
+X_SCALE = {"step": 1.0, "wall_time": 1 / 3600}
+
+
+def series(records: list[dict], kind: str, key: str, x: str = "step") -> tuple[np.ndarray, np.ndarray]:
+    rows = sorted((r[x] * X_SCALE[x], r[key]) for r in records if r.get("kind") == kind and r.get(key) is not None)
     if not rows:
         return np.zeros(0), np.zeros(0)
     steps, values = (np.array(x, dtype=np.float64) for x in zip(*rows, strict=True))
@@ -104,7 +110,7 @@ def baseline(path: Path | None, key: str, scale: float) -> tuple[float, float] |
 
 def draw_panel(ax, groups: dict[str, list[list[dict]]], key: str, title: str, scale: float, args: Args) -> None:
     for label, logs in sorted(groups.items()):
-        agg = aggregate([(s, v * scale) for s, v in (series(log, "eval", key) for log in logs)], args.band)
+        agg = aggregate([(s, v * scale) for s, v in (series(log, "eval", key, args.x) for log in logs)], args.band)
         if agg is None:
             continue
         grid, mean, low, high = agg
@@ -116,7 +122,7 @@ def draw_panel(ax, groups: dict[str, list[list[dict]]], key: str, title: str, sc
             ax.axhline(ref[0], color=color, linestyle="--", label=name)
             ax.axhspan(ref[0] - ref[1], ref[0] + ref[1], color=color, alpha=0.12, linewidth=0)
     ax.set_title(title)
-    ax.set_xlabel("environment steps")
+    ax.set_xlabel(X_LABELS[args.x])
     ax.grid(alpha=0.3)
 
 
@@ -153,7 +159,7 @@ def main(args: Args) -> list[Path]:
     fig, ax = plt.subplots(figsize=(6, 4))
     drawn = False
     for label, logs in sorted(groups.items()):
-        agg = aggregate([series(log, "train", "aux_loss") for log in logs], args.band)
+        agg = aggregate([series(log, "train", "aux_loss", args.x) for log in logs], args.band)
         if agg is None:
             continue
         grid, mean, low, high = agg
@@ -166,7 +172,7 @@ def main(args: Args) -> list[Path]:
     else:
         ax.text(0.5, 0.5, "no auxiliary loss in these logs (scalar runs)", ha="center", va="center", transform=ax.transAxes)
     ax.set_title("auxiliary loss (obstacle position MSE)")
-    ax.set_xlabel("environment steps")
+    ax.set_xlabel(X_LABELS[args.x])
     ax.grid(alpha=0.3)
     save(fig, args.out / "aux_loss.png")
     written.append(args.out / "aux_loss.png")

@@ -350,6 +350,8 @@ def test_plot_aggregates_runs_and_writes_the_figures(tmp_path):
     assert plot.run_model(runs[2]) == "scalar"
     with pytest.raises(ValueError, match="one label per run"):
         plot.main(plot.Args(runs=runs, out=out, labels=["a"]))
+    timed = [{"kind": "eval", "step": 100, "wall_time": 1800.0, "success_rate": 0.5}]
+    assert [a.tolist() for a in plot.series(timed, "eval", "success_rate", "wall_time")] == [[0.5], [0.5]]  # hours
 
 
 # ---------------------------------------------------------------------------------------------- shipped policies
