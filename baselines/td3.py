@@ -477,6 +477,7 @@ def evaluate_policy(policy_fn: Callable[[Obs], torch.Tensor], envs: Any, episode
 
     result = evaluate(policy_fn, envs, episodes, seed=seed)
     keys = ("success_rate", "episodic_reward", "episodic_reward_std", "episode_length", "fail_rate", "timeout_rate",
+            "collision_obstacle_rate", "collision_workspace_rate", "collision_self_rate",
             "episodes")
     return {k: result[k] for k in keys}
 

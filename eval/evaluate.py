@@ -31,7 +31,8 @@ SEED_STRIDE = 100_000
 """Seed s starts its episodes at EVAL_SEED_BASE + s * SEED_STRIDE; at most this many episodes per seed."""
 EVAL_SEED_BASE = 1_000_000_000
 """Final-evaluation episode seeds start here, far from the training seeds (no scene is trained on and scored)."""
-METRICS = ("success_rate", "fail_rate", "timeout_rate", "episodic_reward", "episode_length")
+METRICS = ("success_rate", "fail_rate", "timeout_rate", "collision_obstacle_rate", "collision_workspace_rate",
+           "collision_self_rate", "episodic_reward", "episode_length")
 DISSERTATION = {
     key: {"label": label, "success_rate": sr, "episodic_reward": er, "episode_length": el}
     for key, label, sr, er, el in [
@@ -64,7 +65,7 @@ class Args:
     rerun_rgb: bool = False
     """also record the 512x512 render camera (needs --num-workers 0; about 20 ms per recorded step)"""
     print_episodes: bool = False
-    """print every episode's outcome, return and length"""
+    """print every episode's outcome (success, hit obstacle / workspace / self, timeout), return and length"""
     num_envs: int = 10
     """parallel environments (at most --episodes)"""
     num_workers: int | None = None
@@ -111,7 +112,9 @@ def markdown(result: dict[str, Any]) -> str:
                                                                                     "episode_length"))]
     lines = ["| policy | success rate (%) | episodic reward | episode length |", "|---|---|---|---|",
              "| " + " | ".join(ours) + " |", "| " + " | ".join(theirs) + " |", "",
-             f"Mean ± std over seeds (ddof=0). Failure rate {rate('fail_rate')} %, timeout rate {rate('timeout_rate')} %. "
+             f"Mean ± std over seeds (ddof=0). Failure rate {rate('fail_rate')} % (collisions with the obstacle "
+             f"{rate('collision_obstacle_rate')}, floor or walls {rate('collision_workspace_rate')}, itself "
+             f"{rate('collision_self_rate')}), timeout rate {rate('timeout_rate')} %. "
              f"Commit `{result['git_commit']}`; `{result['command']}`."]
     return "\n".join(lines) + "\n"
 
@@ -158,10 +161,12 @@ def run(args: Args, argv: list[str] | None = None) -> dict[str, Any]:
                              "wall_time_s": time.time() - t_seed})
             if args.print_episodes:
                 for r in result["records"]:
-                    outcome = "success" if r["success"] else "collision" if r["fail"] else "timeout"
-                    print(f"  episode {r['episode']:4d} (seed {r['seed']}): {outcome:9s} return {r['return']:8.2f}, "
+                    outcome = "success" if r["success"] else f"hit {r['collision']}" if r["fail"] else "timeout"
+                    print(f"  episode {r['episode']:4d} (seed {r['seed']}): {outcome:13s} return {r['return']:8.2f}, "
                           f"length {r['length']:3d}")
-            print(f"seed {seed}: success {result['success_rate']:.1%}, fail {result['fail_rate']:.1%}, "
+            print(f"seed {seed}: success {result['success_rate']:.1%}, fail {result['fail_rate']:.1%} (obstacle "
+                  f"{result['collision_obstacle_rate']:.1%}, workspace {result['collision_workspace_rate']:.1%}, self "
+                  f"{result['collision_self_rate']:.1%}), "
                   f"timeout {result['timeout_rate']:.1%}, return {result['episodic_reward']:.2f}, "
                   f"length {result['episode_length']:.2f} ({time.time() - t_seed:.1f} s)")
     finally:

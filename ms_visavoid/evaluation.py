@@ -55,12 +55,30 @@ def episode_quotas(episodes: int, num_envs: int) -> np.ndarray:
     return np.array([len(range(i, episodes, num_envs)) for i in range(num_envs)], dtype=np.int64)
 
 
+COLLISION_KINDS = ("obstacle", "workspace", "self")
+"""What ended a failed episode (task info ``collision_{kind}``), checked in this order."""
+
+
+def collision_kind(final_info: dict[str, Any], i: int) -> str | None:
+    """The first of COLLISION_KINDS that row ``i`` of the final info reports, or None."""
+    for kind in COLLISION_KINDS:
+        flags = final_info.get(f"collision_{kind}")
+        if flags is not None and bool(flags[i]):
+            return kind
+    return None
+
+
 def summarize(records: list[dict[str, Any]]) -> dict[str, float]:
-    """Rates (fractions in [0, 1]) and means of a list of episode records, with the std where useful."""
+    """Rates (fractions in [0, 1]) and means of a list of episode records, with the std where useful.
+
+    ``collision_{kind}_rate``: episodes that ended in that kind of collision (an obstacle contact first).
+    """
     success, fail, timeout, ret, length = (np.array([r[k] for r in records], dtype=np.float64)
                                            for k in ("success", "fail", "timeout", "return", "length"))
+    collisions = {f"collision_{kind}_rate": float(np.mean([r.get("collision") == kind for r in records]))
+                  for kind in COLLISION_KINDS}
     return {"success_rate": float(success.mean()), "fail_rate": float(fail.mean()), "timeout_rate": float(timeout.mean()),
-            "episodic_reward": float(ret.mean()), "episodic_reward_std": float(ret.std()),
+            **collisions, "episodic_reward": float(ret.mean()), "episodic_reward_std": float(ret.std()),
             "episode_length": float(length.mean()), "episode_length_std": float(length.std()), "episodes": len(records)}
 
 
@@ -106,6 +124,7 @@ def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed
                 records[j] = {"episode": j, "seed": int(env_seed[i]) if env_seed is not None else base_seed + j,
                               "success": bool(final["success"][i]), "fail": bool(final["fail"][i]),
                               "timeout": bool(truncated[i] & ~terminated[i]),
+                              "collision": collision_kind(final, i),
                               "return": float(returns[i]), "length": int(lengths[i])}
                 counted[i] += 1
             done = torch.from_numpy(ended)

@@ -204,6 +204,9 @@ def test_evaluate_cli_writes_every_field(tmp_path):
         first = 1_000_000_000 + s["seed"] * 100_000
         assert [r["seed"] for r in s["records"]] == [first, first + 1]
         assert s["success_rate"] + s["fail_rate"] + s["timeout_rate"] == pytest.approx(1.0)
+        assert all((r["collision"] in ("obstacle", "workspace", "self")) == r["fail"] for r in s["records"])
+        kinds = sum(s[f"collision_{k}_rate"] for k in ("obstacle", "workspace", "self"))
+        assert kinds == pytest.approx(s["fail_rate"])
         assert s["episodic_reward"] == pytest.approx(np.mean([r["return"] for r in s["records"]]))
     assert result["per_seed"][0]["records"] != result["per_seed"][1]["records"]
     text = md.read_text()
