@@ -62,6 +62,8 @@ class Args:
     """write a Rerun recording (.rrd) of the first --rerun-episodes episodes of the first seed here"""
     rerun_episodes: int = 5
     """episodes to record with --rerun"""
+    rerun_outcomes: list[Literal["success", "collision", "timeout"]] | None = None
+    """record only episodes that ended so (the first --rerun-episodes of them), e.g. collision timeout: the failures"""
     rerun_rgb: bool = False
     """also record the 512x512 render camera (needs --num-workers 0; about 20 ms per recorded step)"""
     print_episodes: bool = False
@@ -145,7 +147,8 @@ def run(args: Args, argv: list[str] | None = None) -> dict[str, Any]:
     if recording:
         from ms_visavoid.viz import EpisodeRecorder
 
-        recorder = EpisodeRecorder(args.rerun, max_episodes=args.rerun_episodes, rgb=args.rerun_rgb)
+        recorder = EpisodeRecorder(args.rerun, max_episodes=args.rerun_episodes, rgb=args.rerun_rgb,
+                                   outcomes=args.rerun_outcomes)
     per_seed = []
     envs = make_vec_env(num_envs, model, seed=EVAL_SEED_BASE + args.seeds[0] * SEED_STRIDE, num_workers=num_workers)
     try:

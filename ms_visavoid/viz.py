@@ -29,6 +29,7 @@ import io
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -152,18 +153,31 @@ def _numpy(x) -> np.ndarray:
     return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
 
 
+OUTCOMES = ("success", "collision", "timeout")
+"""How a recorded episode ended (the first word of its outcome: a collision also names what was hit)."""
+
+
 class EpisodeRecorder:
     """Records the first ``max_episodes`` evaluated episodes (None: all) into the Rerun file ``path``.
 
-    One recording per recorder: pass it to several ``evaluate`` calls and their episodes follow one another.
+    ``outcomes`` (a subset of OUTCOMES) keeps only the episodes that ended so, the first ``max_episodes`` of them:
+    ``outcomes=("collision", "timeout")`` records the failures of a policy (every episode is watched and the others
+    are dropped as they end). One recording per recorder: pass it to several ``evaluate`` calls and their episodes
+    follow one another.
     ``rgb=True`` adds the human render camera for in-process envs (``envs.local``); it costs a render and a
     JPEG encoding per recorded step (about 20 ms on a CPU). Close it (``close()`` or ``with``) to finish the file.
     """
 
     def __init__(self, path: str | Path, max_episodes: int | None = None, app_id: str = "ms_visavoid", rgb: bool = False,
-                 jpeg_quality: int = 85, recording_id: str | None = None, obstacle_radius: float = OBSTACLE_RADIUS):
+                 jpeg_quality: int = 85, recording_id: str | None = None, obstacle_radius: float = OBSTACLE_RADIUS,
+                 outcomes: Sequence[str] | None = None):
+        unknown = set(outcomes or ()) - set(OUTCOMES)
+        if unknown:
+            raise ValueError(f"unknown outcomes {sorted(unknown)}: choose from {list(OUTCOMES)}")
         self.path = Path(path)
         self.max_episodes = max_episodes
+        self.outcomes = None if outcomes is None else frozenset(outcomes)
+        self._kept = 0
         self.rgb, self.jpeg_quality, self.obstacle_radius = rgb, jpeg_quality, obstacle_radius
         self.radii = arm_radii()
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -174,7 +188,7 @@ class EpisodeRecorder:
         self.episodes_recorded = 0
         self.steps_recorded = 0
         self._open: dict[int, _Episode] = {}
-        self._base, self._base_seed, self._tap = 0, 0, None
+        self._base, self._base_seed, self._evaluated, self._tap = 0, 0, 0, None
         self._closed = False
         self._warned_rgb = False
         self._log_static()
@@ -205,7 +219,7 @@ class EpisodeRecorder:
 
     # ---------------------------------------------------------------------------------------------- evaluate's hooks
     def begin(self, envs, policy, seed: int | None) -> None:
-        self._base, self._base_seed = self.episodes_recorded, int(seed or 0)
+        self._base, self._base_seed, self._evaluated = self.episodes_recorded, int(seed or 0), 0
         local = getattr(envs, "local", None)
         if self.rgb and local is not None:
             self._tap = _RenderTap(local)
@@ -214,8 +228,14 @@ class EpisodeRecorder:
             self._warned_rgb = True
 
     def select(self, episode: np.ndarray) -> np.ndarray:
-        limit = np.inf if self.max_episodes is None else self.max_episodes - self._base
-        rows = (episode >= 0) & (episode < limit)
+        if (episode >= 0).any():
+            self._evaluated = max(self._evaluated, int(episode.max()) + 1)
+        if self.outcomes is not None:  # watch every episode until enough have ended as wanted
+            full = self.max_episodes is not None and self._kept >= self.max_episodes
+            rows = (episode >= 0) & (not full)
+        else:
+            limit = np.inf if self.max_episodes is None else self.max_episodes - self._base
+            rows = (episode >= 0) & (episode < limit)
         if self._tap is not None:
             self._tap.want[:] = rows
         return rows
@@ -248,6 +268,12 @@ class EpisodeRecorder:
             if terminated[i] or truncated[i]:
                 ep.finished = True
                 ep.outcome = self._outcome(data, i, bool(terminated[i]))
+                if self.outcomes is not None:
+                    full = self.max_episodes is not None and self._kept >= self.max_episodes
+                    if full or ep.outcome.split()[0] not in self.outcomes:
+                        del self._open[g]
+                    else:
+                        self._kept += 1
 
     @staticmethod
     def _outcome(data: dict, i: int, terminated: bool) -> str:
@@ -262,7 +288,10 @@ class EpisodeRecorder:
         for g in sorted(self._open):
             if self._open[g].finished:
                 self._send(self._open[g])
-        self.episodes_recorded = self._base + (max(self._open) - self._base + 1 if self._open else 0)
+        if self.outcomes is None:
+            self.episodes_recorded = self._base + (max(self._open) - self._base + 1 if self._open else 0)
+        else:  # episode indices of this evaluate call, whichever were kept
+            self.episodes_recorded = self._base + self._evaluated
         self._open.clear()
         if self._tap is not None:
             self._tap.remove()

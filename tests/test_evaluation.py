@@ -396,3 +396,20 @@ def test_exported_policies_evaluate_per_seed_and_carry_a_model_card(tmp_path):
     torch.save({"format": td3.CHECKPOINT_FORMAT, "actor": {}}, tmp_path / "partial.pt")
     with pytest.raises(ValueError, match="not a training checkpoint"):
         td3.export_policy(tmp_path / "partial.pt", tmp_path / "x.pt")
+
+
+def test_recording_only_the_failures(tmp_path, visual_envs):
+    """outcomes=("collision",) keeps the first failed episodes, under their evaluation index, and nothing else."""
+    from ms_visavoid.viz import EpisodeRecorder
+
+    path = tmp_path / "failures.rrd"
+    with EpisodeRecorder(path, max_episodes=2, outcomes=("collision",)) as recorder:
+        result = evaluate(NaivePolicy("visual"), visual_envs, 8, recorder=recorder, seed=0)
+    failed = [r for r in result["records"] if r["fail"]]
+    assert len(failed) >= 3 and any(r["success"] for r in result["records"])  # a mix, so the filter has work
+    events = [r["TextLog:text"][0] for r in read_rrd(path)["/events"]]
+    assert len(events) == 4
+    for text, r in zip(events[1::2], failed[:2], strict=True):
+        assert text.startswith(f"episode {r['episode']} (seed {r['seed']}): collision (obstacle) after {r['length']} steps")
+    with pytest.raises(ValueError, match="unknown outcomes"):
+        EpisodeRecorder(tmp_path / "x.rrd", outcomes=("crash",))
