@@ -569,22 +569,6 @@ class TrainState:
     """one entry per start or resume: step, commit, command, machine (what a model card needs)"""
 
 
-def git_commit() -> str:
-    """The commit of this file's checkout (with "+dirty" if it has uncommitted changes), or "unknown"."""
-    import subprocess
-
-    repo = Path(__file__).resolve().parents[1]
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, timeout=10)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=repo, capture_output=True,
-                               text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    if head.returncode != 0:
-        return "unknown"
-    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
-
-
 def machine_info(device: torch.device) -> str:
     """CPU model and core count (and the GPU, if training on one), torch version."""
     import platform
@@ -856,6 +840,8 @@ def main(args: Args | None = None, env_fn: EnvFn = make_envs) -> dict[str, Any]:
             print(f"resume: no {latest}; starting a fresh run")
         log_path.unlink(missing_ok=True)
         state, train_seed = TrainState(), args.seed
+
+    from ms_visavoid.evaluation import git_commit
 
     state.segments.append({"step": state.global_step, "commit": git_commit(), "machine": machine_info(device),
                            "argv": list(sys.argv), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")})

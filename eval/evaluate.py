@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import shlex
-import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
@@ -77,14 +76,6 @@ class Args:
     (the camera image), else scalar (no rendering, faster); a checkpoint always uses its own model"""
 
 
-def git_commit() -> str:
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    return out.stdout.strip() if out.returncode == 0 and out.stdout.strip() else "unknown"
-
-
 def reference_key(policy: str, model: str) -> str:
     """The Table 3 row a policy is compared with."""
     if policy == "random":
@@ -122,14 +113,14 @@ def markdown(result: dict[str, Any]) -> str:
 
 
 def run(args: Args, argv: list[str] | None = None) -> dict[str, Any]:
-    from ms_visavoid.evaluation import POLICY_NAMES, evaluate, load_any_policy, mean_std
+    from ms_visavoid.evaluation import POLICY_NAMES, evaluate, git_commit, load_any_policy, mean_std
     from ms_visavoid.vector import make_vec_env
 
     if not 1 <= args.episodes <= SEED_STRIDE:
         raise ValueError(f"--episodes must be in 1 .. {SEED_STRIDE}, got {args.episodes}")
     if not args.seeds:
         raise ValueError("--seeds needs at least one seed")
-    t0 = time.time()
+    t0, commit = time.time(), git_commit()  # the code that runs, not what HEAD is when it ends
     recording = args.rerun is not None
     num_workers = args.num_workers if args.num_workers is not None else (0 if recording else 2)
     per_seed_models = "{seed}" in args.policy
@@ -184,7 +175,7 @@ def run(args: Args, argv: list[str] | None = None) -> dict[str, Any]:
         "reference": reference_key(args.policy, model),
         "dissertation": DISSERTATION[reference_key(args.policy, model)],
         "num_envs": num_envs, "num_workers": num_workers, "rerun": str(args.rerun) if recording else None,
-        "command": shlex.join(["python", "eval/evaluate.py", *argv]), "git_commit": git_commit(),
+        "command": shlex.join(["python", "eval/evaluate.py", *argv]), "git_commit": commit,
         "wall_time_s": time.time() - t0,
     }
     summary = {k: out[k] for k in METRICS}

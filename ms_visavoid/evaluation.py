@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import importlib.util
 import math
+import subprocess
 import sys
 from pathlib import Path
 from typing import Any, Protocol
@@ -179,6 +180,23 @@ def load_any_policy(spec: str, seed: int = 0, model: str = "visual"):
     if path.suffix != ".pt" and not path.exists():
         raise ValueError(f"unknown policy {spec!r}: use one of {', '.join(POLICY_NAMES)} or a checkpoint path (.pt)")
     return load_td3().load_policy(path)
+
+
+def git_commit(repo: Path | None = None) -> str:
+    """The commit of the source checkout (``+dirty`` if tracked files have uncommitted changes), or "unknown".
+
+    Recorded by eval/evaluate.py and baselines/td3.py beside every result; call it when the run starts.
+    """
+    repo = Path(__file__).resolve().parents[1] if repo is None else repo
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, timeout=10)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=repo, capture_output=True,
+                               text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    if head.returncode != 0 or not head.stdout.strip():
+        return "unknown"
+    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
 
 
 def mean_std(values: list[float]) -> dict[str, float]:

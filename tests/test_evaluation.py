@@ -195,7 +195,7 @@ def test_evaluate_cli_writes_every_field(tmp_path):
                 "num_envs", "num_workers", "dissertation"):
         assert key in result, key
     assert result["command"] == "python eval/evaluate.py " + " ".join(argv)
-    assert result["git_commit"] == "unknown" or len(result["git_commit"]) == 40
+    assert re.fullmatch(r"unknown|[0-9a-f]{40}(\+dirty)?", result["git_commit"])
     assert [s["seed"] for s in result["per_seed"]] == [3, 5]
     for metric in ("success_rate", "fail_rate", "timeout_rate", "episodic_reward", "episode_length"):
         values = [s[metric] for s in result["per_seed"]]
@@ -413,3 +413,19 @@ def test_recording_only_the_failures(tmp_path, visual_envs):
         assert text.startswith(f"episode {r['episode']} (seed {r['seed']}): collision (obstacle) after {r['length']} steps")
     with pytest.raises(ValueError, match="unknown outcomes"):
         EpisodeRecorder(tmp_path / "x.rrd", outcomes=("crash",))
+
+
+def test_git_commit_names_the_code_and_says_when_it_was_edited(tmp_path):
+    from ms_visavoid.evaluation import git_commit
+
+    assert git_commit(tmp_path) == "unknown"  # not a repository
+    run = lambda *a: subprocess.run(["git", *a], cwd=tmp_path, check=True, capture_output=True)  # noqa: E731
+    run("init", "-q")
+    (tmp_path / "f.py").write_text("x = 1\n")
+    run("add", "f.py")
+    run("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "c")
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=tmp_path, capture_output=True, text=True).stdout.strip()
+    (tmp_path / "untracked.txt").write_text("ignored")
+    assert git_commit(tmp_path) == head
+    (tmp_path / "f.py").write_text("x = 2\n")
+    assert git_commit(tmp_path) == head + "+dirty"

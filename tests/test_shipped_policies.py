@@ -1,0 +1,47 @@
+"""The trained policies in baselines/policies/ are what the README says: small, documented, and they replay the
+first episodes of their recorded evaluation (eval/results/{model}.json) on this machine."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import pytest
+
+from ms_visavoid.evaluation import evaluate, load_any_policy
+from ms_visavoid.vector import make_vec_env
+
+REPO = Path(__file__).resolve().parents[1]
+POLICIES = sorted((REPO / "baselines" / "policies").glob("*.pt"))
+REPLAYED_EPISODES = 3
+
+
+def test_the_demo_policy_ships():
+    readme = (REPO / "README.md").read_text()
+    demo = re.search(r"--policy (baselines/policies/\S+\.pt)", readme.split("```bash")[1])
+    assert demo is not None, "the README's first command should evaluate a shipped policy"
+    assert (REPO / demo.group(1)) in POLICIES
+
+
+@pytest.mark.parametrize("path", POLICIES, ids=[p.stem for p in POLICIES])
+def test_shipped_policy_is_small_documented_and_replays_its_evaluation(path):
+    assert path.stat().st_size < 2_000_000
+    card = path.with_suffix(".md").read_text()
+    assert "python baselines/td3.py" in card and "## Evaluation" in card
+    policy = load_any_policy(str(path))
+    results = json.loads((REPO / "eval" / "results" / f"{policy.model}.json").read_text())
+    rows = [r for r in results["per_seed"] if Path(r["policy"]).name == path.name]
+    assert len(rows) == 1, f"{path.name} is not in eval/results/{policy.model}.json"
+    row = rows[0]
+    assert f"| {row['episodes']} | {100 * row['success_rate']:.1f} |" in card  # the card quotes that evaluation
+
+    envs = make_vec_env(1, policy.model, seed=row["first_episode_seed"], num_workers=0)
+    try:
+        replay = evaluate(policy, envs, REPLAYED_EPISODES, seed=row["first_episode_seed"])
+    finally:
+        envs.close()
+    for ours, recorded in zip(replay["records"], row["records"][:REPLAYED_EPISODES], strict=True):
+        assert (ours["seed"], ours["success"], ours["fail"], ours["length"]) == (
+            recorded["seed"], recorded["success"], recorded["fail"], recorded["length"])
+        assert ours["return"] == pytest.approx(recorded["return"], abs=1e-3)
