@@ -41,6 +41,8 @@ class Args:
     """the training commit, for checkpoints written before td3.py recorded it (ignored when recorded)"""
     machine: str | None = None
     """the training machine, for checkpoints written before td3.py recorded it (ignored when recorded)"""
+    note: str | None = None
+    """a remark for the card's training section (e.g. what else ran on the machine and inflated the wall time)"""
 
 
 def training_command(saved_args: dict[str, Any], td3) -> str:
@@ -96,6 +98,8 @@ def model_card(policy: dict[str, Any], out: Path, td3, args: Args) -> str:
     for i, seg in enumerate(segments):
         what = "start" if i == 0 else "resume"
         lines.append(f"| {what} at step {seg['step']:,} | commit `{seg['commit']}`; {seg['machine']} |")
+    if args.note:
+        lines += ["", args.note]
     lines += ["", "In-training evaluations (100 fixed episodes, seeds 1.5e9 + training seed + ..., "
               "disjoint from the final evaluation; best.pt is the best mean return):", "",
               "| step | success (%) | return | length |", "|---|---|---|---|"]

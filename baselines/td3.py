@@ -22,7 +22,9 @@ Deliberate differences from the original code (fpadula/visualcollisionarm):
 Run directory (``--run-dir``, default ``runs/td3_{model}_s{seed}``): ``latest.pt`` (every ``checkpoint_freq``
 steps and at the end), ``replay.npz`` (the replay buffer, saved beside latest.pt), ``best.pt`` (best evaluation mean
 return), ``log.jsonl`` (one line per evaluation and every ``log_freq`` steps), ``curves.png`` (at the end). All files
-are written to a temporary name and renamed, so a kill never leaves a half-written one.
+are written to a temporary name and renamed, so a kill never leaves a half-written one. Every checkpoint lists the
+run's segments (start and each resume: step, commit, machine, command line). ``export_policy`` (CLI:
+baselines/export_policy.py) keeps only the actor and that provenance: the small file shipped in baselines/policies/.
 
 Resume: ``--resume`` loads latest.pt and replay.npz and continues with the saved hyper-parameters, except those
 given again on the command line (e.g. a larger ``--total-timesteps``). The environments are reset, so the episodes
