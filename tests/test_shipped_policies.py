@@ -30,9 +30,9 @@ def test_shipped_policy_is_small_documented_and_replays_its_evaluation(path):
     card = path.with_suffix(".md").read_text()
     assert "python baselines/td3.py" in card and "## Evaluation" in card
     policy = load_any_policy(str(path))
-    results = json.loads((REPO / "eval" / "results" / f"{policy.model}.json").read_text())
-    rows = [r for r in results["per_seed"] if Path(r["policy"]).name == path.name]
-    assert len(rows) == 1, f"{path.name} is not in eval/results/{policy.model}.json"
+    rows = [r for result in (REPO / "eval" / "results").glob("*.json")
+            for r in json.loads(result.read_text()).get("per_seed", []) if Path(r.get("policy", "")).name == path.name]
+    assert len(rows) == 1, f"{path.name} should have exactly one evaluation in eval/results/*.json"
     row = rows[0]
     assert f"| {row['episodes']} | {100 * row['success_rate']:.1f} |" in card  # the card quotes that evaluation
 
