@@ -393,6 +393,11 @@ def test_exported_policies_evaluate_per_seed_and_carry_a_model_card(tmp_path):
     assert f"| 1 | {100 * row['success_rate']:.1f} | {100 * row['fail_rate']:.1f} |" in card
     with pytest.raises(ValueError, match="no evaluation seed 2"):
         export.eval_row(out, 2, tmp_path / "policies" / "scalar_s2.pt")
+    mixed = td3.TD3("visual", hidden_dim=16, feature_dim=8)
+    td3.atomic_torch_save(td3.checkpoint_payload(td3.Args(), mixed, td3.TrainState(), np.random.default_rng(0)),
+                          tmp_path / "policies" / "scalar_s2.pt")
+    with pytest.raises(ValueError, match="models of different kinds"):
+        cli.main(["--policy", template, "--episodes", "1", "--seeds", "0", "1", "2", "--num-workers", "0"])
     torch.save({"format": td3.CHECKPOINT_FORMAT, "actor": {}}, tmp_path / "partial.pt")
     with pytest.raises(ValueError, match="not a training checkpoint"):
         td3.export_policy(tmp_path / "partial.pt", tmp_path / "x.pt")
