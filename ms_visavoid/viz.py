@@ -38,6 +38,7 @@ import rerun.blueprint as rrb
 import torch
 
 from ms_visavoid.collision import read_capsules
+from ms_visavoid.evaluation import COLLISION_KINDS
 from ms_visavoid.robot import ARM_LINKS, URDF_PATH
 from ms_visavoid.wrappers import GREY
 
@@ -242,7 +243,7 @@ class EpisodeRecorder:
 
     def record_step(self, rows, episode, obs, action, reward, info, prediction, done) -> None:
         data = {k: _numpy(info[k]) for k in _STEP_KEYS}
-        for k in ("success", "fail", "collision_obstacle", "collision_workspace", "collision_self"):
+        for k in ("success", "fail", *(f"collision_{kind}" for kind in COLLISION_KINDS)):
             data[k] = _numpy(info[k]) if k in info else np.zeros(len(rows), dtype=bool)
         image = _numpy(obs["image"])[:, 0] if isinstance(obs, dict) and "image" in obs else None
         reward, action = _numpy(reward), _numpy(action)
@@ -280,7 +281,7 @@ class EpisodeRecorder:
         if data["success"][i]:
             return "success"
         if data["fail"][i] or terminated:
-            kinds = [k for k in ("obstacle", "workspace", "self") if data[f"collision_{k}"][i]]
+            kinds = [k for k in COLLISION_KINDS if data[f"collision_{k}"][i]]
             return f"collision ({', '.join(kinds)})" if kinds else "collision"
         return "timeout"
 
