@@ -5,7 +5,7 @@ Read top to bottom: arguments, networks, replay buffer, the TD3 update, evaluati
 - TD3 (Fujimoto et al., 2018): twin critics and the clipped double-Q target r + gamma (1 - done) min(Q1', Q2');
   target policy smoothing (noise N(0, policy_noise) clipped to +-noise_clip, action clamped to [-1, 1]); the
   actor and the three target networks are updated every ``policy_frequency`` critic updates, targets by Polyak
-  averaging with ``tau``.
+  averaging with ``tau``. ``--n-step n`` (default 1) bootstraps after n discounted rewards instead of one.
 - Feature augmentation (visual model): before every RL update, each network (actor, critic 1, critic 2) takes one
   Adam step on MSE(Fc2(Fc1(image)), obstacle position) over the sampled observations. That step changes only the
   network's encoder (Conv1, Conv2, Fc1) and auxiliary head (Fc2); each network has its own auxiliary optimiser
@@ -37,6 +37,7 @@ checkpoint's step are removed. Without a latest.pt, ``--resume`` starts a fresh 
 
 from __future__ import annotations
 
+import collections
 import copy
 import dataclasses
 import functools
@@ -106,6 +107,9 @@ class Args:
     """transitions per gradient update"""
     gamma: float = 0.99
     """discount factor"""
+    n_step: int = 1
+    """n-step returns: the critic's target sums n discounted rewards before bootstrapping, cut at episode ends
+    (1: one-step TD3, the dissertation's)"""
     tau: float = 0.005
     """Polyak factor of the target networks: target <- tau * online + (1 - tau) * target"""
     actor_lr: float = 1e-4
@@ -135,10 +139,12 @@ def resolve_args(args: Args) -> Args:
     run_dir = args.run_dir if args.run_dir is not None else Path(f"runs/td3_{args.model}_s{args.seed}")
     args = dataclasses.replace(args, run_dir=Path(run_dir))
     positive = ("total_timesteps", "num_envs", "checkpoint_freq", "eval_freq", "eval_episodes", "log_freq",
-                "buffer_size", "batch_size", "policy_frequency")
+                "buffer_size", "batch_size", "policy_frequency", "n_step")
     for name in positive:
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.n_step > 255:
+        raise ValueError(f"--n-step must be <= 255 (the replay buffer stores it as uint8), got {args.n_step}")
     if args.replay_ratio <= 0 or args.num_envs > args.buffer_size or args.model not in STATE_DIM:
         raise ValueError(f"need replay_ratio > 0, num_envs <= buffer_size and model in {list(STATE_DIM)}: {args}")
     return args
@@ -264,6 +270,8 @@ class Batch(NamedTuple):
     obstacle_pos: torch.Tensor
     """the auxiliary label of obs"""
     next_obstacle_pos: torch.Tensor
+    n_steps: torch.Tensor | None = None
+    """rewards summed in ``reward`` (the target discounts by gamma^n_steps); None: 1"""
 
 
 def replay_fields(model: str) -> dict[str, tuple[tuple[int, ...], type]]:
@@ -273,12 +281,13 @@ def replay_fields(model: str) -> dict[str, tuple[tuple[int, ...], type]]:
         obs = {"state": ((STATE_DIM["scalar"],), np.float32)}
     fields = {f"{prefix}_{k}": spec for prefix in ("obs", "next_obs") for k, spec in obs.items()}
     fields.update(action=((ACTION_DIM,), np.float32), reward=((), np.float32), done=((), np.bool_),
-                  obstacle_pos=((OBSTACLE_DIM,), np.float32), next_obstacle_pos=((OBSTACLE_DIM,), np.float32))
+                  obstacle_pos=((OBSTACLE_DIM,), np.float32), next_obstacle_pos=((OBSTACLE_DIM,), np.float32),
+                  n_steps=((), np.uint8))
     return fields
 
 
 def replay_memory_bytes(buffer_size: int, model: str) -> int:
-    """Bytes of a full replay buffer (visual: 8,429 per transition; scalar: 261)."""
+    """Bytes of a full replay buffer (visual: 8,430 per transition; scalar: 262)."""
     per_row = sum(math.prod(shape) * np.dtype(dtype).itemsize for shape, dtype in replay_fields(model).values())
     return buffer_size * per_row
 
@@ -305,10 +314,11 @@ class ReplayBuffer:
             return t[f"{prefix}_state"]
         return {"image": t[f"{prefix}_image"], "state": t[f"{prefix}_state"]}
 
-    def add(self, obs: Obs, action, reward, next_obs: Obs, done, obstacle_pos, next_obstacle_pos) -> None:
-        rows = {**self._split("obs", obs), **self._split("next_obs", next_obs), "action": action, "reward": reward,
-                "done": done, "obstacle_pos": obstacle_pos, "next_obstacle_pos": next_obstacle_pos}
+    def add(self, obs: Obs, action, reward, next_obs: Obs, done, obstacle_pos, next_obstacle_pos, n_steps=None) -> None:
         n = len(reward)
+        rows = {**self._split("obs", obs), **self._split("next_obs", next_obs), "action": action, "reward": reward,
+                "done": done, "obstacle_pos": obstacle_pos, "next_obstacle_pos": next_obstacle_pos,
+                "n_steps": np.ones(n, np.uint8) if n_steps is None else n_steps}
         if n > self.capacity:
             raise ValueError(f"cannot add {n} transitions at once to a buffer of {self.capacity}")
         idx = (self.pos + np.arange(n)) % self.capacity
@@ -323,7 +333,7 @@ class ReplayBuffer:
         idx = generator.integers(0, self.size, size=batch_size)
         t = {k: torch.from_numpy(v[idx]).to(device) for k, v in self.data.items()}
         return Batch(self._join("obs", t), t["action"], t["reward"], self._join("next_obs", t), t["done"].float(),
-                     t["obstacle_pos"], t["next_obstacle_pos"])
+                     t["obstacle_pos"], t["next_obstacle_pos"], t["n_steps"])
 
     def save(self, path: Path, step: int) -> None:
         """Write the filled part to ``path`` (an .npz, uncompressed), atomically."""
@@ -342,12 +352,56 @@ class ReplayBuffer:
                 if (model, capacity) != (self.model, self.capacity):
                     raise ValueError(f"it holds a {model} buffer of {capacity}; this run needs {self.model}, {self.capacity}")
                 for k in self.data:
-                    self.data[k][:size] = f[k]
+                    if k == "n_steps" and k not in f:  # saved before n-step returns: all one-step
+                        self.data[k][:size] = 1
+                    else:
+                        self.data[k][:size] = f[k]
         except Exception as e:
             raise ValueError(f"{path}: cannot restore the replay buffer ({e}); delete the file to resume with an "
                              "empty buffer") from e
         self.pos, self.size = pos, size
         return step
+
+
+class NStepReturns:
+    """Turns the one-step transitions of N environments into n-step ones, each exactly once, n - 1 steps late.
+
+    The transition from step t gets R = sum_{k<m} gamma^k r_{t+k}, the observation (and done flag) after step
+    t + m - 1 and ``n_steps`` m, where m = n unless the episode ends first (then m counts the steps to its end).
+    n = 1 passes transitions through unchanged. The last n - 1 steps of a run (or of a segment, on resume) are not
+    stored.
+    """
+
+    def __init__(self, n: int, gamma: float):
+        self.n, self.gamma = n, gamma
+        self.window: collections.deque = collections.deque(maxlen=n)
+
+    def push(self, obs: Obs, action, reward, next_obs: Obs, done, ended, label, next_label) -> tuple | None:
+        """One step of every environment (``ended``: terminated or truncated); returns ``ReplayBuffer.add``'s
+        arguments for the transitions of step t - n + 1, or None while fewer than n steps are held."""
+        self.window.append((obs, action, reward, next_obs, done, ended, label, next_label))
+        if len(self.window) < self.n:
+            return None
+        obs0, action0, _, last_obs, last_done, _, label0, last_label = self.window[0]
+        ret, steps = torch.zeros_like(reward), torch.zeros(len(reward), dtype=torch.uint8)
+        alive = torch.ones(len(reward), dtype=torch.bool)
+        for k, (_, _, r, n_obs, d, e, _, n_label) in enumerate(self.window):
+            ret = ret + alive * self.gamma**k * r
+            steps += alive
+            last_obs = replace_rows(last_obs, n_obs, alive)
+            last_done = torch.where(alive, d, last_done)
+            last_label = torch.where(alive[:, None], n_label, last_label)
+            alive = alive & ~e
+        return obs0, action0, ret, last_obs, last_done, label0, last_label, steps
+
+
+def replace_rows(obs: Obs, final_obs: Obs, rows: torch.Tensor) -> Obs:
+    """``obs`` with the rows ``rows`` (bool) replaced by those of ``final_obs``."""
+    if isinstance(obs, dict):
+        return {k: replace_rows(v, final_obs[k], rows) for k, v in obs.items()}
+    out = obs.clone()
+    out[rows] = final_obs[rows]
+    return out
 
 
 # ------------------------------------------------------------------------------------------------ TD3
@@ -421,10 +475,11 @@ class TD3:
 
     @torch.no_grad()
     def critic_target(self, batch: Batch) -> torch.Tensor:
-        """r + gamma (1 - done) min(Q1', Q2')(s', smoothed pi'(s'))."""
+        """r + gamma^m (1 - done) min(Q1', Q2')(s', smoothed pi'(s')); m = batch.n_steps (1 unless n-step returns)."""
         next_action = smoothed_target_action(self.actor_target(batch.next_obs), self.policy_noise, self.noise_clip)
         q_next = torch.min(self.qf1_target(batch.next_obs, next_action), self.qf2_target(batch.next_obs, next_action))
-        return batch.reward + self.gamma * (1.0 - batch.done) * q_next
+        discount = self.gamma if batch.n_steps is None else self.gamma ** batch.n_steps.to(q_next.dtype)
+        return batch.reward + discount * (1.0 - batch.done) * q_next
 
     def update(self, batch: Batch) -> dict[str, float]:
         self.num_updates += 1
@@ -552,7 +607,7 @@ def export_policy(checkpoint: str | Path, out: str | Path) -> dict[str, Any]:
     if missing:
         raise ValueError(f"{checkpoint}: not a training checkpoint of baselines/td3.py (missing {missing})")
     policy = {k: ckpt[k] for k in POLICY_KEYS if k in ckpt}
-    policy["source"] = str(checkpoint)
+    policy["source"] = ckpt.get("source", str(checkpoint))  # re-exporting a shipped file keeps its origin
     atomic_torch_save(policy, Path(out))
     return policy
 
@@ -725,18 +780,10 @@ def make_envs(args: Args, num_envs: int, seed: int):
                         task_kwargs=dict(num_obstacles=args.num_obstacles))
 
 
-def replace_rows(obs: Obs, final_obs: Obs, rows: torch.Tensor) -> Obs:
-    """``obs`` with the rows that ended replaced by their terminal observation."""
-    if isinstance(obs, dict):
-        return {k: replace_rows(v, final_obs[k], rows) for k, v in obs.items()}
-    out = obs.clone()
-    out[rows] = final_obs[rows]
-    return out
-
-
-def collect_step(envs, obs: Obs, label: torch.Tensor, agent: TD3, buffer: ReplayBuffer, args: Args,
-                 global_step: int, stats: Means) -> tuple[Obs, torch.Tensor]:
-    """One step of every environment, stored in the buffer; returns the next observation and its label."""
+def collect_step(envs, obs: Obs, label: torch.Tensor, agent: TD3, buffer: ReplayBuffer, nstep: NStepReturns,
+                 args: Args, global_step: int, stats: Means) -> tuple[Obs, torch.Tensor]:
+    """One step of every environment, stored in the buffer (through ``nstep``); returns the next observation and its
+    label."""
     if global_step < args.learning_starts:
         action = torch.rand((envs.num_envs, ACTION_DIM)) * 2.0 - 1.0
     else:
@@ -747,7 +794,9 @@ def collect_step(envs, obs: Obs, label: torch.Tensor, agent: TD3, buffer: Replay
     real_next_obs = replace_rows(next_obs, info["final_observation"], ended)
     next_label = torch.where(ended[:, None], final["obstacle_pos"], info["obstacle_pos"])
     done = terminated if args.bootstrap_on_truncation else ended
-    buffer.add(obs, action, reward, real_next_obs, done, label, next_label)
+    transitions = nstep.push(obs, action, reward, real_next_obs, done, ended, label, next_label)
+    if transitions is not None:
+        buffer.add(*transitions)
     for i in ended.nonzero().flatten().tolist():
         stats.add({"train_return": final["episode_return"][i], "train_success": final["success"][i]})
     return next_obs, info["obstacle_pos"]
@@ -764,6 +813,7 @@ def train_loop(args: Args, agent: TD3, buffer: ReplayBuffer, rng: np.random.Gene
     next_log, next_eval, next_ckpt = (next_after(state.global_step, freq)
                                       for freq in (args.log_freq, args.eval_freq, args.checkpoint_freq))
     stats, start, wall0, step0 = Means(), time.time(), state.wall_time, state.global_step
+    nstep = NStepReturns(args.n_step, args.gamma)
 
     def evaluate() -> None:
         policy = functools.partial(agent.act, deterministic=True)
@@ -782,7 +832,7 @@ def train_loop(args: Args, agent: TD3, buffer: ReplayBuffer, rng: np.random.Gene
     obs, info = envs.reset(seed=train_seed)
     label = info["obstacle_pos"]
     while state.global_step < args.total_timesteps:
-        obs, label = collect_step(envs, obs, label, agent, buffer, args, state.global_step, stats)
+        obs, label = collect_step(envs, obs, label, agent, buffer, nstep, args, state.global_step, stats)
         state.global_step += n
         if state.global_step >= args.learning_starts and buffer.size >= args.batch_size:
             state.update_fraction += args.replay_ratio * n

@@ -391,6 +391,10 @@ def test_exported_policies_evaluate_per_seed_and_carry_a_model_card(tmp_path):
     assert "commit `abc123`; test cpu" in card and "0 h 01 min 01 s" in card
     row = result["per_seed"][1]
     assert f"| 1 | {100 * row['success_rate']:.1f} | {100 * row['fail_rate']:.1f} |" in card
+    # a shipped file exported again onto itself (its training checkpoint gone) keeps its card and weights
+    export.main([str(shipped), str(tmp_path / "policies" / "scalar_s1"), "--eval", str(out)])
+    assert (tmp_path / "policies" / "scalar_s1.md").read_text() == card
+    torch.testing.assert_close(td3.load_policy(shipped)(obs), agent.actor(obs))
     with pytest.raises(ValueError, match="no evaluation seed 2"):
         export.eval_row(out, 2, tmp_path / "policies" / "scalar_s2.pt")
     mixed = td3.TD3("visual", hidden_dim=16, feature_dim=8)

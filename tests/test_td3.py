@@ -289,12 +289,74 @@ def test_replay_buffer_stores_uint8_images_and_wraps_around(tmp_path):
 
 
 def test_replay_memory_figures():
-    assert td3.replay_memory_bytes(200_000, "visual") == 200_000 * 8_429  # 1.69 GB: two 4,096-byte images
-    assert td3.replay_memory_bytes(200_000, "scalar") == 200_000 * 261
+    assert td3.replay_memory_bytes(200_000, "visual") == 200_000 * 8_430  # 1.69 GB: two 4,096-byte images
+    assert td3.replay_memory_bytes(200_000, "scalar") == 200_000 * 262
     scalar = td3.ReplayBuffer(3, "scalar")
     scalar.add(*rows("scalar", [1, 2]))
     batch = scalar.sample(4, np.random.default_rng(0))
     assert batch.obs.shape == (4, 26) and batch.next_obs.shape == (4, 26)
+
+
+def test_replay_buffer_reads_files_saved_before_n_step_returns(tmp_path):
+    buffer = td3.ReplayBuffer(4, "scalar")
+    buffer.add(*rows("scalar", [1, 2, 3]))
+    buffer.save(tmp_path / "replay.npz", step=3)
+    with np.load(tmp_path / "replay.npz") as f:
+        old = {k: f[k] for k in f.files if k != "n_steps"}
+    np.savez(tmp_path / "old.npz", **old)
+    restored = td3.ReplayBuffer(4, "scalar")
+    assert restored.load(tmp_path / "old.npz") == 3
+    assert restored.data["n_steps"][:3].tolist() == [1, 1, 1]
+
+
+def step_rows(t, n=2):
+    """One step of ``n`` scalar environments whose values name the step t: obs t, action -t, next obs t + 0.5, reward 10^t."""
+    obs = torch.full((n, 26), float(t))
+    label = torch.full((n, 3), float(t))
+    return obs, torch.full((n, 6), -float(t)), torch.full((n,), 10.0**t), obs + 0.5, label + 0.5
+
+
+def test_n_step_returns_sum_discounted_rewards_and_stop_at_episode_ends():
+    gamma, nstep = 0.5, td3.NStepReturns(3, 0.5)
+    # row 0 terminates at step 1 (done), row 1 is truncated at step 2 (ended, bootstraps: not done)
+    ended = {1: [True, False], 2: [False, True]}
+    done = {1: [True, False]}
+    out = []
+    for t in range(5):
+        obs, action, reward, next_obs, next_label = step_rows(t)
+        e = torch.tensor(ended.get(t, [False, False]))
+        d = torch.tensor(done.get(t, [False, False]))
+        out.append(nstep.push(obs, action, reward, next_obs, d, e, obs[:, :3].clone(), next_label))
+    assert out[0] is None and out[1] is None  # n - 1 steps late
+    for t0, transitions in zip(range(3), out[2:], strict=True):
+        obs, action, ret, next_obs, d, label, next_label, steps = transitions
+        assert obs[:, 0].tolist() == [t0, t0] and action[:, 0].tolist() == [-t0] * 2
+        assert label[:, 0].tolist() == [t0, t0]
+        # the episode of each row's transition t0 ends at its first ended step >= t0, else after 3 steps
+        for row, ends in ((0, [1]), (1, [2])):
+            last = min([e for e in ends if e >= t0] + [t0 + 2])
+            m = last - t0 + 1
+            assert steps[row] == m
+            assert ret[row] == pytest.approx(sum(gamma**k * 10.0 ** (t0 + k) for k in range(m)))
+            assert next_obs[row, 0] == last + 0.5 and next_label[row, 0] == last + 0.5
+            assert d[row] == (row == 0 and last == 1)
+
+
+def test_one_step_returns_pass_transitions_through():
+    obs, action, reward, next_obs, next_label = step_rows(3)
+    d, e = torch.tensor([True, False]), torch.tensor([True, True])
+    out = td3.NStepReturns(1, 0.99).push(obs, action, reward, next_obs, d, e, obs[:, :3], next_label)
+    for got, want in zip(out, (obs, action, reward, next_obs, d, obs[:, :3], next_label, torch.ones(2)), strict=True):
+        assert torch.equal(got.to(want.dtype), want)
+
+
+def test_critic_target_discounts_n_step_returns_by_gamma_to_the_n():
+    agent = tiny_agent("scalar")
+    for net in (agent.qf1_target, agent.qf2_target):
+        net.fc5.weight.data.zero_()
+        net.fc5.bias.data.fill_(2.0)
+    batch = make_batch("scalar")._replace(n_steps=torch.full((32,), 3, dtype=torch.uint8))
+    torch.testing.assert_close(agent.critic_target(batch), batch.reward + 0.99**3 * (1 - batch.done) * 2.0)
 
 
 # ---------------------------------------------------------------------------------------------- evaluation
@@ -318,7 +380,8 @@ def test_collection_stores_terminal_observations_and_done_flags():
         label, stats = info["obstacle_pos"], td3.Means()
         for step in range(3):
             first_label = label.clone()
-            obs, label = td3.collect_step(envs, obs, label, agent, buffer, args, step * 2, stats)
+            obs, label = td3.collect_step(envs, obs, label, agent, buffer, td3.NStepReturns(1, 0.99), args,
+                                          step * 2, stats)
         # the 3rd step truncates both rows: stored next_obs is the terminal one, the returned obs a new episode's
         assert buffer.data["next_obs_state"][4:6, 3].tolist() == [1.0, 1.0]  # t / max_steps at the end
         assert obs["state"][:, 3].tolist() == [0.0, 0.0]
@@ -446,6 +509,20 @@ def test_resume_after_a_kill_continues_from_the_last_checkpoint(tmp_path):
     log = td3.read_log(run_dir / "log.jsonl")
     assert [r["step"] for r in log if r["kind"] == "eval"] == [80, 160, 240, 320]
     assert [r["step"] for r in log if r["kind"] == "train"] == [40, 80, 120, 160, 200, 240, 280, 320]  # 120 written once
+
+
+def test_n_step_run_stores_each_transition_once_but_the_last_n_minus_1_steps(tmp_path):
+    run_dir = tmp_path / "n3"
+    args = loop_args(run_dir, model="scalar", n_step=3, total_timesteps=80, eval_freq=80, eval_episodes=4)
+    summary = td3.main(args, env_fn=env_fn())
+    assert summary["buffer_size"] == 80 - 2 * 4
+    with np.load(run_dir / "replay.npz") as f:
+        # episodes of at most 6 steps: their last two transitions have 1 and 2 steps before the end
+        assert set(f["n_steps"].tolist()) == {1, 2, 3}
+        t, next_t = (np.round(f[k][:, 6] * 6) for k in ("obs_state", "next_obs_state"))  # time step (t / 6)
+        assert np.array_equal(next_t, t + f["n_steps"])  # the observation n_steps later (the terminal one at an end)
+    with pytest.raises(ValueError, match="n-step"):
+        td3.resolve_args(td3.Args(n_step=0))
 
 
 def test_scalar_run_carries_fractional_updates(tmp_path):
