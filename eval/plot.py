@@ -47,6 +47,8 @@ class Args:
     """the band around the mean over runs"""
     x: Literal["step", "wall_time"] = "step"
     """horizontal axis: environment steps, or the training loop's wall time in hours (what a setting buys per hour)"""
+    max_x: float | None = None
+    """drop points past this x (steps, or hours with --x wall_time): compare runs of different lengths at one budget"""
 
 
 def read_log(path: Path) -> list[dict]:
@@ -76,8 +78,10 @@ X_LABELS = {"step": "environment steps", "wall_time": "wall time (hours)"}
 X_SCALE = {"step": 1.0, "wall_time": 1 / 3600}
 
 
-def series(records: list[dict], kind: str, key: str, x: str = "step") -> tuple[np.ndarray, np.ndarray]:
-    rows = sorted((r[x] * X_SCALE[x], r[key]) for r in records if r.get("kind") == kind and r.get(key) is not None)
+def series(records: list[dict], kind: str, key: str, x: str = "step",
+           max_x: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    rows = sorted((r[x] * X_SCALE[x], r[key]) for r in records if r.get("kind") == kind and r.get(key) is not None
+                  and (max_x is None or r[x] * X_SCALE[x] <= max_x))
     if not rows:
         return np.zeros(0), np.zeros(0)
     steps, values = (np.array(x, dtype=np.float64) for x in zip(*rows, strict=True))
@@ -110,7 +114,7 @@ def baseline(path: Path | None, key: str, scale: float) -> tuple[float, float] |
 
 def draw_panel(ax, groups: dict[str, list[list[dict]]], key: str, title: str, scale: float, args: Args) -> None:
     for label, logs in sorted(groups.items()):
-        agg = aggregate([(s, v * scale) for s, v in (series(log, "eval", key, args.x) for log in logs)], args.band)
+        agg = aggregate([(s, v * scale) for s, v in (series(log, "eval", key, args.x, args.max_x) for log in logs)], args.band)
         if agg is None:
             continue
         grid, mean, low, high = agg
@@ -159,7 +163,7 @@ def main(args: Args) -> list[Path]:
     fig, ax = plt.subplots(figsize=(6, 4))
     drawn = False
     for label, logs in sorted(groups.items()):
-        agg = aggregate([series(log, "train", "aux_loss", args.x) for log in logs], args.band)
+        agg = aggregate([series(log, "train", "aux_loss", args.x, args.max_x) for log in logs], args.band)
         if agg is None:
             continue
         grid, mean, low, high = agg

@@ -355,6 +355,7 @@ def test_plot_aggregates_runs_and_writes_the_figures(tmp_path):
         plot.main(plot.Args(runs=runs, out=out, labels=["a"]))
     timed = [{"kind": "eval", "step": 100, "wall_time": 1800.0, "success_rate": 0.5}]
     assert [a.tolist() for a in plot.series(timed, "eval", "success_rate", "wall_time")] == [[0.5], [0.5]]  # hours
+    assert [a.tolist() for a in plot.series(timed, "eval", "success_rate", "wall_time", max_x=0.25)] == [[], []]
 
 
 # ---------------------------------------------------------------------------------------------- shipped policies
@@ -438,3 +439,28 @@ def test_git_commit_names_the_code_and_says_when_it_was_edited(tmp_path):
     assert git_commit(tmp_path) == head
     (tmp_path / "f.py").write_text("x = 2\n")
     assert git_commit(tmp_path) == head + "+dirty"
+
+
+def test_compare_pairs_episodes_by_seed(tmp_path):
+    """eval/compare.py pairs two evaluations on the episodes both played and profiles how each one's episodes end."""
+    compare = load_script("compare")
+
+    def result(outcomes):  # seed -> (success, collision or None, length)
+        records = [{"seed": seed, "success": ok, "fail": hit is not None, "collision": hit, "length": length}
+                   for seed, (ok, hit, length) in outcomes.items()]
+        return {"per_seed": [{"records": records}]}
+
+    a = {1: (True, None, 40), 2: (False, "obstacle", 20), 3: (False, "obstacle", 30), 4: (True, None, 50)}
+    b = {2: (True, None, 45), 3: (False, None, 250), 4: (True, None, 44), 5: (True, None, 41)}
+    for name, outcomes in (("a", a), ("b", b)):
+        (tmp_path / f"{name}.json").write_text(json.dumps(result(outcomes)))
+    out = compare.main(compare.Args(results=[tmp_path / "a.json", tmp_path / "b.json"], json_path=tmp_path / "c.json"))
+    assert out["profiles"][str(tmp_path / "a.json")] == {
+        "episodes": 4, "outcomes": {"collision_obstacle": 2, "success": 2},
+        "median_length_collision_obstacle": 25.0, "median_length_success": 45.0}
+    assert out["profiles"][str(tmp_path / "b.json")]["outcomes"] == {"success": 3, "timeout": 1}
+    pair = out["pairs"][0]
+    assert (pair["shared_episodes"], pair["both"], pair["first_only"], pair["second_only"], pair["neither"]) == (3, 1, 0, 1, 1)
+    assert json.loads((tmp_path / "c.json").read_text()) == out
+    with pytest.raises(ValueError, match="not an eval/evaluate.py result"):
+        compare.episodes(tmp_path / "c.json")

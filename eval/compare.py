@@ -1,0 +1,89 @@
+"""Compare policies episode by episode from eval/evaluate.py JSON files: where each one fails, and which episodes
+each one solves that another does not.
+
+    python eval/compare.py eval/results/visual.json eval/results/scalar.json eval/results/naive.json
+
+Every evaluation plays the same episodes for the same evaluation seed (episode seed 10^9 + 100,000 s + k), so two
+files that share seeds can be paired episode by episode. Prints, per file, how its episodes ended and the median
+length of its obstacle collisions and of its successes (when in an episode they happen); then, for each pair,
+on the episodes both played: solved by both, by the first only, by the second only. ``--json`` writes the same.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+import tyro
+
+
+@dataclass
+class Args:
+    results: tyro.conf.Positional[list[Path]]
+    """eval/evaluate.py JSON files (with per-episode records)"""
+    json_path: Annotated[Path | None, tyro.conf.arg(name="json")] = None
+    """also write the comparison here"""
+
+
+def episodes(path: Path) -> dict[int, dict[str, Any]]:
+    """Episode seed -> record, over all evaluation seeds of one file."""
+    result = json.loads(path.read_text())
+    if "per_seed" not in result:
+        raise ValueError(f"{path} is not an eval/evaluate.py result (no per_seed records)")
+    return {r["seed"]: r for row in result["per_seed"] for r in row["records"]}
+
+
+def outcome(record: dict[str, Any]) -> str:
+    if record["success"]:
+        return "success"
+    return f"collision_{record['collision']}" if record["fail"] else "timeout"
+
+
+def profile(records: dict[int, dict[str, Any]]) -> dict[str, Any]:
+    """Outcome counts and the median length of obstacle collisions and of successes."""
+    counts: dict[str, int] = {}
+    for r in records.values():
+        counts[outcome(r)] = counts.get(outcome(r), 0) + 1
+
+    def median_length(kind: str) -> float | None:
+        lengths = [r["length"] for r in records.values() if outcome(r) == kind]
+        return float(np.median(lengths)) if lengths else None
+
+    return {"episodes": len(records), "outcomes": dict(sorted(counts.items())),
+            "median_length_collision_obstacle": median_length("collision_obstacle"),
+            "median_length_success": median_length("success")}
+
+
+def paired(a: dict[int, dict[str, Any]], b: dict[int, dict[str, Any]]) -> dict[str, int]:
+    """Successes on the episodes both files played."""
+    shared = sorted(a.keys() & b.keys())
+    return {"shared_episodes": len(shared),
+            "both": sum(a[s]["success"] and b[s]["success"] for s in shared),
+            "first_only": sum(a[s]["success"] and not b[s]["success"] for s in shared),
+            "second_only": sum(b[s]["success"] and not a[s]["success"] for s in shared),
+            "neither": sum(not a[s]["success"] and not b[s]["success"] for s in shared)}
+
+
+def main(args: Args) -> dict[str, Any]:
+    if not args.results:
+        raise ValueError("pass at least one eval/evaluate.py JSON file")
+    data = {str(p): episodes(p) for p in args.results}
+    out = {"profiles": {name: profile(recs) for name, recs in data.items()},
+           "pairs": [{"first": a, "second": b, **paired(data[a], data[b])} for a, b in itertools.combinations(data, 2)]}
+    for name, p in out["profiles"].items():
+        print(f"{name}: {p['episodes']} episodes, {p['outcomes']}; median length of obstacle collisions "
+              f"{p['median_length_collision_obstacle']}, of successes {p['median_length_success']}")
+    for pair in out["pairs"]:
+        print(f"{pair['first']} vs {pair['second']}: {pair['shared_episodes']} shared episodes, solved by both "
+              f"{pair['both']}, first only {pair['first_only']}, second only {pair['second_only']}")
+    if args.json_path is not None:
+        args.json_path.write_text(json.dumps(out, indent=1) + "\n")
+    return out
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
