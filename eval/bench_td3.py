@@ -5,7 +5,8 @@
 Measures in one run: (1) collection with the actor in the loop (25 environments in 2 CPU worker
 processes, as `baselines/td3.py` defaults), per model; (2) gradient updates/s of the full TD3 step
 (auxiliary steps + critic update, actor and targets every 2nd) at batch 128 from a filled buffer, per
-model; (3) from those, the share of a training second spent in the learner at replay ratio 0.04.
+model; (3) from those, the share of a training second spent in the learner at replay ratio 0.04; (4) updates/s
+at each of ``--batch-sizes`` (what a larger batch costs per update: the input to "what it buys per hour").
 Collection and updates run one after the other in the training loop, so
 time per 25 transitions = 25 / collection rate + 1 / update rate.
 """
@@ -75,6 +76,8 @@ def main():
     parser.add_argument("--updates", type=int, default=100, help="timed gradient updates per model")
     parser.add_argument("--num-envs", type=int, default=25)
     parser.add_argument("--num-workers", type=int, default=2)
+    parser.add_argument("--batch-sizes", type=int, nargs="*", default=[256, 512],
+                        help="further batch sizes whose update rate is measured (beside 128)")
     parser.add_argument("--json", type=Path, default=ROOT / "eval" / "results" / "bench_td3.json")
     args = parser.parse_args()
     out = {"command": " ".join(sys.argv), "torch_threads": torch.get_num_threads(), "models": {}}
@@ -87,7 +90,10 @@ def main():
             "updates_per_s_batch128": round(updates, 1),
             "training_steps_per_s_at_replay_ratio_0.04": round(25 / seconds_per_25, 1),
             "learner_share_at_replay_ratio_0.04": round((1 / updates) / seconds_per_25, 3),
+            "updates_per_s_by_batch": {128: round(updates, 1)},
         }
+        for batch in args.batch_sizes:
+            row["updates_per_s_by_batch"][batch] = round(update_rate(model, batch, max(args.updates * 128 // batch, 10)), 1)
         out["models"][model] = row
         print(model, row, flush=True)
     args.json.parent.mkdir(parents=True, exist_ok=True)
