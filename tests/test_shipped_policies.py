@@ -44,4 +44,6 @@ def test_shipped_policy_is_small_documented_and_replays_its_evaluation(path):
     for ours, recorded in zip(replay["records"], row["records"][:REPLAYED_EPISODES], strict=True):
         assert (ours["seed"], ours["success"], ours["fail"], ours["length"]) == (
             recorded["seed"], recorded["success"], recorded["fail"], recorded["length"])
-        assert ours["return"] == pytest.approx(recorded["return"], abs=1e-3)
+        # The evaluation ran 25 environments per batch, this replay one: the CPU kernels round differently per
+        # batch size, and the last digits drift over a long episode (seen: -414.44 against -414.72 over 250 steps).
+        assert ours["return"] == pytest.approx(recorded["return"], rel=5e-3, abs=1e-3)
