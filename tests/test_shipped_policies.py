@@ -30,13 +30,15 @@ def test_shipped_policy_is_small_documented_and_replays_its_evaluation(path):
     card = path.with_suffix(".md").read_text()
     assert "python baselines/td3.py" in card and "## Evaluation" in card
     policy = load_any_policy(str(path))
-    rows = [r for result in (REPO / "eval" / "results").glob("*.json")
-            for r in json.loads(result.read_text()).get("per_seed", []) if Path(r.get("policy", "")).name == path.name]
+    rows = [(result, r) for result in map(json.loads, map(Path.read_text, (REPO / "eval" / "results").glob("*.json")))
+            for r in result.get("per_seed", []) if Path(r.get("policy", "")).name == path.name]
     assert len(rows) == 1, f"{path.name} should have exactly one evaluation in eval/results/*.json"
-    row = rows[0]
+    result, row = rows[0]
     assert f"| {row['episodes']} | {100 * row['success_rate']:.1f} |" in card  # the card quotes that evaluation
 
-    envs = make_vec_env(1, policy.model, seed=row["first_episode_seed"], num_workers=0)
+    # as many environments as the evaluation had: the policy then sees the same batches, and the CPU kernels (whose
+    # rounding depends on the batch size) give the same actions to the last digit
+    envs = make_vec_env(result["num_envs"], policy.model, seed=row["first_episode_seed"], num_workers=0)
     try:
         replay = evaluate(policy, envs, REPLAYED_EPISODES, seed=row["first_episode_seed"])
     finally:
@@ -44,6 +46,4 @@ def test_shipped_policy_is_small_documented_and_replays_its_evaluation(path):
     for ours, recorded in zip(replay["records"], row["records"][:REPLAYED_EPISODES], strict=True):
         assert (ours["seed"], ours["success"], ours["fail"], ours["length"]) == (
             recorded["seed"], recorded["success"], recorded["fail"], recorded["length"])
-        # The evaluation ran 25 environments per batch, this replay one: the CPU kernels round differently per
-        # batch size, and the last digits drift over a long episode (seen: -414.44 against -414.72 over 250 steps).
-        assert ours["return"] == pytest.approx(recorded["return"], rel=5e-3, abs=1e-3)
+        assert ours["return"] == pytest.approx(recorded["return"], abs=1e-3)
