@@ -60,7 +60,8 @@ import tyro
 from tqdm import tqdm
 
 STATE_DIM = {"visual": 23, "scalar": 26}
-"""State-vector length: 23 values beside the image (visual); 26 with the obstacle position first (scalar)."""
+"""State-vector length: 23 values beside the image (visual); 26 with the obstacle position first (scalar). A copy of
+ms_visavoid.wrappers.STATE_DIM, so that this file loads without ManiSkill; tests/test_td3_smoke.py checks they agree."""
 IMAGE_SHAPE = (1, 64, 64)
 ACTION_DIM = 6
 OBSTACLE_DIM = 3

@@ -5,7 +5,8 @@ each one solves that another does not.
 
 Every evaluation plays the same episodes for the same evaluation seed (episode seed 10^9 + 100,000 s + k), so two
 files that share seeds can be paired episode by episode. Prints, per file, how its episodes ended and the median
-length of its obstacle collisions and of its successes (when in an episode they happen); then, for each pair,
+length of its obstacle collisions and of its successes (when in an episode they happen) and, for a policy that
+estimates the obstacle, how far off its estimate was for each outcome; then, for each pair,
 on the episodes both played: solved by both, by the first only, by the second only. ``--json`` writes the same.
 """
 
@@ -44,7 +45,8 @@ def outcome(record: dict[str, Any]) -> str:
 
 
 def profile(records: dict[int, dict[str, Any]]) -> dict[str, Any]:
-    """Outcome counts and the median length of obstacle collisions and of successes."""
+    """Outcome counts and the median length of obstacle collisions and of successes; for a policy with an obstacle
+    estimate, its mean error (m) for each outcome."""
     counts: dict[str, int] = {}
     for r in records.values():
         counts[outcome(r)] = counts.get(outcome(r), 0) + 1
@@ -53,9 +55,14 @@ def profile(records: dict[int, dict[str, Any]]) -> dict[str, Any]:
         lengths = [r["length"] for r in records.values() if outcome(r) == kind]
         return float(np.median(lengths)) if lengths else None
 
-    return {"episodes": len(records), "outcomes": dict(sorted(counts.items())),
-            "median_length_collision_obstacle": median_length("collision_obstacle"),
-            "median_length_success": median_length("success")}
+    out = {"episodes": len(records), "outcomes": dict(sorted(counts.items())),
+           "median_length_collision_obstacle": median_length("collision_obstacle"),
+           "median_length_success": median_length("success")}
+    if all("obstacle_error" in r for r in records.values()):
+        out["mean_obstacle_error_by_outcome"] = {
+            kind: float(np.mean([r["obstacle_error"] for r in records.values() if outcome(r) == kind]))
+            for kind in out["outcomes"]}
+    return out
 
 
 def paired(a: dict[int, dict[str, Any]], b: dict[int, dict[str, Any]]) -> dict[str, int]:
@@ -77,6 +84,9 @@ def main(args: Args) -> dict[str, Any]:
     for name, p in out["profiles"].items():
         print(f"{name}: {p['episodes']} episodes, {p['outcomes']}; median length of obstacle collisions "
               f"{p['median_length_collision_obstacle']}, of successes {p['median_length_success']}")
+        if "mean_obstacle_error_by_outcome" in p:
+            print("  obstacle estimate off by (cm): " + ", ".join(
+                f"{kind} {100 * e:.1f}" for kind, e in p["mean_obstacle_error_by_outcome"].items()))
     for pair in out["pairs"]:
         print(f"{pair['first']} vs {pair['second']}: {pair['shared_episodes']} shared episodes, solved by both "
               f"{pair['both']}, first only {pair['first_only']}, second only {pair['second_only']}")

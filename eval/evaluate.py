@@ -103,11 +103,18 @@ def markdown(result: dict[str, Any]) -> str:
             fmt(result["episode_length"]["mean"], result["episode_length"]["std"])]
     theirs = [f"{ref['label']} (dissertation, 5 seeds)", *(fmt(*ref[k]) for k in ("success_rate", "episodic_reward",
                                                                                     "episode_length"))]
+    estimate = ""
+    if "obstacle_error" in result:
+        error = result["obstacle_error"]
+        estimate = (f"The actor's obstacle estimate is off by {fmt(100 * error['mean'], 100 * error['std'], 1)} cm "
+                    "(the distance to the sphere's centre, averaged over each episode's steps and then over episodes; "
+                    "the sphere's radius is 7.5 cm). ")
     lines = ["| policy | success rate (%) | episodic reward | episode length |", "|---|---|---|---|",
              "| " + " | ".join(ours) + " |", "| " + " | ".join(theirs) + " |", "",
              f"Mean ± std over seeds (ddof=0). Failure rate {rate('fail_rate')} % (collisions with the obstacle "
              f"{rate('collision_obstacle_rate')}, floor or walls {rate('collision_workspace_rate')}, itself "
              f"{rate('collision_self_rate')}), timeout rate {rate('timeout_rate')} %. "
+             + estimate +
              f"Commit `{result['git_commit']}`; `{result['command']}`."]
     return "\n".join(lines) + "\n"
 
@@ -156,13 +163,16 @@ def run(args: Args, argv: list[str] | None = None) -> dict[str, Any]:
             if args.print_episodes:
                 for r in result["records"]:
                     outcome = "success" if r["success"] else f"hit {r['collision']}" if r["fail"] else "timeout"
+                    error = f", obstacle estimate off by {100 * r['obstacle_error']:.1f} cm" if "obstacle_error" in r else ""
                     print(f"  episode {r['episode']:4d} (seed {r['seed']}): {outcome:13s} return {r['return']:8.2f}, "
-                          f"length {r['length']:3d}")
+                          f"length {r['length']:3d}{error}")
             print(f"seed {seed}: success {result['success_rate']:.1%}, fail {result['fail_rate']:.1%} (obstacle "
                   f"{result['collision_obstacle_rate']:.1%}, workspace {result['collision_workspace_rate']:.1%}, self "
                   f"{result['collision_self_rate']:.1%}), "
                   f"timeout {result['timeout_rate']:.1%}, return {result['episodic_reward']:.2f}, "
-                  f"length {result['episode_length']:.2f} ({time.time() - t_seed:.1f} s)")
+                  f"length {result['episode_length']:.2f}"
+                  + (f", obstacle estimate off by {100 * result['obstacle_error']:.1f} cm" if "obstacle_error" in result
+                     else "") + f" ({time.time() - t_seed:.1f} s)")
     finally:
         envs.close()
         if recorder is not None:
@@ -171,6 +181,8 @@ def run(args: Args, argv: list[str] | None = None) -> dict[str, Any]:
     out = {
         "policy": args.policy, "model": model, "seeds": list(args.seeds), "episodes_per_seed": args.episodes,
         **{k: mean_std([s[k] for s in per_seed]) for k in METRICS},
+        **({"obstacle_error": mean_std([s["obstacle_error"] for s in per_seed])}
+           if all("obstacle_error" in s for s in per_seed) else {}),
         "per_seed": per_seed,
         "reference": reference_key(args.policy, model),
         "dissertation": DISSERTATION[reference_key(args.policy, model)],

@@ -72,15 +72,19 @@ def collision_kind(final_info: dict[str, Any], i: int) -> str | None:
 def summarize(records: list[dict[str, Any]]) -> dict[str, float]:
     """Rates (fractions in [0, 1]) and means of a list of episode records, with the std where useful.
 
-    ``collision_{kind}_rate``: episodes that ended in that kind of collision (an obstacle contact first).
+    ``collision_{kind}_rate``: episodes that ended in that kind of collision (an obstacle contact first);
+    ``obstacle_error``: the mean of the records' ``obstacle_error`` (m), where every record has one.
     """
     success, fail, timeout, ret, length = (np.array([r[k] for r in records], dtype=np.float64)
                                            for k in ("success", "fail", "timeout", "return", "length"))
     collisions = {f"collision_{kind}_rate": float(np.mean([r.get("collision") == kind for r in records]))
                   for kind in COLLISION_KINDS}
-    return {"success_rate": float(success.mean()), "fail_rate": float(fail.mean()), "timeout_rate": float(timeout.mean()),
-            **collisions, "episodic_reward": float(ret.mean()), "episodic_reward_std": float(ret.std()),
-            "episode_length": float(length.mean()), "episode_length_std": float(length.std()), "episodes": len(records)}
+    out = {"success_rate": float(success.mean()), "fail_rate": float(fail.mean()), "timeout_rate": float(timeout.mean()),
+           **collisions, "episodic_reward": float(ret.mean()), "episodic_reward_std": float(ret.std()),
+           "episode_length": float(length.mean()), "episode_length_std": float(length.std()), "episodes": len(records)}
+    if all("obstacle_error" in r for r in records):
+        out["obstacle_error"] = float(np.mean([r["obstacle_error"] for r in records]))
+    return out
 
 
 @torch.no_grad()
@@ -89,7 +93,9 @@ def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed
 
     Returns ``summarize``'s aggregates plus ``records``: one dict per episode, in seed order, with ``episode``
     (0-based index), ``seed``, ``success``, ``fail``, ``timeout`` (truncated without success or failure),
-    ``return`` and ``length``. The policy should be deterministic (no exploration noise).
+    ``collision``, ``return`` and ``length``; for a policy with ``predict_obstacle``, also ``obstacle_error``: the
+    mean over the episode's steps of the distance (m) between its estimate and the obstacle's centre. The policy
+    should be deterministic (no exploration noise).
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
@@ -97,6 +103,7 @@ def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed
     quota = episode_quotas(episodes, n)
     counted = np.zeros(n, dtype=np.int64)
     returns, lengths = torch.zeros(n, dtype=torch.float64), torch.zeros(n, dtype=torch.int64)
+    obstacle_errors = torch.zeros(n, dtype=torch.float64)
     records: list[dict[str, Any] | None] = [None] * episodes
     predict = getattr(policy, "predict_obstacle", None)
     rows = np.arange(n)
@@ -109,13 +116,16 @@ def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed
             episode = np.where(counted < quota, rows + counted * n, -1)
             recorded = recorder.select(episode) if recorder is not None else None
             action = policy(obs)
-            prediction = predict(obs) if recorded is not None and recorded.any() and predict is not None else None
+            prediction = predict(obs) if predict is not None else None
             obs, reward, terminated, truncated, info = envs.step(action)
             returns += reward.cpu().double()
             lengths += 1
             terminated, truncated = terminated.cpu().bool(), truncated.cpu().bool()
             ended = (terminated | truncated).numpy()
             final = info["final_info"]
+            scored = prediction is not None and "obstacle_pos" in final
+            if scored:  # the obstacle does not move within an episode: the step's own is the one seen
+                obstacle_errors += torch.linalg.norm(prediction.cpu() - final["obstacle_pos"].cpu(), dim=-1).double()
             if recorded is not None and recorded.any():
                 recorder.record_step(recorded, episode, info["final_observation"], action, reward, final, prediction,
                                      {"terminated": terminated, "truncated": truncated})
@@ -127,9 +137,11 @@ def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed
                               "timeout": bool(truncated[i] & ~terminated[i]),
                               "collision": collision_kind(final, i),
                               "return": float(returns[i]), "length": int(lengths[i])}
+                if scored:
+                    records[j]["obstacle_error"] = float(obstacle_errors[i] / lengths[i])
                 counted[i] += 1
             done = torch.from_numpy(ended)
-            returns[done], lengths[done] = 0.0, 0
+            returns[done], lengths[done], obstacle_errors[done] = 0.0, 0, 0.0
     finally:
         if recorder is not None:
             recorder.end()

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import signal
 from typing import Any
 
 import gymnasium as gym
@@ -172,6 +173,9 @@ class EnvGroup:
 
 
 def _worker(conn, model: str, n: int, task_kwargs: dict | None, threads: int):
+    # Ctrl-C reaches the whole process group; the parent handles it and closes the workers, so a worker ignores it
+    # rather than print a KeyboardInterrupt traceback of its own.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     torch.set_num_threads(threads)
     try:
         group = EnvGroup(model, n, task_kwargs, "physx_cpu")
@@ -180,7 +184,11 @@ def _worker(conn, model: str, n: int, task_kwargs: dict | None, threads: int):
         conn.send(("error", f"{type(e).__name__}: {e}"))
         return
     while True:
-        cmd, arg = conn.recv()
+        try:
+            cmd, arg = conn.recv()
+        except (EOFError, ConnectionError):  # the parent is gone (killed): nothing to report to, exit quietly
+            group.close()
+            return
         try:
             if cmd == "step":
                 out = group.step(torch.from_numpy(arg))

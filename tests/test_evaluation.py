@@ -148,6 +148,23 @@ def test_naive_evaluation_is_deterministic_and_independent_of_batch_and_model(vi
         single.close()
 
 
+class OffsetEstimate(NaivePolicy):
+    """The naive policy (scalar) with an obstacle estimate 3 cm off the true centre, which its observation holds."""
+
+    def predict_obstacle(self, obs):
+        return obs[:, 0:3] + torch.tensor([0.0, 0.03, 0.0])
+
+
+def test_obstacle_estimate_error_is_recorded_per_episode(scalar_envs):
+    plain = evaluate(NaivePolicy("scalar"), scalar_envs, 3, seed=0)
+    estimated = evaluate(OffsetEstimate("scalar"), scalar_envs, 3, seed=0)
+    assert "obstacle_error" not in plain and all("obstacle_error" not in r for r in plain["records"])
+    assert [r["obstacle_error"] for r in estimated["records"]] == pytest.approx([0.03] * 3, abs=1e-5)
+    assert estimated["obstacle_error"] == pytest.approx(0.03, abs=1e-5)
+    # the estimate changes nothing else
+    assert [{k: v for k, v in r.items() if k != "obstacle_error"} for r in estimated["records"]] == plain["records"]
+
+
 def test_random_evaluation_is_deterministic_per_seed(scalar_envs):
     a = evaluate(load_any_policy("random", 3, model="scalar"), scalar_envs, 2, seed=0)
     b = evaluate(load_any_policy("random", 3, model="scalar"), scalar_envs, 2, seed=0)
@@ -382,8 +399,11 @@ def test_exported_policies_evaluate_per_seed_and_carry_a_model_card(tmp_path):
     template = str(tmp_path / "policies" / "scalar_s{seed}.pt")
     out = tmp_path / "scalar.json"
     result = cli.main(["--policy", template, "--episodes", "1", "--seeds", "0", "1", "--num-envs", "1", "--num-workers",
-                       "0", "--json", str(out)])
+                       "0", "--json", str(out), "--md", str(tmp_path / "scalar.md")])
     assert result["model"] == "scalar" and result["reference"] == "scalar"
+    # the scalar model's "estimate" is the obstacle position its observation holds: off by nothing
+    assert result["obstacle_error"] == {"mean": 0.0, "std": 0.0}
+    assert "The actor's obstacle estimate is off by 0.0 ± 0.0 cm" in (tmp_path / "scalar.md").read_text()
     assert [r["policy"] for r in result["per_seed"]] == [template.format(seed=s) for s in (0, 1)]
 
     export.main([str(tmp_path / "c1.pt"), str(tmp_path / "policies" / "scalar_s1"), "--eval", str(out)])
@@ -462,5 +482,12 @@ def test_compare_pairs_episodes_by_seed(tmp_path):
     pair = out["pairs"][0]
     assert (pair["shared_episodes"], pair["both"], pair["first_only"], pair["second_only"], pair["neither"]) == (3, 1, 0, 1, 1)
     assert json.loads((tmp_path / "c.json").read_text()) == out
+    # with obstacle estimates: their mean error for each outcome
+    estimated = result(a)
+    for record, error in zip(estimated["per_seed"][0]["records"], (0.01, 0.10, 0.20, 0.03), strict=True):
+        record["obstacle_error"] = error
+    (tmp_path / "e.json").write_text(json.dumps(estimated))
+    errors = compare.main(compare.Args(results=[tmp_path / "e.json"]))["profiles"][str(tmp_path / "e.json")]
+    assert errors["mean_obstacle_error_by_outcome"] == pytest.approx({"collision_obstacle": 0.15, "success": 0.02})
     with pytest.raises(ValueError, match="not an eval/evaluate.py result"):
         compare.episodes(tmp_path / "c.json")

@@ -33,3 +33,10 @@ def test_visual_smoke_run_checkpoints_resumes_and_evaluates(tmp_path):
     policy = td3.load_policy(run / "best.pt")
     obs = {"image": torch.zeros(3, 1, 64, 64, dtype=torch.uint8), "state": torch.zeros(3, 23)}
     assert policy(obs).shape == (3, 6) and policy.predict_obstacle(obs).shape == (3, 3)
+
+
+def test_td3_layout_constants_match_the_observation_wrapper():
+    """td3.py keeps its own copy of the observation layout (it loads without ManiSkill); the copy must agree."""
+    from ms_visavoid.wrappers import STATE_DIM
+
+    assert td3.STATE_DIM == STATE_DIM

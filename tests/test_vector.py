@@ -1,5 +1,10 @@
 """VisAvoidVecEnv: batched, auto-resetting, the same from worker processes as in-process."""
 
+import os
+import subprocess
+import sys
+import time
+
 import pytest
 import torch
 
@@ -60,3 +65,40 @@ def test_worker_errors_are_reported():
     with pytest.raises(ValueError, match="NaN"):
         envs.step(torch.full((2, 6), float("nan")))
     envs.close()
+
+
+def test_workers_exit_quietly_when_the_parent_is_killed():
+    """A killed training run (SIGKILL: no clean-up runs) leaves no worker behind and no worker traceback."""
+    script = (
+        "import sys\n"
+        "from ms_visavoid.vector import make_vec_env\n"
+        "if __name__ == '__main__':\n"
+        "    envs = make_vec_env(2, 'scalar', num_workers=2)\n"
+        "    envs.reset(seed=0)\n"
+        "    print(*[proc.pid for _, proc, _ in envs.workers], flush=True)\n"
+        "    sys.stdin.read()\n"
+    )
+    parent = subprocess.Popen([sys.executable, "-c", script], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True)
+    pids = [int(p) for p in parent.stdout.readline().split()]
+    assert len(pids) == 2, parent.stderr.read()
+    parent.kill()
+    parent.wait(timeout=30)
+    deadline = time.monotonic() + 30
+    while any(_alive(pid) for pid in pids) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(_alive(pid) for pid in pids), "a worker outlived its parent"
+    stderr = parent.stderr.read()  # EOF once the workers, which share the pipe, are gone
+    assert "Traceback" not in stderr, stderr
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:
+        with open(f"/proc/{pid}/stat") as f:  # a zombie (exited, not yet reaped) counts as gone
+            return f.read().rsplit(") ", 1)[-1][0] != "Z"
+    except FileNotFoundError:
+        return False
