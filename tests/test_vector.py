@@ -1,6 +1,7 @@
 """VisAvoidVecEnv: batched, auto-resetting, the same from worker processes as in-process."""
 
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -102,3 +103,17 @@ def _alive(pid: int) -> bool:
             return f.read().rsplit(") ", 1)[-1][0] != "Z"
     except FileNotFoundError:
         return False
+
+
+def test_workers_ignore_ctrl_c_and_keep_serving():
+    """Ctrl-C in a terminal reaches every process of the group: the workers leave it to the parent."""
+    envs = make_vec_env(2, "scalar", num_workers=2)
+    try:
+        envs.reset(seed=0)
+        for _, proc, _ in envs.workers:
+            os.kill(proc.pid, signal.SIGINT)
+        time.sleep(0.5)
+        obs, *_ = envs.step(torch.zeros(2, 6))
+        assert obs.shape == (2, 26) and all(proc.is_alive() for _, proc, _ in envs.workers)
+    finally:
+        envs.close()
