@@ -40,7 +40,6 @@ from __future__ import annotations
 import collections
 import copy
 import dataclasses
-import functools
 import json
 import math
 import os
@@ -524,7 +523,8 @@ class TD3:
 
 # ------------------------------------------------------------------------------------------------ evaluation
 def evaluate_policy(policy_fn: Callable[[Obs], torch.Tensor], envs: Any, episodes: int, seed: int | None = None) -> dict:
-    """Play exactly ``episodes`` episodes with ``policy_fn`` (obs -> actions (N, 6)), each counted once.
+    """Play exactly ``episodes`` episodes with ``policy_fn`` (obs -> actions (N, 6); a ``Policy`` also scores its
+    obstacle estimate: ``obstacle_error``), each counted once.
 
     The one evaluation path of the project, ``ms_visavoid.evaluation.evaluate``: row i of the ``n`` environments
     counts its first ceil((episodes - i) / n) episodes, which with ms_visavoid.vector's seeding are exactly the
@@ -536,8 +536,8 @@ def evaluate_policy(policy_fn: Callable[[Obs], torch.Tensor], envs: Any, episode
     result = evaluate(policy_fn, envs, episodes, seed=seed)
     keys = ("success_rate", "episodic_reward", "episodic_reward_std", "episode_length", "fail_rate", "timeout_rate",
             "collision_obstacle_rate", "collision_workspace_rate", "collision_self_rate",
-            "episodes")
-    return {k: result[k] for k in keys}
+            "episodes", "obstacle_error", "obstacle_pixels", "obstacle_hidden")
+    return {k: result[k] for k in keys if k in result}
 
 
 # ------------------------------------------------------------------------------------------------ checkpoints
@@ -566,10 +566,11 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
 
 
 class Policy:
-    """The deterministic actor of a checkpoint, for inference outside training."""
+    """An actor's deterministic actions and obstacle estimate, without gradients (a loaded checkpoint's, or the
+    training actor's in the in-training evaluation)."""
 
     def __init__(self, actor: Actor, device: torch.device | str = "cpu"):
-        self.actor, self.device, self.model = actor.eval(), torch.device(device), actor.model
+        self.actor, self.device, self.model = actor, torch.device(device), actor.model
 
     @torch.no_grad()
     def __call__(self, obs: Any) -> torch.Tensor:
@@ -589,7 +590,7 @@ def load_policy(path: str | Path, device: torch.device | str = "cpu") -> Policy:
     except (KeyError, TypeError, ValueError, RuntimeError) as e:
         raise ValueError(f"{path}: the actor cannot be rebuilt from this checkpoint ({type(e).__name__}: {e}); "
                          "it was written by an incompatible version of baselines/td3.py: train again.") from e
-    return Policy(actor.to(device), device)
+    return Policy(actor.eval().to(device), device)
 
 
 POLICY_KEYS = ("format", "args", "model", "net_kwargs", "actor", "global_step", "wall_time", "num_updates",
@@ -817,8 +818,8 @@ def train_loop(args: Args, agent: TD3, buffer: ReplayBuffer, rng: np.random.Gene
     nstep = NStepReturns(args.n_step, args.gamma)
 
     def evaluate() -> None:
-        policy = functools.partial(agent.act, deterministic=True)
-        result = evaluate_policy(policy, eval_envs, args.eval_episodes, seed=args.seed + args.eval_seed_offset)
+        result = evaluate_policy(Policy(agent.actor, agent.device), eval_envs, args.eval_episodes,
+                                 seed=args.seed + args.eval_seed_offset)
         record = {"kind": "eval", "step": state.global_step, "wall_time": state.wall_time, "time": time.time(), **result}
         state.eval_history.append(record)
         state.last_eval_step = state.global_step

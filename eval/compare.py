@@ -6,7 +6,8 @@ each one solves that another does not.
 Every evaluation plays the same episodes for the same evaluation seed (episode seed 10^9 + 100,000 s + k), so two
 files that share seeds can be paired episode by episode. Prints, per file, how its episodes ended and the median
 length of its obstacle collisions and of its successes (when in an episode they happen) and, for a policy that
-estimates the obstacle, how far off its estimate was for each outcome; then, for each pair,
+estimates the obstacle, how far off its estimate was for each outcome, and for an image policy how often the obstacle
+was hidden from its camera, per outcome; then, for each pair,
 on the episodes both played: solved by both, by the first only, by the second only. ``--json`` writes the same.
 """
 
@@ -46,7 +47,8 @@ def outcome(record: dict[str, Any]) -> str:
 
 def profile(records: dict[int, dict[str, Any]]) -> dict[str, Any]:
     """Outcome counts and the median length of obstacle collisions and of successes; for a policy with an obstacle
-    estimate, its mean error (m) for each outcome."""
+    estimate, its mean error (m) for each outcome; for image observations, the mean fraction of steps the obstacle
+    was hidden, for each outcome."""
     counts: dict[str, int] = {}
     for r in records.values():
         counts[outcome(r)] = counts.get(outcome(r), 0) + 1
@@ -58,10 +60,10 @@ def profile(records: dict[int, dict[str, Any]]) -> dict[str, Any]:
     out = {"episodes": len(records), "outcomes": dict(sorted(counts.items())),
            "median_length_collision_obstacle": median_length("collision_obstacle"),
            "median_length_success": median_length("success")}
-    if all("obstacle_error" in r for r in records.values()):
-        out["mean_obstacle_error_by_outcome"] = {
-            kind: float(np.mean([r["obstacle_error"] for r in records.values() if outcome(r) == kind]))
-            for kind in out["outcomes"]}
+    for key in ("obstacle_error", "obstacle_hidden"):
+        if all(key in r for r in records.values()):
+            out[f"mean_{key}_by_outcome"] = {
+                kind: float(np.mean([r[key] for r in records.values() if outcome(r) == kind])) for kind in out["outcomes"]}
     return out
 
 
@@ -87,6 +89,9 @@ def main(args: Args) -> dict[str, Any]:
         if "mean_obstacle_error_by_outcome" in p:
             print("  obstacle estimate off by (cm): " + ", ".join(
                 f"{kind} {100 * e:.1f}" for kind, e in p["mean_obstacle_error_by_outcome"].items()))
+        if "mean_obstacle_hidden_by_outcome" in p:
+            print("  obstacle hidden from the camera (% of steps): " + ", ".join(
+                f"{kind} {100 * h:.0f}" for kind, h in p["mean_obstacle_hidden_by_outcome"].items()))
     for pair in out["pairs"]:
         print(f"{pair['first']} vs {pair['second']}: {pair['shared_episodes']} shared episodes, solved by both "
               f"{pair['both']}, first only {pair['first_only']}, second only {pair['second_only']}")

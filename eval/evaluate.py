@@ -89,6 +89,12 @@ def fmt(mean: float, std: float, digits: int = 2) -> str:
     return f"{mean:.{digits}f} ± {std:.{digits}f}"
 
 
+def perception(r: dict[str, Any]) -> str:
+    """", obstacle estimate off by X cm, hidden Y% of steps" for an episode record or a seed's result (what it has)."""
+    text = f", obstacle estimate off by {100 * r['obstacle_error']:.1f} cm" if "obstacle_error" in r else ""
+    return text + (f", obstacle hidden {r['obstacle_hidden']:.0%} of steps" if "obstacle_hidden" in r else "")
+
+
 def markdown(result: dict[str, Any]) -> str:
     """Table 3's layout: our row, then the dissertation's row for the same kind of policy."""
     ref = DISSERTATION[result["reference"]]
@@ -109,6 +115,10 @@ def markdown(result: dict[str, Any]) -> str:
         estimate = (f"The actor's obstacle estimate is off by {fmt(100 * error['mean'], 100 * error['std'], 1)} cm "
                     "(the distance to the sphere's centre, averaged over each episode's steps and then over episodes; "
                     "the sphere's radius is 7.5 cm). ")
+    if "obstacle_hidden" in result:
+        pixels = result["obstacle_pixels"]
+        estimate += (f"The obstacle shows in the policy's image as {fmt(pixels['mean'], pixels['std'], 1)} pixels a step "
+                     f"and is hidden (out of the picture or behind the arm) on {rate('obstacle_hidden')} % of the steps. ")
     lines = ["| policy | success rate (%) | episodic reward | episode length |", "|---|---|---|---|",
              "| " + " | ".join(ours) + " |", "| " + " | ".join(theirs) + " |", "",
              f"Mean ± std over seeds (ddof=0). Failure rate {rate('fail_rate')} % (collisions with the obstacle "
@@ -120,7 +130,7 @@ def markdown(result: dict[str, Any]) -> str:
 
 
 def run(args: Args, argv: list[str] | None = None) -> dict[str, Any]:
-    from ms_visavoid.evaluation import POLICY_NAMES, evaluate, git_commit, load_any_policy, mean_std
+    from ms_visavoid.evaluation import PERCEPTION_KEYS, POLICY_NAMES, evaluate, git_commit, load_any_policy, mean_std
     from ms_visavoid.vector import make_vec_env
 
     if not 1 <= args.episodes <= SEED_STRIDE:
@@ -163,16 +173,13 @@ def run(args: Args, argv: list[str] | None = None) -> dict[str, Any]:
             if args.print_episodes:
                 for r in result["records"]:
                     outcome = "success" if r["success"] else f"hit {r['collision']}" if r["fail"] else "timeout"
-                    error = f", obstacle estimate off by {100 * r['obstacle_error']:.1f} cm" if "obstacle_error" in r else ""
                     print(f"  episode {r['episode']:4d} (seed {r['seed']}): {outcome:13s} return {r['return']:8.2f}, "
-                          f"length {r['length']:3d}{error}")
+                          f"length {r['length']:3d}{perception(r)}")
             print(f"seed {seed}: success {result['success_rate']:.1%}, fail {result['fail_rate']:.1%} (obstacle "
                   f"{result['collision_obstacle_rate']:.1%}, workspace {result['collision_workspace_rate']:.1%}, self "
                   f"{result['collision_self_rate']:.1%}), "
                   f"timeout {result['timeout_rate']:.1%}, return {result['episodic_reward']:.2f}, "
-                  f"length {result['episode_length']:.2f}"
-                  + (f", obstacle estimate off by {100 * result['obstacle_error']:.1f} cm" if "obstacle_error" in result
-                     else "") + f" ({time.time() - t_seed:.1f} s)")
+                  f"length {result['episode_length']:.2f}{perception(result)} ({time.time() - t_seed:.1f} s)")
     finally:
         envs.close()
         if recorder is not None:
@@ -181,8 +188,7 @@ def run(args: Args, argv: list[str] | None = None) -> dict[str, Any]:
     out = {
         "policy": args.policy, "model": model, "seeds": list(args.seeds), "episodes_per_seed": args.episodes,
         **{k: mean_std([s[k] for s in per_seed]) for k in METRICS},
-        **({"obstacle_error": mean_std([s["obstacle_error"] for s in per_seed])}
-           if all("obstacle_error" in s for s in per_seed) else {}),
+        **{k: mean_std([s[k] for s in per_seed]) for k in PERCEPTION_KEYS if all(k in s for s in per_seed)},
         "per_seed": per_seed,
         "reference": reference_key(args.policy, model),
         "dissertation": DISSERTATION[reference_key(args.policy, model)],

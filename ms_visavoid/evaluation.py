@@ -69,11 +69,16 @@ def collision_kind(final_info: dict[str, Any], i: int) -> str | None:
     return None
 
 
+PERCEPTION_KEYS = ("obstacle_error", "obstacle_pixels", "obstacle_hidden")
+"""Per-episode records of what the policy saw and estimated (see ``evaluate``), where the policy or observation has it."""
+
+
 def summarize(records: list[dict[str, Any]]) -> dict[str, float]:
     """Rates (fractions in [0, 1]) and means of a list of episode records, with the std where useful.
 
     ``collision_{kind}_rate``: episodes that ended in that kind of collision (an obstacle contact first);
-    ``obstacle_error``: the mean of the records' ``obstacle_error`` (m), where every record has one.
+    ``obstacle_error``, ``obstacle_pixels``, ``obstacle_hidden``: the means of the records' own, where every record
+    has one.
     """
     success, fail, timeout, ret, length = (np.array([r[k] for r in records], dtype=np.float64)
                                            for k in ("success", "fail", "timeout", "return", "length"))
@@ -82,8 +87,9 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, float]:
     out = {"success_rate": float(success.mean()), "fail_rate": float(fail.mean()), "timeout_rate": float(timeout.mean()),
            **collisions, "episodic_reward": float(ret.mean()), "episodic_reward_std": float(ret.std()),
            "episode_length": float(length.mean()), "episode_length_std": float(length.std()), "episodes": len(records)}
-    if all("obstacle_error" in r for r in records):
-        out["obstacle_error"] = float(np.mean([r["obstacle_error"] for r in records]))
+    for key in PERCEPTION_KEYS:
+        if all(key in r for r in records):
+            out[key] = float(np.mean([r[key] for r in records]))
     return out
 
 
@@ -94,16 +100,22 @@ def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed
     Returns ``summarize``'s aggregates plus ``records``: one dict per episode, in seed order, with ``episode``
     (0-based index), ``seed``, ``success``, ``fail``, ``timeout`` (truncated without success or failure),
     ``collision``, ``return`` and ``length``; for a policy with ``predict_obstacle``, also ``obstacle_error``: the
-    mean over the episode's steps of the distance (m) between its estimate and the obstacle's centre. The policy
-    should be deterministic (no exploration noise).
+    mean over the episode's steps of the distance (m) between its estimate and the obstacle's centre; for image
+    observations, also ``obstacle_pixels``: the obstacle's pixels in the image the policy acted on, averaged over
+    the episode's steps, and ``obstacle_hidden``: the fraction of those steps where none showed (the sphere
+    out of the picture or behind the arm). The policy should be deterministic (no exploration noise).
     """
+    from ms_visavoid.wrappers import GREY
+
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
+    obstacle_grey = GREY["obstacle"]
     n = envs.num_envs
     quota = episode_quotas(episodes, n)
     counted = np.zeros(n, dtype=np.int64)
     returns, lengths = torch.zeros(n, dtype=torch.float64), torch.zeros(n, dtype=torch.int64)
     obstacle_errors = torch.zeros(n, dtype=torch.float64)
+    obstacle_pixels, hidden_steps = torch.zeros(n, dtype=torch.float64), torch.zeros(n, dtype=torch.int64)
     records: list[dict[str, Any] | None] = [None] * episodes
     predict = getattr(policy, "predict_obstacle", None)
     rows = np.arange(n)
@@ -117,6 +129,11 @@ def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed
             recorded = recorder.select(episode) if recorder is not None else None
             action = policy(obs)
             prediction = predict(obs) if predict is not None else None
+            seen = isinstance(obs, dict) and "image" in obs
+            if seen:
+                pixels = (obs["image"] == obstacle_grey).flatten(1).sum(1).cpu()
+                obstacle_pixels += pixels.double()
+                hidden_steps += pixels == 0
             obs, reward, terminated, truncated, info = envs.step(action)
             returns += reward.cpu().double()
             lengths += 1
@@ -139,9 +156,13 @@ def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed
                               "return": float(returns[i]), "length": int(lengths[i])}
                 if scored:
                     records[j]["obstacle_error"] = float(obstacle_errors[i] / lengths[i])
+                if seen:
+                    records[j]["obstacle_pixels"] = float(obstacle_pixels[i] / lengths[i])
+                    records[j]["obstacle_hidden"] = float(hidden_steps[i] / lengths[i])
                 counted[i] += 1
             done = torch.from_numpy(ended)
             returns[done], lengths[done], obstacle_errors[done] = 0.0, 0, 0.0
+            obstacle_pixels[done], hidden_steps[done] = 0.0, 0
     finally:
         if recorder is not None:
             recorder.end()

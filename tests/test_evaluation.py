@@ -20,6 +20,7 @@ from ms_visavoid import evaluation
 from ms_visavoid.evaluation import episode_quotas, evaluate, load_any_policy
 from ms_visavoid.policies import NaivePolicy, RandomPolicy
 from ms_visavoid.vector import make_vec_env
+from ms_visavoid.wrappers import GREY
 
 REPO = Path(__file__).resolve().parents[1]
 RERUN = Path(sys.executable).parent / "rerun"
@@ -139,7 +140,8 @@ def test_naive_evaluation_is_deterministic_and_independent_of_batch_and_model(vi
     assert [r["return"] for r in other["records"]] != [r["return"] for r in a["records"]]
     # the visual observation (rendered camera) gives the same episodes
     visual = evaluate(NaivePolicy("visual"), visual_envs, 3, seed=0)
-    assert visual["records"] == a["records"]
+    perception = ("obstacle_pixels", "obstacle_hidden")
+    assert [{k: v for k, v in r.items() if k not in perception} for r in visual["records"]] == a["records"]
     # one env instead of two: the same episodes, each once
     single = make_vec_env(1, "scalar", seed=0, num_workers=0)
     try:
@@ -163,6 +165,35 @@ def test_obstacle_estimate_error_is_recorded_per_episode(scalar_envs):
     assert estimated["obstacle_error"] == pytest.approx(0.03, abs=1e-5)
     # the estimate changes nothing else
     assert [{k: v for k, v in r.items() if k != "obstacle_error"} for r in estimated["records"]] == plain["records"]
+
+
+class SeededImageEnv(SeededFakeEnv):
+    """SeededFakeEnv with a segmentation image: at an episode's step t the obstacle shows as t pixels (none at the
+    first step) beside 5 arm pixels."""
+
+    def _obs(self):
+        image = torch.zeros(self.num_envs, 1, 64, 64, dtype=torch.uint8)
+        for i, t in enumerate(self.t.tolist()):
+            image[i, 0, 0, :t] = GREY["obstacle"]
+            image[i, 0, 1, :5] = GREY["arm"]
+        return {"image": image, "state": torch.stack([self.seeds.float(), self.t.float()], 1)}
+
+
+class ImageZeroPolicy:
+    def __call__(self, obs):
+        return torch.zeros(len(obs["state"]), 6)
+
+
+def test_obstacle_visibility_is_recorded_per_episode_for_image_observations(visual_envs, scalar_envs):
+    result = evaluate(ImageZeroPolicy(), SeededImageEnv(3), episodes=7, seed=100)
+    for r in result["records"]:
+        steps = r["length"]  # it acted on images with 0, 1, .., steps - 1 obstacle pixels
+        assert r["obstacle_pixels"] == pytest.approx((steps - 1) / 2) and r["obstacle_hidden"] == pytest.approx(1 / steps)
+    assert result["obstacle_hidden"] == pytest.approx(np.mean([1 / r["length"] for r in result["records"]]))
+    # on the task: the sphere shows in the naive policy's images, and a scalar observation has no such field
+    visual = evaluate(NaivePolicy("visual"), visual_envs, 2, seed=0)
+    assert all(r["obstacle_pixels"] > 0 and 0 <= r["obstacle_hidden"] < 1 for r in visual["records"])
+    assert "obstacle_hidden" not in evaluate(NaivePolicy("scalar"), scalar_envs, 1, seed=0)
 
 
 def test_random_evaluation_is_deterministic_per_seed(scalar_envs):
@@ -231,6 +262,13 @@ def test_evaluate_cli_writes_every_field(tmp_path):
     assert "| Naive (dissertation, 5 seeds) | 48.48 ± 1.60 | -41.49 ± 0.62 | 44.82 ± 0.76 |" in text
     sr = result["success_rate"]
     assert f"| naive (ours, 2 seeds × 2 episodes) | {100 * sr['mean']:.2f} ± {100 * sr['std']:.2f} |" in text
+    assert "obstacle_hidden" not in result and "hidden" not in text  # the scalar observation has no image
+    # on the camera image: how much of the obstacle the policy saw, per seed and over seeds
+    visual = cli.main(["--policy", "naive", "--model", "visual", "--episodes", "1", "--seeds", "3", "--num-envs", "1",
+                       "--num-workers", "0", "--md", str(md)])
+    hidden = visual["per_seed"][0]["obstacle_hidden"]
+    assert visual["obstacle_hidden"] == {"mean": hidden, "std": 0.0} and visual["obstacle_pixels"]["mean"] > 0
+    assert f"is hidden (out of the picture or behind the arm) on {100 * hidden:.2f} ± 0.00 % of the steps" in md.read_text()
 
 
 # ---------------------------------------------------------------------------------------------- Rerun recording
@@ -489,5 +527,11 @@ def test_compare_pairs_episodes_by_seed(tmp_path):
     (tmp_path / "e.json").write_text(json.dumps(estimated))
     errors = compare.main(compare.Args(results=[tmp_path / "e.json"]))["profiles"][str(tmp_path / "e.json")]
     assert errors["mean_obstacle_error_by_outcome"] == pytest.approx({"collision_obstacle": 0.15, "success": 0.02})
+    assert "mean_obstacle_hidden_by_outcome" not in errors
+    for record, hidden in zip(estimated["per_seed"][0]["records"], (0.0, 0.5, 0.3, 0.1), strict=True):
+        record["obstacle_hidden"] = hidden
+    (tmp_path / "h.json").write_text(json.dumps(estimated))
+    seen = compare.main(compare.Args(results=[tmp_path / "h.json"]))["profiles"][str(tmp_path / "h.json")]
+    assert seen["mean_obstacle_hidden_by_outcome"] == pytest.approx({"collision_obstacle": 0.4, "success": 0.05})
     with pytest.raises(ValueError, match="not an eval/evaluate.py result"):
         compare.episodes(tmp_path / "c.json")

@@ -27,6 +27,8 @@ def test_visual_smoke_run_checkpoints_resumes_and_evaluates(tmp_path):
     assert second["num_updates"] == round((2000 - 400) * 0.04)
     evals = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines() if '"eval"' in line]
     assert [e["step"] for e in evals] == [1000, 2000]
+    # the in-training evaluation scores the actor's obstacle estimate and what its camera showed
+    assert all(e["obstacle_error"] > 0 and 0 <= e["obstacle_hidden"] <= 1 for e in evals)
     losses = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines() if '"aux_loss"' in line]
     assert losses and all(line["aux_loss"] > 0 for line in losses)
 
