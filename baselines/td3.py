@@ -524,19 +524,18 @@ class TD3:
 # ------------------------------------------------------------------------------------------------ evaluation
 def evaluate_policy(policy_fn: Callable[[Obs], torch.Tensor], envs: Any, episodes: int, seed: int | None = None) -> dict:
     """Play exactly ``episodes`` episodes with ``policy_fn`` (obs -> actions (N, 6); a ``Policy`` also scores its
-    obstacle estimate: ``obstacle_error``), each counted once.
+    obstacle estimate: ``obstacle_error``, ``obstacle_error_xyz``), each counted once.
 
     The one evaluation path of the project, ``ms_visavoid.evaluation.evaluate``: row i of the ``n`` environments
     counts its first ceil((episodes - i) / n) episodes, which with ms_visavoid.vector's seeding are exactly the
     episodes seeded ``seed .. seed + episodes - 1``, whatever the policy. Rates are fractions in [0, 1]; the
     per-episode records are left out (this goes into log.jsonl).
     """
-    from ms_visavoid.evaluation import evaluate
+    from ms_visavoid.evaluation import PERCEPTION_KEYS, evaluate
 
     result = evaluate(policy_fn, envs, episodes, seed=seed)
     keys = ("success_rate", "episodic_reward", "episodic_reward_std", "episode_length", "fail_rate", "timeout_rate",
-            "collision_obstacle_rate", "collision_workspace_rate", "collision_self_rate",
-            "episodes", "obstacle_error", "obstacle_pixels", "obstacle_hidden")
+            "collision_obstacle_rate", "collision_workspace_rate", "collision_self_rate", "episodes", *PERCEPTION_KEYS)
     return {k: result[k] for k in keys if k in result}
 
 

@@ -47,8 +47,8 @@ def outcome(record: dict[str, Any]) -> str:
 
 def profile(records: dict[int, dict[str, Any]]) -> dict[str, Any]:
     """Outcome counts and the median length of obstacle collisions and of successes; for a policy with an obstacle
-    estimate, its mean error (m) for each outcome; for image observations, the mean fraction of steps the obstacle
-    was hidden, for each outcome."""
+    estimate, its mean error (m, and per axis where recorded) for each outcome; for image observations, the mean
+    fraction of steps the obstacle was hidden, for each outcome."""
     counts: dict[str, int] = {}
     for r in records.values():
         counts[outcome(r)] = counts.get(outcome(r), 0) + 1
@@ -60,10 +60,11 @@ def profile(records: dict[int, dict[str, Any]]) -> dict[str, Any]:
     out = {"episodes": len(records), "outcomes": dict(sorted(counts.items())),
            "median_length_collision_obstacle": median_length("collision_obstacle"),
            "median_length_success": median_length("success")}
-    for key in ("obstacle_error", "obstacle_hidden"):
+    for key in ("obstacle_error", "obstacle_error_xyz", "obstacle_hidden"):
         if all(key in r for r in records.values()):
             out[f"mean_{key}_by_outcome"] = {
-                kind: float(np.mean([r[key] for r in records.values() if outcome(r) == kind])) for kind in out["outcomes"]}
+                kind: np.mean([r[key] for r in records.values() if outcome(r) == kind], axis=0).tolist()
+                for kind in out["outcomes"]}
     return out
 
 
@@ -87,8 +88,10 @@ def main(args: Args) -> dict[str, Any]:
         print(f"{name}: {p['episodes']} episodes, {p['outcomes']}; median length of obstacle collisions "
               f"{p['median_length_collision_obstacle']}, of successes {p['median_length_success']}")
         if "mean_obstacle_error_by_outcome" in p:
-            print("  obstacle estimate off by (cm): " + ", ".join(
-                f"{kind} {100 * e:.1f}" for kind, e in p["mean_obstacle_error_by_outcome"].items()))
+            axes = p.get("mean_obstacle_error_xyz_by_outcome", {})
+            print("  obstacle estimate off by (cm; x, y, z): " + ", ".join(
+                f"{kind} {100 * e:.1f}" + (" ({:.1f}, {:.1f}, {:.1f})".format(*(100 * a for a in axes[kind])) if axes else "")
+                for kind, e in p["mean_obstacle_error_by_outcome"].items()))
         if "mean_obstacle_hidden_by_outcome" in p:
             print("  obstacle hidden from the camera (% of steps): " + ", ".join(
                 f"{kind} {100 * h:.0f}" for kind, h in p["mean_obstacle_hidden_by_outcome"].items()))

@@ -90,8 +90,11 @@ def fmt(mean: float, std: float, digits: int = 2) -> str:
 
 
 def perception(r: dict[str, Any]) -> str:
-    """", obstacle estimate off by X cm, hidden Y% of steps" for an episode record or a seed's result (what it has)."""
-    text = f", obstacle estimate off by {100 * r['obstacle_error']:.1f} cm" if "obstacle_error" in r else ""
+    """", obstacle estimate off by X cm (x, y, z ...), hidden Y% of steps" for an episode record or a seed's result."""
+    text = ""
+    if "obstacle_error" in r:
+        x, y, z = (100 * e for e in r["obstacle_error_xyz"])
+        text = f", obstacle estimate off by {100 * r['obstacle_error']:.1f} cm (x {x:.1f}, y {y:.1f}, z {z:.1f})"
     return text + (f", obstacle hidden {r['obstacle_hidden']:.0%} of steps" if "obstacle_hidden" in r else "")
 
 
@@ -112,9 +115,11 @@ def markdown(result: dict[str, Any]) -> str:
     estimate = ""
     if "obstacle_error" in result:
         error = result["obstacle_error"]
+        axes = ", ".join(f"{axis} {fmt(100 * m, 100 * sd, 1)}" for axis, m, sd in
+                         zip("xyz", result["obstacle_error_xyz"]["mean"], result["obstacle_error_xyz"]["std"], strict=True))
         estimate = (f"The actor's obstacle estimate is off by {fmt(100 * error['mean'], 100 * error['std'], 1)} cm "
                     "(the distance to the sphere's centre, averaged over each episode's steps and then over episodes; "
-                    "the sphere's radius is 7.5 cm). ")
+                    f"the sphere's radius is 7.5 cm); along each axis by {axes} cm (z: height, the camera's depth). ")
     if "obstacle_hidden" in result:
         pixels = result["obstacle_pixels"]
         estimate += (f"The obstacle shows in the policy's image as {fmt(pixels['mean'], pixels['std'], 1)} pixels a step "

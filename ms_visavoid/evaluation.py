@@ -69,7 +69,7 @@ def collision_kind(final_info: dict[str, Any], i: int) -> str | None:
     return None
 
 
-PERCEPTION_KEYS = ("obstacle_error", "obstacle_pixels", "obstacle_hidden")
+PERCEPTION_KEYS = ("obstacle_error", "obstacle_error_xyz", "obstacle_pixels", "obstacle_hidden")
 """Per-episode records of what the policy saw and estimated (see ``evaluate``), where the policy or observation has it."""
 
 
@@ -77,8 +77,8 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, float]:
     """Rates (fractions in [0, 1]) and means of a list of episode records, with the std where useful.
 
     ``collision_{kind}_rate``: episodes that ended in that kind of collision (an obstacle contact first);
-    ``obstacle_error``, ``obstacle_pixels``, ``obstacle_hidden``: the means of the records' own, where every record
-    has one.
+    ``obstacle_error``, ``obstacle_error_xyz`` (per axis), ``obstacle_pixels``, ``obstacle_hidden``: the means of
+    the records' own, where every record has one.
     """
     success, fail, timeout, ret, length = (np.array([r[k] for r in records], dtype=np.float64)
                                            for k in ("success", "fail", "timeout", "return", "length"))
@@ -89,7 +89,7 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, float]:
            "episode_length": float(length.mean()), "episode_length_std": float(length.std()), "episodes": len(records)}
     for key in PERCEPTION_KEYS:
         if all(key in r for r in records):
-            out[key] = float(np.mean([r[key] for r in records]))
+            out[key] = np.mean([r[key] for r in records], axis=0).tolist()
     return out
 
 
@@ -100,7 +100,8 @@ def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed
     Returns ``summarize``'s aggregates plus ``records``: one dict per episode, in seed order, with ``episode``
     (0-based index), ``seed``, ``success``, ``fail``, ``timeout`` (truncated without success or failure),
     ``collision``, ``return`` and ``length``; for a policy with ``predict_obstacle``, also ``obstacle_error``: the
-    mean over the episode's steps of the distance (m) between its estimate and the obstacle's centre; for image
+    mean over the episode's steps of the distance (m) between its estimate and the obstacle's centre, and
+    ``obstacle_error_xyz``: the mean absolute error (m) along x, y and z (z is the camera's depth axis); for image
     observations, also ``obstacle_pixels``: the obstacle's pixels in the image the policy acted on, averaged over
     the episode's steps, and ``obstacle_hidden``: the fraction of those steps where none showed (the sphere
     out of the picture or behind the arm). The policy should be deterministic (no exploration noise).
@@ -114,7 +115,7 @@ def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed
     quota = episode_quotas(episodes, n)
     counted = np.zeros(n, dtype=np.int64)
     returns, lengths = torch.zeros(n, dtype=torch.float64), torch.zeros(n, dtype=torch.int64)
-    obstacle_errors = torch.zeros(n, dtype=torch.float64)
+    obstacle_errors, axis_errors = torch.zeros(n, dtype=torch.float64), torch.zeros(n, 3, dtype=torch.float64)
     obstacle_pixels, hidden_steps = torch.zeros(n, dtype=torch.float64), torch.zeros(n, dtype=torch.int64)
     records: list[dict[str, Any] | None] = [None] * episodes
     predict = getattr(policy, "predict_obstacle", None)
@@ -142,7 +143,9 @@ def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed
             final = info["final_info"]
             scored = prediction is not None and "obstacle_pos" in final
             if scored:  # the obstacle does not move within an episode: the step's own is the one seen
-                obstacle_errors += torch.linalg.norm(prediction.cpu() - final["obstacle_pos"].cpu(), dim=-1).double()
+                error = (prediction.cpu() - final["obstacle_pos"].cpu()).double()
+                obstacle_errors += torch.linalg.norm(error, dim=-1)
+                axis_errors += error.abs()
             if recorded is not None and recorded.any():
                 recorder.record_step(recorded, episode, info["final_observation"], action, reward, final, prediction,
                                      {"terminated": terminated, "truncated": truncated})
@@ -156,12 +159,13 @@ def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed
                               "return": float(returns[i]), "length": int(lengths[i])}
                 if scored:
                     records[j]["obstacle_error"] = float(obstacle_errors[i] / lengths[i])
+                    records[j]["obstacle_error_xyz"] = (axis_errors[i] / lengths[i]).tolist()
                 if seen:
                     records[j]["obstacle_pixels"] = float(obstacle_pixels[i] / lengths[i])
                     records[j]["obstacle_hidden"] = float(hidden_steps[i] / lengths[i])
                 counted[i] += 1
             done = torch.from_numpy(ended)
-            returns[done], lengths[done], obstacle_errors[done] = 0.0, 0, 0.0
+            returns[done], lengths[done], obstacle_errors[done], axis_errors[done] = 0.0, 0, 0.0, 0.0
             obstacle_pixels[done], hidden_steps[done] = 0.0, 0
     finally:
         if recorder is not None:
@@ -232,9 +236,9 @@ def git_commit(repo: Path | None = None) -> str:
     return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
 
 
-def mean_std(values: list[float]) -> dict[str, float]:
-    """Mean and (population) std of per-seed values; NaN for an empty list."""
+def mean_std(values: list) -> dict[str, Any]:
+    """Mean and (population) std of per-seed values (numbers, or equal-length lists: per element); NaN if empty."""
     if not values:
         return {"mean": math.nan, "std": math.nan}
     a = np.asarray(values, dtype=np.float64)
-    return {"mean": float(a.mean()), "std": float(a.std())}
+    return {"mean": a.mean(0).tolist(), "std": a.std(0).tolist()}

@@ -163,8 +163,12 @@ def test_obstacle_estimate_error_is_recorded_per_episode(scalar_envs):
     assert "obstacle_error" not in plain and all("obstacle_error" not in r for r in plain["records"])
     assert [r["obstacle_error"] for r in estimated["records"]] == pytest.approx([0.03] * 3, abs=1e-5)
     assert estimated["obstacle_error"] == pytest.approx(0.03, abs=1e-5)
+    # along each axis: all of it in y
+    assert all(r["obstacle_error_xyz"] == pytest.approx([0.0, 0.03, 0.0], abs=1e-5) for r in estimated["records"])
+    assert estimated["obstacle_error_xyz"] == pytest.approx([0.0, 0.03, 0.0], abs=1e-5)
     # the estimate changes nothing else
-    assert [{k: v for k, v in r.items() if k != "obstacle_error"} for r in estimated["records"]] == plain["records"]
+    errors = ("obstacle_error", "obstacle_error_xyz")
+    assert [{k: v for k, v in r.items() if k not in errors} for r in estimated["records"]] == plain["records"]
 
 
 class SeededImageEnv(SeededFakeEnv):
@@ -441,7 +445,9 @@ def test_exported_policies_evaluate_per_seed_and_carry_a_model_card(tmp_path):
     assert result["model"] == "scalar" and result["reference"] == "scalar"
     # the scalar model's "estimate" is the obstacle position its observation holds: off by nothing
     assert result["obstacle_error"] == {"mean": 0.0, "std": 0.0}
+    assert result["obstacle_error_xyz"] == {"mean": [0.0] * 3, "std": [0.0] * 3}
     assert "The actor's obstacle estimate is off by 0.0 ± 0.0 cm" in (tmp_path / "scalar.md").read_text()
+    assert "along each axis by x 0.0 ± 0.0, y 0.0 ± 0.0, z 0.0 ± 0.0 cm" in (tmp_path / "scalar.md").read_text()
     assert [r["policy"] for r in result["per_seed"]] == [template.format(seed=s) for s in (0, 1)]
 
     export.main([str(tmp_path / "c1.pt"), str(tmp_path / "policies" / "scalar_s1"), "--eval", str(out)])
@@ -523,10 +529,11 @@ def test_compare_pairs_episodes_by_seed(tmp_path):
     # with obstacle estimates: their mean error for each outcome
     estimated = result(a)
     for record, error in zip(estimated["per_seed"][0]["records"], (0.01, 0.10, 0.20, 0.03), strict=True):
-        record["obstacle_error"] = error
+        record["obstacle_error"], record["obstacle_error_xyz"] = error, [0.0, 0.0, error]
     (tmp_path / "e.json").write_text(json.dumps(estimated))
     errors = compare.main(compare.Args(results=[tmp_path / "e.json"]))["profiles"][str(tmp_path / "e.json")]
     assert errors["mean_obstacle_error_by_outcome"] == pytest.approx({"collision_obstacle": 0.15, "success": 0.02})
+    assert errors["mean_obstacle_error_xyz_by_outcome"]["collision_obstacle"] == pytest.approx([0.0, 0.0, 0.15])
     assert "mean_obstacle_hidden_by_outcome" not in errors
     for record, hidden in zip(estimated["per_seed"][0]["records"], (0.0, 0.5, 0.3, 0.1), strict=True):
         record["obstacle_hidden"] = hidden
