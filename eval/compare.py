@@ -5,7 +5,8 @@ each one solves that another does not.
 
 Every evaluation plays the same episodes for the same evaluation seed (episode seed 10^9 + 100,000 s + k), so two
 files that share seeds can be paired episode by episode. Prints, per file, how its episodes ended and the median
-length of its obstacle collisions and of its successes (when in an episode they happen) and, for a policy that
+length of its obstacle collisions and of its successes (when in an episode they happen), the mean height of the
+target and the obstacle for each outcome (where the scene is recorded) and, for a policy that
 estimates the obstacle, how far off its estimate was for each outcome, and for an image policy how often the obstacle
 was hidden from its camera, per outcome; then, for each pair,
 on the episodes both played: solved by both, by the first only, by the second only. ``--json`` writes the same.
@@ -46,7 +47,8 @@ def outcome(record: dict[str, Any]) -> str:
 
 
 def profile(records: dict[int, dict[str, Any]]) -> dict[str, Any]:
-    """Outcome counts and the median length of obstacle collisions and of successes; for a policy with an obstacle
+    """Outcome counts and the median length of obstacle collisions and of successes; the mean target and obstacle
+    positions for each outcome (where recorded); for a policy with an obstacle
     estimate, its mean error (m, and per axis where recorded) for each outcome; for image observations, the mean
     fraction of steps the obstacle was hidden, for each outcome."""
     counts: dict[str, int] = {}
@@ -60,7 +62,7 @@ def profile(records: dict[int, dict[str, Any]]) -> dict[str, Any]:
     out = {"episodes": len(records), "outcomes": dict(sorted(counts.items())),
            "median_length_collision_obstacle": median_length("collision_obstacle"),
            "median_length_success": median_length("success")}
-    for key in ("obstacle_error", "obstacle_error_xyz", "obstacle_hidden"):
+    for key in ("target_pos", "obstacle_pos", "obstacle_error", "obstacle_error_xyz", "obstacle_hidden"):
         if all(key in r for r in records.values()):
             out[f"mean_{key}_by_outcome"] = {
                 kind: np.mean([r[key] for r in records.values() if outcome(r) == kind], axis=0).tolist()
@@ -87,6 +89,10 @@ def main(args: Args) -> dict[str, Any]:
     for name, p in out["profiles"].items():
         print(f"{name}: {p['episodes']} episodes, {p['outcomes']}; median length of obstacle collisions "
               f"{p['median_length_collision_obstacle']}, of successes {p['median_length_success']}")
+        if "mean_target_pos_by_outcome" in p:
+            print("  mean height (m) of the target, the obstacle: " + ", ".join(
+                f"{kind} {target[2]:.2f}, {p['mean_obstacle_pos_by_outcome'][kind][2]:.2f}"
+                for kind, target in p["mean_target_pos_by_outcome"].items()))
         if "mean_obstacle_error_by_outcome" in p:
             axes = p.get("mean_obstacle_error_xyz_by_outcome", {})
             print("  obstacle estimate off by (cm; x, y, z): " + ", ".join(

@@ -69,6 +69,8 @@ def collision_kind(final_info: dict[str, Any], i: int) -> str | None:
     return None
 
 
+SCENE_KEYS = ("target_pos", "obstacle_pos")
+"""The scene of an episode, fixed within it (m, sub-scene frame; the first obstacle's centre), kept in its record."""
 PERCEPTION_KEYS = ("obstacle_error", "obstacle_error_xyz", "obstacle_pixels", "obstacle_hidden")
 """Per-episode records of what the policy saw and estimated (see ``evaluate``), where the policy or observation has it."""
 
@@ -99,7 +101,8 @@ def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed
 
     Returns ``summarize``'s aggregates plus ``records``: one dict per episode, in seed order, with ``episode``
     (0-based index), ``seed``, ``success``, ``fail``, ``timeout`` (truncated without success or failure),
-    ``collision``, ``return`` and ``length``; for a policy with ``predict_obstacle``, also ``obstacle_error``: the
+    ``collision``, ``return``, ``length`` and, where the task reports them, the scene's ``target_pos`` and
+    ``obstacle_pos`` (lists of 3, m); for a policy with ``predict_obstacle``, also ``obstacle_error``: the
     mean over the episode's steps of the distance (m) between its estimate and the obstacle's centre, and
     ``obstacle_error_xyz``: the mean absolute error (m) along x, y and z (z is the camera's depth axis); for image
     observations, also ``obstacle_pixels``: the obstacle's pixels in the image the policy acted on, averaged over
@@ -156,7 +159,8 @@ def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed
                               "success": bool(final["success"][i]), "fail": bool(final["fail"][i]),
                               "timeout": bool(truncated[i] & ~terminated[i]),
                               "collision": collision_kind(final, i),
-                              "return": float(returns[i]), "length": int(lengths[i])}
+                              "return": float(returns[i]), "length": int(lengths[i]),
+                              **{key: final[key][i].tolist() for key in SCENE_KEYS if key in final}}
                 if scored:
                     records[j]["obstacle_error"] = float(obstacle_errors[i] / lengths[i])
                     records[j]["obstacle_error_xyz"] = (axis_errors[i] / lengths[i]).tolist()

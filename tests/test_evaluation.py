@@ -200,6 +200,20 @@ def test_obstacle_visibility_is_recorded_per_episode_for_image_observations(visu
     assert "obstacle_hidden" not in evaluate(NaivePolicy("scalar"), scalar_envs, 1, seed=0)
 
 
+def test_records_keep_the_scene(scalar_envs):
+    """Each record holds its episode's target and obstacle: the positions a reset with that seed draws."""
+    records = evaluate(NaivePolicy("scalar"), scalar_envs, 3, seed=40)["records"]
+    single = make_vec_env(1, "scalar", seed=0, num_workers=0)
+    try:
+        for r in records:
+            _, info = single.reset(seed=r["seed"])
+            assert r["target_pos"] == pytest.approx(info["target_pos"][0].tolist(), abs=1e-6)
+            assert r["obstacle_pos"] == pytest.approx(info["obstacle_pos"][0].tolist(), abs=1e-6)
+    finally:
+        single.close()
+    assert len({tuple(r["target_pos"]) for r in records}) == 3
+
+
 def test_random_evaluation_is_deterministic_per_seed(scalar_envs):
     a = evaluate(load_any_policy("random", 3, model="scalar"), scalar_envs, 2, seed=0)
     b = evaluate(load_any_policy("random", 3, model="scalar"), scalar_envs, 2, seed=0)
@@ -537,8 +551,11 @@ def test_compare_pairs_episodes_by_seed(tmp_path):
     assert "mean_obstacle_hidden_by_outcome" not in errors
     for record, hidden in zip(estimated["per_seed"][0]["records"], (0.0, 0.5, 0.3, 0.1), strict=True):
         record["obstacle_hidden"] = hidden
+        record["target_pos"], record["obstacle_pos"] = [0.0, 0.0, 10 * hidden], [0.0, 0.0, hidden]
     (tmp_path / "h.json").write_text(json.dumps(estimated))
     seen = compare.main(compare.Args(results=[tmp_path / "h.json"]))["profiles"][str(tmp_path / "h.json")]
     assert seen["mean_obstacle_hidden_by_outcome"] == pytest.approx({"collision_obstacle": 0.4, "success": 0.05})
+    assert seen["mean_target_pos_by_outcome"]["collision_obstacle"] == pytest.approx([0.0, 0.0, 4.0])
+    assert seen["mean_obstacle_pos_by_outcome"]["success"] == pytest.approx([0.0, 0.0, 0.05])
     with pytest.raises(ValueError, match="not an eval/evaluate.py result"):
         compare.episodes(tmp_path / "c.json")
