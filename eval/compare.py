@@ -23,6 +23,8 @@ from typing import Annotated, Any
 import numpy as np
 import tyro
 
+from ms_visavoid.evaluation import PERCEPTION_KEYS, SCENE_KEYS
+
 
 @dataclass
 class Args:
@@ -50,7 +52,8 @@ def profile(records: dict[int, dict[str, Any]]) -> dict[str, Any]:
     """Outcome counts and the median length of obstacle collisions and of successes; the mean target and obstacle
     positions for each outcome (where recorded); for a policy with an obstacle
     estimate, its mean error (m, and per axis where recorded) for each outcome; for image observations, the mean
-    fraction of steps the obstacle was hidden, for each outcome."""
+    obstacle pixels and fraction of steps the obstacle was hidden, for each outcome (``mean_{key}_by_outcome`` for
+    each of ms_visavoid.evaluation's SCENE_KEYS and PERCEPTION_KEYS the records have)."""
     counts: dict[str, int] = {}
     for r in records.values():
         counts[outcome(r)] = counts.get(outcome(r), 0) + 1
@@ -62,7 +65,7 @@ def profile(records: dict[int, dict[str, Any]]) -> dict[str, Any]:
     out = {"episodes": len(records), "outcomes": dict(sorted(counts.items())),
            "median_length_collision_obstacle": median_length("collision_obstacle"),
            "median_length_success": median_length("success")}
-    for key in ("target_pos", "obstacle_pos", "obstacle_error", "obstacle_error_xyz", "obstacle_hidden"):
+    for key in (*SCENE_KEYS, *PERCEPTION_KEYS):
         if all(key in r for r in records.values()):
             out[f"mean_{key}_by_outcome"] = {
                 kind: np.mean([r[key] for r in records.values() if outcome(r) == kind], axis=0).tolist()

@@ -75,7 +75,7 @@ PERCEPTION_KEYS = ("obstacle_error", "obstacle_error_xyz", "obstacle_pixels", "o
 """Per-episode records of what the policy saw and estimated (see ``evaluate``), where the policy or observation has it."""
 
 
-def summarize(records: list[dict[str, Any]]) -> dict[str, float]:
+def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
     """Rates (fractions in [0, 1]) and means of a list of episode records, with the std where useful.
 
     ``collision_{kind}_rate``: episodes that ended in that kind of collision (an obstacle contact first);
