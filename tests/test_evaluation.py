@@ -460,7 +460,8 @@ def test_exported_policies_evaluate_per_seed_and_carry_a_model_card(tmp_path):
     # the scalar model's "estimate" is the obstacle position its observation holds: off by nothing
     assert result["obstacle_error"] == {"mean": 0.0, "std": 0.0}
     assert result["obstacle_error_xyz"] == {"mean": [0.0] * 3, "std": [0.0] * 3}
-    assert "The actor's obstacle estimate is off by 0.0 ± 0.0 cm" in (tmp_path / "scalar.md").read_text()
+    assert ("The scalar actor is given the obstacle's position; its estimate (that position) is off by 0.0 ± 0.0 cm"
+            in (tmp_path / "scalar.md").read_text())
     assert "along each axis by x 0.0 ± 0.0, y 0.0 ± 0.0, z 0.0 ± 0.0 cm" in (tmp_path / "scalar.md").read_text()
     assert [r["policy"] for r in result["per_seed"]] == [template.format(seed=s) for s in (0, 1)]
 
