@@ -125,6 +125,12 @@ def main(argv: list[str] | None = None) -> Path:
     out = args.out.with_suffix("") if args.out.suffix in (".pt", ".md") else args.out
     out.parent.mkdir(parents=True, exist_ok=True)
     policy = td3.export_policy(args.checkpoint, out.with_suffix(".pt"))
+    if not policy.get("segments") and (args.commit or args.machine):
+        # a checkpoint from before td3.py recorded its provenance: the shipped file keeps what was given, so that
+        # exporting that file again (to quote a new evaluation) does not turn the card's commit into "unknown"
+        policy["segments"] = [{"step": 0, "commit": args.commit or "unknown", "machine": args.machine or "unknown",
+                               "argv": None, "started": None}]
+        td3.atomic_torch_save(policy, out.with_suffix(".pt"))
     card = model_card(policy, out, td3, dataclasses.replace(args, out=out))
     out.with_suffix(".md").write_text(card)
     size = out.with_suffix(".pt").stat().st_size

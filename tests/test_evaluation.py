@@ -475,6 +475,14 @@ def test_exported_policies_evaluate_per_seed_and_carry_a_model_card(tmp_path):
     export.main([str(shipped), str(tmp_path / "policies" / "scalar_s1"), "--eval", str(out)])
     assert (tmp_path / "policies" / "scalar_s1.md").read_text() == card
     torch.testing.assert_close(td3.load_policy(shipped)(obs), agent.actor(obs))
+    # a checkpoint from before td3.py recorded its commit: --commit / --machine reach the card and stay in the shipped
+    # file, so exporting that file again keeps them
+    td3.atomic_torch_save(td3.checkpoint_payload(td3.Args(model="scalar", seed=1), agent, td3.TrainState(segments=[]),
+                                                 np.random.default_rng(0)), tmp_path / "old.pt")
+    export.main([str(tmp_path / "old.pt"), str(tmp_path / "old_s1"), "--commit", "def456", "--machine", "old cpu"])
+    assert "commit `def456`; old cpu" in (tmp_path / "old_s1.md").read_text()
+    export.main([str(tmp_path / "old_s1.pt"), str(tmp_path / "old_s1")])
+    assert "commit `def456`; old cpu" in (tmp_path / "old_s1.md").read_text()
     with pytest.raises(ValueError, match="no evaluation seed 2"):
         export.eval_row(out, 2, tmp_path / "policies" / "scalar_s2.pt")
     mixed = td3.TD3("visual", hidden_dim=16, feature_dim=8)
