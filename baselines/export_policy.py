@@ -77,10 +77,15 @@ def eval_row(eval_json: Path, seed: int, policy_path: Path) -> tuple[dict[str, A
     return result, rows[0]
 
 
+def given_provenance(args: Args) -> list[dict[str, Any]]:
+    """The one training segment that --commit / --machine describe, for a checkpoint that predates their recording."""
+    return [{"step": 0, "commit": args.commit or "unknown", "machine": args.machine or "unknown", "argv": None,
+             "started": None}]
+
+
 def model_card(policy: dict[str, Any], out: Path, td3, args: Args) -> str:
     saved = policy["args"]
-    segments = policy.get("segments") or [{"step": 0, "commit": args.commit or "unknown", "machine": args.machine or
-                                           "unknown", "argv": None, "started": None}]
+    segments = policy.get("segments") or given_provenance(args)
     evals = policy["eval_history"]
     name = out.name
     lines = [f"# {name}: TD3 {saved['model']} policy for Gen3ReachAvoid-v1", "",
@@ -124,13 +129,9 @@ def main(argv: list[str] | None = None) -> Path:
     td3 = load_td3()
     out = args.out.with_suffix("") if args.out.suffix in (".pt", ".md") else args.out
     out.parent.mkdir(parents=True, exist_ok=True)
-    policy = td3.export_policy(args.checkpoint, out.with_suffix(".pt"))
-    if not policy.get("segments") and (args.commit or args.machine):
-        # a checkpoint from before td3.py recorded its provenance: the shipped file keeps what was given, so that
-        # exporting that file again (to quote a new evaluation) does not turn the card's commit into "unknown"
-        policy["segments"] = [{"step": 0, "commit": args.commit or "unknown", "machine": args.machine or "unknown",
-                               "argv": None, "started": None}]
-        td3.atomic_torch_save(policy, out.with_suffix(".pt"))
+    # kept in the shipped file only when given, so that a later re-export with --commit can still fill in an "unknown"
+    given = given_provenance(args) if args.commit or args.machine else None
+    policy = td3.export_policy(args.checkpoint, out.with_suffix(".pt"), segments=given)
     card = model_card(policy, out, td3, dataclasses.replace(args, out=out))
     out.with_suffix(".md").write_text(card)
     size = out.with_suffix(".pt").stat().st_size

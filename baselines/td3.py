@@ -597,11 +597,12 @@ POLICY_KEYS = ("format", "args", "model", "net_kwargs", "actor", "global_step", 
 """What ``export_policy`` keeps of a checkpoint: the actor and its provenance (no critics, optimisers or RNG)."""
 
 
-def export_policy(checkpoint: str | Path, out: str | Path) -> dict[str, Any]:
+def export_policy(checkpoint: str | Path, out: str | Path, segments: list[dict] | None = None) -> dict[str, Any]:
     """Write the actor of a training checkpoint (and how it was trained) to ``out``, small enough to ship.
 
     The file is read by ``load_policy`` (and so by eval/evaluate.py) like the checkpoint itself; it cannot resume
-    training. Returns what was written.
+    training. ``segments``: the provenance to store where the checkpoint has none (one written before this file
+    recorded it), so that exporting the shipped file again keeps it. Returns what was written.
     """
     ckpt = load_checkpoint(checkpoint)
     missing = [k for k in POLICY_KEYS if k not in ckpt and k != "segments"]
@@ -609,6 +610,8 @@ def export_policy(checkpoint: str | Path, out: str | Path) -> dict[str, Any]:
         raise ValueError(f"{checkpoint}: not a training checkpoint of baselines/td3.py (missing {missing})")
     policy = {k: ckpt[k] for k in POLICY_KEYS if k in ckpt}
     policy["source"] = ckpt.get("source", str(checkpoint))  # re-exporting a shipped file keeps its origin
+    if not policy.get("segments") and segments:
+        policy["segments"] = segments
     atomic_torch_save(policy, Path(out))
     return policy
 

@@ -117,8 +117,9 @@ def markdown(result: dict[str, Any]) -> str:
         error = result["obstacle_error"]
         axes = ", ".join(f"{axis} {fmt(100 * m, 100 * sd, 1)}" for axis, m, sd in
                          zip("xyz", result["obstacle_error_xyz"]["mean"], result["obstacle_error_xyz"]["std"], strict=True))
-        whose = ("The scalar actor is given the obstacle's position; its estimate (that position)" if result["model"]
-                 == "scalar" else "The actor's obstacle estimate")
+        given = result["model"] == "scalar"  # its "estimate" is the obstacle position its observation holds
+        whose = ("The scalar actor is given the obstacle's position; its estimate (that position)" if given
+                 else "The actor's obstacle estimate")
         estimate = (f"{whose} is off by {fmt(100 * error['mean'], 100 * error['std'], 1)} cm "
                     "(the distance to the sphere's centre, averaged over each episode's steps and then over episodes; "
                     f"the sphere's radius is 7.5 cm); along each axis by {axes} cm (z: height, the camera's depth). ")
