@@ -17,16 +17,15 @@ from __future__ import annotations
 import dataclasses
 import json
 import shlex
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import tyro
 
-REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
+from baselines import td3
+from baselines.run_dir import args_to_dict
+from ms_visavoid.checkpoint import export_policy
 
 
 @dataclass
@@ -45,9 +44,9 @@ class Args:
     """a remark for the card's training section (e.g. what else ran on the machine and inflated the wall time)"""
 
 
-def training_command(saved_args: dict[str, Any], td3) -> str:
+def training_command(saved_args: dict[str, Any]) -> str:
     """``python baselines/td3.py`` with every argument that differs from td3.Args' defaults."""
-    defaults = td3.args_to_dict(td3.Args())
+    defaults = args_to_dict(td3.Args())
     words = ["python", "baselines/td3.py"]
     for key, value in saved_args.items():
         if key == "resume" or defaults.get(key) == value:
@@ -83,17 +82,17 @@ def given_provenance(args: Args) -> list[dict[str, Any]]:
              "started": None}]
 
 
-def model_card(policy: dict[str, Any], out: Path, td3, args: Args) -> str:
+def model_card(policy: dict[str, Any], out: Path, args: Args) -> str:
     saved = policy["args"]
     segments = policy.get("segments") or given_provenance(args)
     evals = policy["eval_history"]
     name = out.name
     lines = [f"# {name}: TD3 {saved['model']} policy for Gen3ReachAvoid-v1", "",
              f"Actor of `{policy['source']}` (training seed {saved['seed']}), exported by `baselines/export_policy.py`. "
-             f"Load with `ms_visavoid.evaluation.load_any_policy('{out.with_suffix('.pt')}')` or pass the path to "
+             f"Load with `ms_visavoid.policies.load_policy('{out.with_suffix('.pt')}')` or pass the path to "
              "`eval/evaluate.py --policy`.", "",
              "## Training", "",
-             "```", training_command(saved, td3), "```", "",
+             "```", training_command(saved), "```", "",
              "| | |", "|---|---|",
              f"| checkpoint step | {policy['global_step']:,} environment steps ({policy['num_updates']:,} updates) |",
              f"| planned steps | {saved['total_timesteps']:,} |",
@@ -123,16 +122,13 @@ def model_card(policy: dict[str, Any], out: Path, td3, args: Args) -> str:
 
 
 def main(argv: list[str] | None = None) -> Path:
-    from ms_visavoid.evaluation import load_td3
-
     args = tyro.cli(Args, args=argv)
-    td3 = load_td3()
     out = args.out.with_suffix("") if args.out.suffix in (".pt", ".md") else args.out
     out.parent.mkdir(parents=True, exist_ok=True)
     # kept in the shipped file only when given, so that a later re-export with --commit can still fill in an "unknown"
     given = given_provenance(args) if args.commit or args.machine else None
-    policy = td3.export_policy(args.checkpoint, out.with_suffix(".pt"), segments=given)
-    card = model_card(policy, out, td3, dataclasses.replace(args, out=out))
+    policy = export_policy(args.checkpoint, out.with_suffix(".pt"), segments=given)
+    card = model_card(policy, out, dataclasses.replace(args, out=out))
     out.with_suffix(".md").write_text(card)
     size = out.with_suffix(".pt").stat().st_size
     print(f"wrote {out.with_suffix('.pt')} ({size / 1e6:.2f} MB) and {out.with_suffix('.md')}")

@@ -27,10 +27,9 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import ms_visavoid  # noqa: E402,F401
-from ms_visavoid.vector import make_vec_env  # noqa: E402
-from ms_visavoid.wrappers import VisAvoidObservation  # noqa: E402
+import ms_visavoid  # noqa: F401
+from ms_visavoid.vector import make_vec_env
+from ms_visavoid.wrappers import VisAvoidObservation
 
 
 def run_single(env, steps: int, seed: int = 0) -> float:

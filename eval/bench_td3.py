@@ -14,29 +14,28 @@ time per 25 transitions = 25 / collection rate + 1 / update rate.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import multiprocessing as mp
 import sys
 import time
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-spec = importlib.util.spec_from_file_location("td3", ROOT / "baselines" / "td3.py")
-td3 = importlib.util.module_from_spec(spec)
-sys.modules["td3"] = td3
-spec.loader.exec_module(td3)
+from baselines import td3
+from baselines.replay import ReplayBuffer
+from ms_visavoid.vector import make_vec_env
+from ms_visavoid.wrappers import single_observation_space
 
-from ms_visavoid.vector import make_vec_env  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
+ACTION_SPACE = gym.spaces.Box(-1.0, 1.0, (6,), np.float32)
 
 
 def collection_rate(model: str, num_envs: int, num_workers: int, steps: int) -> float:
     envs = make_vec_env(num_envs, model, seed=0, num_workers=num_workers)
-    agent = td3.TD3(model)
+    agent = td3.TD3(envs.single_observation_space, envs.single_action_space)
     obs, _ = envs.reset()
     for _ in range(5):
         obs, *_ = envs.step(agent.act(obs))
@@ -53,7 +52,7 @@ def collection_rate(model: str, num_envs: int, num_workers: int, steps: int) -> 
 
 def update_rate(model: str, batch_size: int, updates: int) -> float:
     rng = np.random.default_rng(0)
-    buffer = td3.ReplayBuffer(4096, model)
+    buffer = ReplayBuffer(4096, single_observation_space(model), ACTION_SPACE)
     n = 4096
     if model == "visual":
         obs = {"image": torch.randint(0, 256, (n, 1, 64, 64), dtype=torch.uint8), "state": torch.randn(n, 23)}
@@ -61,7 +60,7 @@ def update_rate(model: str, batch_size: int, updates: int) -> float:
     else:
         obs, next_obs = torch.randn(n, 26), torch.randn(n, 26)
     buffer.add(obs, torch.rand(n, 6) * 2 - 1, torch.randn(n), next_obs, torch.zeros(n), torch.randn(n, 3), torch.randn(n, 3))
-    agent = td3.TD3(model)
+    agent = td3.TD3(single_observation_space(model), ACTION_SPACE)
     for _ in range(5):
         agent.update(buffer.sample(batch_size, rng))
     start = time.perf_counter()

@@ -23,7 +23,7 @@ from typing import Annotated, Any
 import numpy as np
 import tyro
 
-from ms_visavoid.evaluation import PERCEPTION_KEYS, SCENE_KEYS
+from ms_visavoid.evaluation import PERCEPTION_KEYS, SCENE_KEYS, record_outcome
 
 
 @dataclass
@@ -42,12 +42,6 @@ def episodes(path: Path) -> dict[int, dict[str, Any]]:
     return {r["seed"]: r for row in result["per_seed"] for r in row["records"]}
 
 
-def outcome(record: dict[str, Any]) -> str:
-    if record["success"]:
-        return "success"
-    return f"collision_{record['collision']}" if record["fail"] else "timeout"
-
-
 def profile(records: dict[int, dict[str, Any]]) -> dict[str, Any]:
     """Outcome counts and the median length of obstacle collisions and of successes; the mean target and obstacle
     positions for each outcome (where recorded); for a policy with an obstacle
@@ -56,10 +50,10 @@ def profile(records: dict[int, dict[str, Any]]) -> dict[str, Any]:
     each of ms_visavoid.evaluation's SCENE_KEYS and PERCEPTION_KEYS the records have)."""
     counts: dict[str, int] = {}
     for r in records.values():
-        counts[outcome(r)] = counts.get(outcome(r), 0) + 1
+        counts[record_outcome(r)] = counts.get(record_outcome(r), 0) + 1
 
     def median_length(kind: str) -> float | None:
-        lengths = [r["length"] for r in records.values() if outcome(r) == kind]
+        lengths = [r["length"] for r in records.values() if record_outcome(r) == kind]
         return float(np.median(lengths)) if lengths else None
 
     out = {"episodes": len(records), "outcomes": dict(sorted(counts.items())),
@@ -68,7 +62,7 @@ def profile(records: dict[int, dict[str, Any]]) -> dict[str, Any]:
     for key in (*SCENE_KEYS, *PERCEPTION_KEYS):
         if all(key in r for r in records.values()):
             out[f"mean_{key}_by_outcome"] = {
-                kind: np.mean([r[key] for r in records.values() if outcome(r) == kind], axis=0).tolist()
+                kind: np.mean([r[key] for r in records.values() if record_outcome(r) == kind], axis=0).tolist()
                 for kind in out["outcomes"]}
     return out
 

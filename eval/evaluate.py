@@ -22,14 +22,16 @@ from typing import Annotated, Any, Literal
 
 import tyro
 
-REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
+from ms_visavoid.evaluation import PERCEPTION_KEYS, evaluate, git_commit, mean_std, record_outcome
+from ms_visavoid.policies import POLICY_NAMES, load_policy
+from ms_visavoid.vector import make_vec_env
 
 SEED_STRIDE = 100_000
 """Seed s starts its episodes at EVAL_SEED_BASE + s * SEED_STRIDE; at most this many episodes per seed."""
 EVAL_SEED_BASE = 1_000_000_000
 """Final-evaluation episode seeds start here, far from the training seeds (no scene is trained on and scored)."""
+MAX_SEED = 4_999
+"""The largest evaluation seed: seed 5000 would start at 1.5 * 10^9, where the in-training evaluations play."""
 METRICS = ("success_rate", "fail_rate", "timeout_rate", "collision_obstacle_rate", "collision_workspace_rate",
            "collision_self_rate", "episodic_reward", "episode_length")
 DISSERTATION = {
@@ -52,7 +54,7 @@ class Args:
     episodes: int = 100
     """episodes per seed"""
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2, 3, 4])
-    """evaluation seeds; seed s plays the episodes seeded 10^9 + s * 100000 + (0 .. episodes - 1)"""
+    """evaluation seeds (0 .. 4999); seed s plays the episodes seeded 10^9 + s * 100000 + (0 .. episodes - 1)"""
     json_path: Annotated[Path | None, tyro.conf.arg(name="json")] = None
     """write the results as JSON here"""
     md: Path | None = None
@@ -89,10 +91,13 @@ def fmt(mean: float, std: float, digits: int = 2) -> str:
     return f"{mean:.{digits}f} ± {std:.{digits}f}"
 
 
-def perception(r: dict[str, Any]) -> str:
-    """", obstacle estimate off by X cm (x, y, z ...), hidden Y% of steps" for an episode record or a seed's result."""
+def perception(r: dict[str, Any], model: str = "visual") -> str:
+    """", obstacle estimate off by X cm (x, y, z ...), hidden Y% of steps" for an episode record or a seed's result;
+    the scalar model is given the obstacle position, which its line says instead."""
     text = ""
-    if "obstacle_error" in r:
+    if model == "scalar" and "obstacle_error" in r:
+        text = ", given the obstacle position"
+    elif "obstacle_error" in r:
         x, y, z = (100 * e for e in r["obstacle_error_xyz"])
         text = f", obstacle estimate off by {100 * r['obstacle_error']:.1f} cm (x {x:.1f}, y {y:.1f}, z {z:.1f})"
     return text + (f", obstacle hidden {r['obstacle_hidden']:.0%} of steps" if "obstacle_hidden" in r else "")
@@ -138,13 +143,15 @@ def markdown(result: dict[str, Any]) -> str:
 
 
 def run(args: Args, argv: list[str] | None = None) -> dict[str, Any]:
-    from ms_visavoid.evaluation import PERCEPTION_KEYS, POLICY_NAMES, evaluate, git_commit, load_any_policy, mean_std
-    from ms_visavoid.vector import make_vec_env
-
     if not 1 <= args.episodes <= SEED_STRIDE:
         raise ValueError(f"--episodes must be in 1 .. {SEED_STRIDE}, got {args.episodes}")
     if not args.seeds:
         raise ValueError("--seeds needs at least one seed")
+    bad = [s for s in args.seeds if not 0 <= s <= MAX_SEED]
+    if bad:
+        raise ValueError(f"--seeds {' '.join(map(str, bad))}: evaluation seeds must be in 0 .. {MAX_SEED} (seed s plays "
+                         f"the episodes seeded {EVAL_SEED_BASE:,} + s * {SEED_STRIDE:,} + k, below the in-training "
+                         "evaluation's 1.5 * 10^9)")
     t0, commit = time.time(), git_commit()  # the code that runs, not what HEAD is when it ends
     recording = args.rerun is not None
     num_workers = args.num_workers if args.num_workers is not None else (0 if recording else 2)
@@ -152,7 +159,7 @@ def run(args: Args, argv: list[str] | None = None) -> dict[str, Any]:
     if args.policy in POLICY_NAMES:
         model = ("visual" if recording else "scalar") if args.model == "auto" else args.model
     else:
-        checkpoints = {seed: load_any_policy(args.policy.replace("{seed}", str(seed)))
+        checkpoints = {seed: load_policy(args.policy.replace("{seed}", str(seed)))
                        for seed in (args.seeds if per_seed_models else args.seeds[:1])}
         models = {c.model for c in checkpoints.values()}
         if len(models) > 1:
@@ -170,7 +177,7 @@ def run(args: Args, argv: list[str] | None = None) -> dict[str, Any]:
     try:
         for seed in args.seeds:
             if args.policy in POLICY_NAMES:
-                policy = load_any_policy(args.policy, seed, model=model)
+                policy = load_policy(args.policy, model=model, seed=seed)
             else:
                 policy = checkpoints[seed if per_seed_models else args.seeds[0]]
             t_seed = time.time()
@@ -180,14 +187,13 @@ def run(args: Args, argv: list[str] | None = None) -> dict[str, Any]:
                              "wall_time_s": time.time() - t_seed})
             if args.print_episodes:
                 for r in result["records"]:
-                    outcome = "success" if r["success"] else f"hit {r['collision']}" if r["fail"] else "timeout"
-                    print(f"  episode {r['episode']:4d} (seed {r['seed']}): {outcome:13s} return {r['return']:8.2f}, "
-                          f"length {r['length']:3d}{perception(r)}")
+                    print(f"  episode {r['episode']:4d} (seed {r['seed']}): {record_outcome(r):19s} return "
+                          f"{r['return']:8.2f}, length {r['length']:3d}{perception(r, model)}")
             print(f"seed {seed}: success {result['success_rate']:.1%}, fail {result['fail_rate']:.1%} (obstacle "
                   f"{result['collision_obstacle_rate']:.1%}, workspace {result['collision_workspace_rate']:.1%}, self "
                   f"{result['collision_self_rate']:.1%}), "
                   f"timeout {result['timeout_rate']:.1%}, return {result['episodic_reward']:.2f}, "
-                  f"length {result['episode_length']:.2f}{perception(result)} ({time.time() - t_seed:.1f} s)")
+                  f"length {result['episode_length']:.2f}{perception(result, model)} ({time.time() - t_seed:.1f} s)")
     finally:
         envs.close()
         if recorder is not None:

@@ -27,6 +27,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import tyro  # noqa: E402
 
+from ms_visavoid.checkpoint import load_checkpoint  # noqa: E402
+
 PANELS = [("success_rate", "success rate (%)", 100.0), ("episodic_reward", "episodic reward", 1.0),
           ("episode_length", "episode length", 1.0)]
 
@@ -61,10 +63,8 @@ def run_model(run_dir: Path) -> str:
         path = run_dir / name
         if path.is_file():
             try:
-                import torch
-
-                model = torch.load(path, map_location="cpu", weights_only=True).get("model")
-            except Exception:
+                model = load_checkpoint(path).get("model")
+            except ValueError:
                 model = None
             if model:
                 return str(model)

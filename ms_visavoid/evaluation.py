@@ -26,19 +26,13 @@ Policies are callables ``obs -> (N, 6)`` actions; see ``ms_visavoid.policies``.
 
 from __future__ import annotations
 
-import importlib.util
 import math
 import subprocess
-import sys
 from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 import torch
-
-POLICY_NAMES = ("random", "naive", "naive-align")
-"""Policies ``load_any_policy`` knows by name; anything else is a checkpoint path."""
-
 
 class Recorder(Protocol):
     def begin(self, envs: Any, policy: Any, seed: int | None) -> None: ...
@@ -60,6 +54,10 @@ COLLISION_KINDS = ("obstacle", "workspace", "self")
 """What ended a failed episode (task info ``collision_{kind}``), checked in this order."""
 
 
+OUTCOMES = ("success", *(f"collision_{kind}" for kind in COLLISION_KINDS), "timeout")
+"""How an episode ends, the labels every report uses (evaluate's records, Rerun's events, compare, evaluate.py)."""
+
+
 def collision_kind(final_info: dict[str, Any], i: int) -> str | None:
     """The first of COLLISION_KINDS that row ``i`` of the final info reports, or None."""
     for kind in COLLISION_KINDS:
@@ -67,6 +65,18 @@ def collision_kind(final_info: dict[str, Any], i: int) -> str | None:
         if flags is not None and bool(flags[i]):
             return kind
     return None
+
+
+def outcome(success: bool, collision: str | None) -> str:
+    """One of OUTCOMES: "success", "collision_{kind}" (what the episode hit first), else "timeout"."""
+    if success:
+        return "success"
+    return f"collision_{collision}" if collision else "timeout"
+
+
+def record_outcome(record: dict[str, Any]) -> str:
+    """The outcome of one of ``evaluate``'s episode records (also of records written before they held it)."""
+    return record.get("outcome") or outcome(record["success"], record["collision"] if record["fail"] else None)
 
 
 SCENE_KEYS = ("target_pos", "obstacle_pos")
@@ -159,6 +169,7 @@ def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed
                               "success": bool(final["success"][i]), "fail": bool(final["fail"][i]),
                               "timeout": bool(truncated[i] & ~terminated[i]),
                               "collision": collision_kind(final, i),
+                              "outcome": outcome(bool(final["success"][i]), collision_kind(final, i)),
                               "return": float(returns[i]), "length": int(lengths[i]),
                               **{key: final[key][i].tolist() for key in SCENE_KEYS if key in final}}
                 if scored:
@@ -175,52 +186,6 @@ def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed
         if recorder is not None:
             recorder.end()
     return {**summarize(records), "records": records}
-
-
-# ------------------------------------------------------------------------------------------------ policies
-def find_td3_file() -> Path:
-    """``baselines/td3.py`` beside the ``ms_visavoid`` package (a source checkout or an editable install)."""
-    package_parent = Path(__file__).resolve().parent.parent
-    candidates = [package_parent / "baselines" / "td3.py", Path.cwd() / "baselines" / "td3.py"]
-    for path in candidates:
-        if path.is_file():
-            return path
-    raise FileNotFoundError(
-        "cannot find baselines/td3.py (looked at " + ", ".join(str(p) for p in candidates) + "); checkpoints need it: "
-        "run from a source checkout of ms_visavoid, or install it with `pip install -e .` from that checkout."
-    )
-
-
-def load_td3():
-    """baselines/td3.py as a module (imported once, by file path: ``baselines`` is not a package)."""
-    name = "ms_visavoid_td3"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, find_td3_file())
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module
-        try:
-            spec.loader.exec_module(module)
-        except BaseException:
-            del sys.modules[name]
-            raise
-    return sys.modules[name]
-
-
-def load_any_policy(spec: str, seed: int = 0, model: str = "visual"):
-    """"random" (seeded with ``seed``), "naive", "naive-align", or a TD3 checkpoint path (its own model).
-
-    ``model`` is the observation the named policies read ("visual" or "scalar"; their actions do not depend on it).
-    """
-    from ms_visavoid.policies import NaivePolicy, RandomPolicy
-
-    if spec == "random":
-        return RandomPolicy(model, seed)
-    if spec in ("naive", "naive-align"):
-        return NaivePolicy(model, align=spec == "naive-align")
-    path = Path(spec)
-    if path.suffix != ".pt" and not path.exists():
-        raise ValueError(f"unknown policy {spec!r}: use one of {', '.join(POLICY_NAMES)} or a checkpoint path (.pt)")
-    return load_td3().load_policy(path)
 
 
 def git_commit(repo: Path | None = None) -> str:

@@ -1,4 +1,4 @@
-"""The dissertation's two reference policies, behind the interface every policy here has.
+"""Every policy of the project behind one interface, and ``load_policy``: the one way to get one by name or file.
 
 A policy is a callable ``policy(obs) -> action``: ``obs`` is a batch from ``VisAvoidObservation``
 (or ``VisAvoidVecEnv``), ``action`` a float32 tensor (N, 6) in [-1, 1] ordered as ManiSkill's
@@ -9,10 +9,18 @@ the obstacle position (N, 3), which evaluation and Rerun review show beside the 
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Any
+
 import torch
 
+from ms_visavoid.checkpoint import load_actor
+from ms_visavoid.networks import Actor, obs_to
 from ms_visavoid.robot import KinovaGen3
 from ms_visavoid.wrappers import STATE_DIM
+
+POLICY_NAMES = ("random", "naive", "naive-align")
+"""Policies ``load_policy`` knows by name; anything else is a checkpoint or shipped policy (.pt)."""
 
 # Where the 23 shared values start in each model's state vector.
 _OFFSET = {"visual": 0, "scalar": STATE_DIM["scalar"] - STATE_DIM["visual"]}
@@ -61,3 +69,36 @@ class NaivePolicy:
             rotvec = axis / torch.linalg.norm(axis, dim=1, keepdim=True).clamp_min(1e-9) * angle
             rotation = torch.clamp(rotvec / KinovaGen3.rot_step, -1.0, 1.0)
         return torch.cat([translation, rotation], dim=1).float()
+
+
+class Policy:
+    """A trained actor's deterministic actions and obstacle estimate, without gradients (a loaded checkpoint's, or the
+    training actor's in the in-training evaluation)."""
+
+    def __init__(self, actor: Actor, device: torch.device | str = "cpu"):
+        self.actor, self.device, self.model = actor, torch.device(device), actor.model
+
+    @torch.no_grad()
+    def __call__(self, obs: Any) -> torch.Tensor:
+        return self.actor(obs_to(obs, self.device))
+
+    @torch.no_grad()
+    def predict_obstacle(self, obs: Any) -> torch.Tensor:
+        """(N, 3): the actor's auxiliary head (visual), or the obstacle position the scalar observation holds."""
+        return self.actor.predict_obstacle(obs_to(obs, self.device))
+
+
+def load_policy(spec: str | Path, model: str = "visual", seed: int = 0, device: torch.device | str = "cpu"):
+    """A policy by name or file: "random" (seeded with ``seed``), "naive", "naive-align", or a .pt written by
+    baselines/td3.py (a shipped policy, best.pt or latest.pt; it brings its own model).
+
+    ``model`` is the observation the named policies read ("visual" or "scalar"; their actions do not depend on it).
+    """
+    if spec == "random":
+        return RandomPolicy(model, seed)
+    if spec in ("naive", "naive-align"):
+        return NaivePolicy(model, align=spec == "naive-align")
+    path = Path(spec)
+    if path.suffix != ".pt" and not path.exists():
+        raise ValueError(f"unknown policy {str(spec)!r}: use one of {', '.join(POLICY_NAMES)} or a policy file (.pt)")
+    return Policy(load_actor(path).to(device), device)

@@ -2,7 +2,8 @@
 
 A ManiSkill3 rebuild of the task of Sanches & Romero (2021), "End-to-End Visual Obstacle Avoidance
 for a Robotic Manipulator using Deep Reinforcement Learning"; numbers are the dissertation's unless
-marked *project choice*. The full tables (observation, action, reward, arguments) are in README.md.
+marked *project choice*. The specification (action and observation spaces, rewards, starting state,
+episode end, arguments) is the docstring of ``Gen3ReachAvoidEnv``: ``help(ms_visavoid.Gen3ReachAvoidEnv)``.
 """
 
 from __future__ import annotations
@@ -36,6 +37,32 @@ START_TCP = (-0.029, -0.015, 0.473)
 SELF_COLLISION_PAIRS = [(i, j) for i in range(len(ARM_LINKS)) for j in range(i + 3, len(ARM_LINKS))]
 
 
+INFO_SCHEMA = {
+    "success": "bool (N,): the tool point is within success_distance of the target and nothing collides",
+    "fail": "bool (N,): a collision of any kind (ends the episode)",
+    "collision_obstacle": "bool (N,): an arm link or the agent touches an obstacle",
+    "collision_workspace": "bool (N,): a link touches the floor or a wall",
+    "collision_self": "bool (N,): two links at least three apart in the chain touch",
+    "target_pos": "float (N, 3): the target (m, sub-scene frame)",
+    "obstacle_pos": "float (N, 3): the first obstacle's centre (m); the auxiliary head's label",
+    "tcp_pos": "float (N, 3): the tool point (m)",
+    "agent_pos": "float (N, 3): the agent, the controller's target pose (m)",
+    "d_target": "float (N,): tool point to target (m)",
+    "d_obstacle": "float (N,): tool point to the nearest obstacle centre (m)",
+    "d_decoupling": "float (N,): agent to tool point (m)",
+    "ik_success": "bool (N,): the IK followed the agent this step (False: the arm held its last valid configuration)",
+    "arm_segments": "float (N, 8, 2, 3): each link's capsule axis, both ends (m)",
+    "reward_target": "float (N,): -c_target * Huber(d_target), 0 on success",
+    "reward_obstacle": "float (N,): -c_obstacle * (d_ref / (d_obstacle + d_ref))^obstacle_power, 0 on success",
+    "reward_decoupling": "float (N,): -c_decoupling * d_decoupling (0 below decoupling_deadband), 0 on success",
+    "reward_outcome": "float (N,): +success_reward on success, collision_reward on a collision, else 0",
+}
+"""The task's step info (``evaluate``), declared once: the batch (``ms_visavoid.vector``), evaluation and Rerun review
+read these keys. The four ``reward_*`` terms sum to the reward. With ``num_obstacles > 1`` there is also
+``obstacles_pos`` (N, K, 3)."""
+INFO_KEYS = tuple(INFO_SCHEMA)
+
+
 def huber(x: torch.Tensor, delta: float) -> torch.Tensor:
     """Huber loss: x^2/2 for |x| <= delta, else delta * (|x| - delta/2)."""
     ax = x.abs()
@@ -45,28 +72,163 @@ def huber(x: torch.Tensor, delta: float) -> torch.Tensor:
 @register_env(TASK_ID, max_episode_steps=250)
 class Gen3ReachAvoidEnv(BaseEnv):
     """
-    **Task Description:**
-    A 7-DOF Kinova Gen3 (no gripper) at the centre of the floor of a 2 m cube moves its tool point to
-    a target while avoiding a sphere. The policy moves the *agent*, a virtual pose that the arm
-    follows through inverse kinematics; where the IK fails, the arm holds its last valid
-    configuration and the agent is *decoupled* from it. A fixed top-down 64x64 camera sees the
-    floor, the walls, the obstacle and the arm, never the target.
+    Reach a random target with a Kinova Gen3 while avoiding a random sphere seen by a fixed camera.
 
-    **Randomizations:**
-    - the target is uniform in spherical coordinates around the start tool point, polar axis +x:
-      r in [0.45, 0.625] m, inclination in [0, 100] deg, azimuth in [0, 180] deg (never below the start)
-    - each obstacle's pivot is uniform on the start-target segment, from 0.30 m after the start to
-      0.15 m before the target; its centre is offset from the pivot by a radius uniform in
-      [0, 0.30] m at a uniform angle in the plane perpendicular to the segment. Obstacles that
-      would touch the arm or the agent at the start are resampled.
-    - ``env.reset(options=dict(target_pos=..., obstacle_pos=...))`` fixes either instead (tests, demos).
+    ## Description
 
-    **Success Conditions:**
-    - the tool point is within ``success_distance`` (0.10 m) of the target and nothing collides.
+    A 7-DOF Kinova Gen3 (no gripper) at the centre of the floor of a 2 m cube (floor and four walls)
+    moves its tool point to a target while avoiding a sphere. The policy moves the *agent*, a virtual
+    tool pose (the target pose of the ``pd_ee_target_delta_pose`` controller) that the arm follows
+    through inverse kinematics. Where the IK has no solution within the joint limits, the arm holds
+    its last valid configuration and the agent moves on alone: it is *decoupled*, and the arm tries
+    again at every step. A fixed top-down 64x64 camera sees the floor, the walls, the obstacle and the
+    arm, never the target or the agent. Control runs at 20 Hz over 100 Hz physics (5 sub-steps).
 
-    **Failure Conditions:**
-    - an arm link or the agent touches an obstacle, a link touches the floor or a wall, or two
-      links at least three apart in the chain touch (capsule envelopes).
+    This is the task of Sanches & Romero (2021), "End-to-End Visual Obstacle Avoidance for a Robotic
+    Manipulator using Deep Reinforcement Learning" (ICMC-USP), rebuilt on ManiSkill3; numbers are the
+    dissertation's unless marked *project choice*.
+
+    ## Action Space
+
+    ``Box(-1, 1, (6,), float32)`` per environment, (N, 6) batched; values are clipped to [-1, 1]. A NaN
+    or infinite value raises ``ValueError`` before anything is applied.
+
+    | index | action (``pd_ee_target_delta_pose``, the default) | range | scaled to |
+    |---|---|---|---|
+    | 0 | agent translation along x (base frame) | [-1, 1] | 0.01 m per step |
+    | 1 | agent translation along y (base frame) | [-1, 1] | 0.01 m per step |
+    | 2 | agent translation along z (base frame) | [-1, 1] | 0.01 m per step |
+    | 3 | agent rotation about x (XYZ Euler, base frame) | [-1, 1] | 2 degrees per step |
+    | 4 | agent rotation about y (XYZ Euler, base frame) | [-1, 1] | 2 degrees per step |
+    | 5 | agent rotation about z (XYZ Euler, base frame) | [-1, 1] | 2 degrees per step |
+
+    ManiSkill's order, translation first; the dissertation lists (yaw, pitch, roll, dx, dy, dz). The
+    agent is clamped to the box [-1, 1] x [-1, 1] x [0, 2] m and to ``max_decoupling`` of the tool point
+    (a cap is a *project choice*; the original has none). Also available: ``pd_ee_delta_pose`` (deltas
+    from the current tool pose, no agent memory) and ``pd_joint_delta_pos``.
+
+    ## Observation Space
+
+    ManiSkill's own observation, ``obs_mode="state_dict"`` (``"state"`` is the same flattened in this
+    order: (N, 38 + 3K) for K obstacles, (N, 41) by default). Poses are position (3) then quaternion
+    wxyz (4), in the sub-scene frame, whose origin is the robot base:
+
+    | key | shape | meaning | unit |
+    |---|---|---|---|
+    | ``agent/qpos`` | (N, 7) | joints 1-7 | rad |
+    | ``agent/qvel`` | (N, 7) | joint velocities | rad/s |
+    | ``agent/controller/target_pose`` | (N, 7) | the agent (target-pose control modes) | m, - |
+    | ``extra/tcp_pose`` | (N, 7) | tool point, 6.46 cm beyond the flange along its axis | m, - |
+    | ``extra/agent_pose`` | (N, 7) | the agent | m, - |
+    | ``extra/target_pos`` | (N, 3) | the target | m |
+    | ``extra/obstacle_pos`` | (N, 3K) | obstacle centres (state modes only) | m |
+
+    Camera modes (``segmentation``, ``rgb``, ``rgb+segmentation``, ...) leave out ``obstacle_pos`` and
+    add ``sensor_data/policy_camera`` (``segmentation``: int16 (N, 64, 64, 1); ``rgb``: uint8
+    (N, 64, 64, 3)) and ``sensor_param/policy_camera``. The camera is 2 m above the base looking
+    straight down, 60 degree field of view, near 0.01 m, far 2.5 m; image up is +x.
+
+    ``ms_visavoid.wrappers.VisAvoidObservation(env, model="visual")`` (needs ``obs_mode="segmentation"``)
+    gives the dissertation's visual state, a dict:
+
+    | key / index | meaning | unit |
+    |---|---|---|
+    | ``image`` | uint8 (N, 1, 64, 64): floor/walls 0, obstacle 85, arm 255 (target and agent never drawn) | - |
+    | ``state[0:3]`` | target position | m |
+    | ``state[3:6]`` | agent position | m |
+    | ``state[6:10]`` | agent orientation, quaternion wxyz with w >= 0 | - |
+    | ``state[10:16]`` | joints 1, 2, 4, 5, 6, 7 divided by pi (joint 3 is the IK's free parameter) | - |
+    | ``state[16:19]`` | tool point position | m |
+    | ``state[19:23]`` | tool orientation, quaternion wxyz with w >= 0 | - |
+
+    ``VisAvoidObservation(env, model="scalar")`` (needs ``obs_mode="state_dict"``) gives a float32
+    (N, 26) vector: ``[0:3]`` the obstacle position (m), ``[3:26]`` the 23 state values above. The
+    obstacle position is also ``info["obstacle_pos"]``, the auxiliary head's training label; the
+    visual observation never contains it.
+
+    ## Rewards
+
+    ``reward_mode="dense"`` (the task's default; ManiSkill's is ``"normalized_dense"``, which divides by
+    ``success_reward``). The reward is the sum of four terms, each in ``info`` at every step:
+
+        reward = reward_target + reward_obstacle + reward_decoupling + reward_outcome
+        reward_target     = -c_target * huber(d_target, huber_delta)
+        reward_obstacle   = -c_obstacle * (d_ref / (d_obstacle + d_ref)) ** obstacle_power
+        reward_decoupling = -c_decoupling * d_decoupling   (0 where d_decoupling < decoupling_deadband)
+        reward_outcome    = success_reward on success (the three terms above are then 0),
+                            collision_reward on a collision (added to them), else 0
+        huber(d, delta)   = d ** 2 / 2 if |d| <= delta, else delta * (|d| - delta / 2)
+
+    with d_target the tool point's distance to the target, d_obstacle its distance to the nearest
+    obstacle centre and d_decoupling the agent's distance to the tool point (m). Weights by default:
+    c_target 10, c_obstacle 1, c_decoupling 1, huber_delta 0.5, d_ref 0.2, obstacle_power 8,
+    decoupling_deadband 0.02, success_reward +20, collision_reward -15.
+
+    ## Starting State and Randomizations
+
+    The arm starts at the fixed configuration ``ms_visavoid.robot.START_QPOS`` (about 0.038, -1.780, 0,
+    2.282, -0.043, 1.069, 0 rad; zero velocity), which puts the tool point at (-0.029, -0.015, 0.473) m
+    with the tool axis along +x and joint 3 at 0 (the dissertation's start pose, solved for this URDF
+    by ``scripts/solve_start_pose.py``); the agent starts at the tool pose. The elbow (joint 4) is then
+    at 2.28 of its 2.57 rad limit, so moving the tool straight forward at the start height decouples
+    after about 8 cm. At every reset, uniformly:
+
+    - the target, in spherical coordinates around the start tool point with polar axis +x: r in
+      [0.45, 0.625] m, inclination in [0, 100] deg, azimuth in [0, 180] deg from -y over the top to +y,
+      so never below the start height;
+    - each obstacle's pivot on the start-target segment, from 0.30 m after the start to 0.15 m before
+      the target; its centre offset from the pivot by a radius in [0, 0.30] m (uniform in radius, not
+      area) at an angle in [0, 360) deg in the plane perpendicular to the segment. An obstacle that
+      would touch the arm or the agent at the start is resampled.
+
+    ``env.reset(options=dict(target_pos=..., obstacle_pos=...))`` fixes either instead.
+
+    ## Episode End
+
+    | outcome | condition | ``info`` |
+    |---|---|---|
+    | success (terminated) | tool point within ``success_distance`` of the target, nothing colliding | ``success`` |
+    | failure (terminated) | any collision below | ``fail`` and the one(s) below |
+    | truncation | 250 steps (``max_episode_steps``) | - |
+
+    - ``collision_obstacle``: an arm link or the agent touches an obstacle;
+    - ``collision_workspace``: a link other than the base touches the floor or a wall;
+    - ``collision_self``: two links three or more apart in the chain touch (closer pairs share a joint
+      housing and overlap by construction; *project choice*).
+
+    Collisions are decided analytically on the arm's capsule envelope, the capsules of ``gen3.urdf``
+    (*project choice*; the original checked Unity colliders): exact, batched, the same on CPU and GPU.
+    The obstacle has no physics shape. Every ``info`` key is described in this module's ``INFO_SCHEMA``.
+
+    ## Arguments
+
+    | argument | default | meaning |
+    |---|---|---|
+    | ``robot_uids`` | ``"kinova_gen3"`` | the robot (the only one supported) |
+    | ``num_obstacles`` | ``1`` | obstacles per scene; 0 gives the easy variant without obstacle |
+    | ``obstacle_radius`` | ``0.075`` | obstacle sphere radius (m; the dissertation's 15 cm sphere) |
+    | ``success_distance`` | ``0.10`` | tool point to target distance that counts as success (m) |
+    | ``max_decoupling`` | ``0.3`` | largest agent to tool point distance (m; *project choice*) |
+    | ``decoupling_deadband`` | ``0.02`` | d_decoupling counts as 0 below it (m) |
+    | ``c_target`` | ``10.0`` | weight of the target term |
+    | ``c_obstacle`` | ``1.0`` | weight of the obstacle term |
+    | ``c_decoupling`` | ``1.0`` | weight of the decoupling term |
+    | ``huber_delta`` | ``0.5`` | Huber threshold of the target term (m) |
+    | ``d_ref`` | ``0.2`` | reference distance of the obstacle term (m) |
+    | ``obstacle_power`` | ``8.0`` | exponent of the obstacle term |
+    | ``success_reward`` | ``20.0`` | reward of a success step |
+    | ``collision_reward`` | ``-15.0`` | added to the reward of a collision step |
+    | ``camera_size`` | ``64`` | policy camera width and height (px) |
+
+    Plus ManiSkill's own (``num_envs``, ``obs_mode``, ``control_mode``, ``sim_backend``,
+    ``render_mode``, ...); ``render_backend`` defaults to ``"gpu"`` with CUDA, else ``"cpu"``, or
+    ``"none"`` where no renderer works (then only state modes are available). An unknown argument
+    raises ``TypeError`` listing both sets. ``tests/test_task_docstring.py`` checks this table against
+    the signature of ``__init__``.
+
+    ## Version History
+
+    - v1: the dissertation's task on ManiSkill3 (``ms_visavoid`` 0.1.0).
     """
 
     SUPPORTED_ROBOTS = ["kinova_gen3"]

@@ -1,4 +1,4 @@
-"""Many Gen3ReachAvoid environments as one batched, auto-resetting environment.
+"""Many Gen3ReachAvoid environments as one batched, auto-resetting ``gymnasium.vector.VectorEnv``.
 
 ManiSkill refuses ``num_envs > 1`` on its CPU physics backend, so on CPUs the batch is made of
 single-scene environments, several per worker process (``num_workers`` is independent of
@@ -11,6 +11,11 @@ Auto-reset: when row i ends, the returned observation is the first of its next e
 for every row (meaningful where ``terminated | truncated``). ``info["obstacle_pos"]`` is always the
 obstacle of the returned observation (the auxiliary head's label).
 
+The info of every row is the task's step info, the keys of ``ms_visavoid.task.INFO_SCHEMA``, plus
+``episode_return``, ``episode_length``, ``episode_seed`` and ``timeout`` in ``final_info``. In-process
+environments take a render hook (``set_render_hook``), called after each physics step before the
+auto-reset: Rerun review's render camera.
+
 Seeds: the k-th episode of row i is reset with seed ``seed + i + k * num_envs`` (CPU), so a run is
 reproducible and the episodes with seeds ``seed .. seed + E - 1`` are each played exactly once
 (ManiSkill-style fair evaluation; see ``eval/evaluate.py``).
@@ -21,19 +26,15 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import signal
+from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import torch
 
-INFO_KEYS = (
-    "success", "fail", "collision_obstacle", "collision_workspace", "collision_self",
-    "target_pos", "obstacle_pos", "tcp_pos", "agent_pos", "d_target", "d_obstacle", "d_decoupling", "ik_success",
-    "arm_segments",
-    "reward_target", "reward_obstacle", "reward_decoupling", "reward_outcome",
-)  # fmt: skip
-"""The task-info entries carried through the batch (all small)."""
+from ms_visavoid.task import INFO_KEYS
+from ms_visavoid.wrappers import single_observation_space
 
 
 def use_gpu(sim_backend: str) -> bool:
@@ -112,6 +113,9 @@ class EnvGroup:
         self.stride = n
         self.returns = torch.zeros(n, device=self.device)
         self.lengths = torch.zeros(n, dtype=torch.int64, device=self.device)
+        self.render_hook: Callable[[int, gym.Env], None] | None = None
+        """Called as ``render_hook(k, env)`` right after env ``k``'s physics step, before any auto-reset (Rerun's
+        render camera); ``k`` indexes ``envs`` (one CPU scene each, or the single GPU env of all rows)."""
 
     def reset(self, seeds, stride: int | None = None):
         self.seeds = np.asarray(seeds, dtype=np.int64).copy()
@@ -135,9 +139,15 @@ class EnvGroup:
         action = torch.as_tensor(action, dtype=torch.float32, device=self.device)
         if self.gpu:
             obs, reward, terminated, truncated, info = self.envs[0].step(action)
+            if self.render_hook is not None:
+                self.render_hook(0, self.envs[0])
             info = self._info(info)
         else:
-            results = [env.step(action[i : i + 1]) for i, env in enumerate(self.envs)]
+            results = []
+            for i, env in enumerate(self.envs):
+                results.append(env.step(action[i : i + 1]))
+                if self.render_hook is not None:
+                    self.render_hook(i, env)
             obs = _cat([r[0] for r in results])
             reward, terminated, truncated = (torch.cat([torch.as_tensor(r[k]).reshape(1) for r in results]) for k in (1, 2, 3))
             info = self._info_cat([r[4] for r in results])
@@ -203,14 +213,23 @@ def _worker(conn, model: str, n: int, task_kwargs: dict | None, threads: int):
             conn.send(("error", f"{type(e).__name__}: {e}"))
 
 
-class VisAvoidVecEnv:
-    """``num_envs`` environments as one batch; see the module docstring for the contract."""
+class VisAvoidVecEnv(gym.vector.VectorEnv):
+    """``num_envs`` environments as one batch (a ``gymnasium.vector.VectorEnv`` of torch tensors, auto-resetting in
+    the same step); see the module docstring for the contract."""
+
+    metadata = {"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}
 
     def __init__(self, num_envs: int, model: str, seed: int = 0, num_workers: int = 0,
                  task_kwargs: dict | None = None, sim_backend: str = "auto", worker_threads: int = 1):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        if num_workers < 0:
+            raise ValueError(f"num_workers must be >= 0, got {num_workers}")
         self.num_envs, self.model, self.seed = num_envs, model, seed
+        self.single_observation_space = single_observation_space(model, (task_kwargs or {}).get("camera_size", 64))
+        self.single_action_space = gym.spaces.Box(-1.0, 1.0, (6,), np.float32)
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, num_envs)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
         self.gpu = use_gpu(sim_backend)
         self.workers: list[tuple[Any, Any, int]] = []
         self.local: EnvGroup | None = None
@@ -237,10 +256,12 @@ class VisAvoidVecEnv:
                 os.environ["LP_NUM_THREADS"] = saved
             for parent, _, _ in self.workers:
                 self._receive(parent)
-        probe = self.local.envs[0] if self.local else None
-        self.single_action_space = gym.spaces.Box(-1.0, 1.0, (6,), np.float32)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (num_envs, 6), np.float32)
-        self.single_observation_space = probe.single_observation_space if probe else None
+
+    def set_render_hook(self, hook: Callable[[int, gym.Env], None] | None) -> None:
+        """``EnvGroup.render_hook`` of in-process environments (``num_workers=0`` or a GPU); None removes it."""
+        if self.local is None:
+            raise ValueError("a render hook needs the environments in this process: make them with num_workers=0")
+        self.local.render_hook = hook
 
     def _receive(self, conn):
         try:
@@ -257,7 +278,9 @@ class VisAvoidVecEnv:
             raise RuntimeError(f"environment worker failed: {payload}")
         return payload
 
-    def reset(self, seed: int | None = None):
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        if options:
+            raise ValueError(f"VisAvoidVecEnv.reset takes no options (got {sorted(options)}): scenes come from the seeds")
         if seed is not None:
             self.seed = seed
         seeds = self.seed + np.arange(self.num_envs)
@@ -293,7 +316,7 @@ class VisAvoidVecEnv:
         }
         return obs, reward, terminated, truncated, info
 
-    def close(self):
+    def close_extras(self, **kwargs):
         if self.local:
             self.local.close()
             self.local = None

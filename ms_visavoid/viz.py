@@ -38,7 +38,7 @@ import rerun.blueprint as rrb
 import torch
 
 from ms_visavoid.collision import read_capsules
-from ms_visavoid.evaluation import COLLISION_KINDS
+from ms_visavoid.evaluation import COLLISION_KINDS, outcome
 from ms_visavoid.robot import ARM_LINKS, URDF_PATH
 from ms_visavoid.wrappers import GREY
 
@@ -109,37 +109,22 @@ class _Episode:
 
 
 class _RenderTap:
-    """Renders the human camera of in-process envs right after their physics step, before the auto-reset.
-
-    It replaces ``step`` on the env objects of ``envs.local`` (instance attributes, removed by ``remove``).
-    """
+    """The render hook (``VisAvoidVecEnv.set_render_hook``) that renders the human camera of in-process envs right
+    after their physics step, before the auto-reset, for the rows ``want`` selects."""
 
     def __init__(self, group):
         self.group, self.want = group, np.zeros(group.n, dtype=bool)
         self.frames: dict[int, np.ndarray] = {}
-        for k, env in enumerate(group.envs):
-            env.step = self._wrap(k, env, env.step)
 
-    def _wrap(self, k: int, env, step):
+    def __call__(self, k: int, env) -> None:
         rows = np.arange(self.group.n) if self.group.gpu else np.array([k])
-
-        def tapped(action):
-            out = step(action)
-            if self.want[rows].any():
-                self.frames[k] = env.unwrapped.render_rgb_array().cpu().numpy()
-            return out
-
-        return tapped
+        if self.want[rows].any():
+            self.frames[k] = env.unwrapped.render_rgb_array().cpu().numpy()
 
     def frame(self, row: int) -> np.ndarray | None:
         k, sub = (0, row) if self.group.gpu else (row, 0)
         frames = self.frames.get(k)
         return None if frames is None else frames[sub]
-
-    def remove(self) -> None:
-        for env in self.group.envs:
-            env.__dict__.pop("step", None)
-        self.frames.clear()
 
 
 def _jpeg(frame: np.ndarray, quality: int) -> bytes:
@@ -155,7 +140,7 @@ def _numpy(x) -> np.ndarray:
 
 
 OUTCOMES = ("success", "collision", "timeout")
-"""How a recorded episode ended (the first word of its outcome: a collision also names what was hit)."""
+"""What ``outcomes`` may select: ``ms_visavoid.evaluation.OUTCOMES`` with every collision kind under "collision"."""
 
 
 class EpisodeRecorder:
@@ -189,7 +174,7 @@ class EpisodeRecorder:
         self.episodes_recorded = 0
         self.steps_recorded = 0
         self._open: dict[int, _Episode] = {}
-        self._base, self._base_seed, self._evaluated, self._tap = 0, 0, 0, None
+        self._base, self._base_seed, self._evaluated, self._tap, self._envs = 0, 0, 0, None, None
         self._closed = False
         self._warned_rgb = False
         self._log_static()
@@ -224,6 +209,8 @@ class EpisodeRecorder:
         local = getattr(envs, "local", None)
         if self.rgb and local is not None:
             self._tap = _RenderTap(local)
+            envs.set_render_hook(self._tap)
+            self._envs = envs
         elif self.rgb and not self._warned_rgb:
             print("EpisodeRecorder: rgb=True needs in-process envs (num_workers=0); recording without the render camera")
             self._warned_rgb = True
@@ -268,22 +255,14 @@ class EpisodeRecorder:
                 ep.add("rgb", _jpeg(frame, self.jpeg_quality))
             if terminated[i] or truncated[i]:
                 ep.finished = True
-                ep.outcome = self._outcome(data, i, bool(terminated[i]))
+                kind = next((k for k in COLLISION_KINDS if data[f"collision_{k}"][i]), None)
+                ep.outcome = outcome(bool(data["success"][i]), kind)
                 if self.outcomes is not None:
                     full = self.max_episodes is not None and self._kept >= self.max_episodes
-                    if full or ep.outcome.split()[0] not in self.outcomes:
+                    if full or ep.outcome.split("_")[0] not in self.outcomes:
                         del self._open[g]
                     else:
                         self._kept += 1
-
-    @staticmethod
-    def _outcome(data: dict, i: int, terminated: bool) -> str:
-        if data["success"][i]:
-            return "success"
-        if data["fail"][i] or terminated:
-            kinds = [k for k in COLLISION_KINDS if data[f"collision_{k}"][i]]
-            return f"collision ({', '.join(kinds)})" if kinds else "collision"
-        return "timeout"
 
     def end(self) -> None:
         for g in sorted(self._open):
@@ -295,8 +274,8 @@ class EpisodeRecorder:
             self.episodes_recorded = self._base + self._evaluated
         self._open.clear()
         if self._tap is not None:
-            self._tap.remove()
-            self._tap = None
+            self._envs.set_render_hook(None)
+            self._tap, self._envs = None, None
 
     # ---------------------------------------------------------------------------------------------- columns
     def _send(self, ep: _Episode) -> None:

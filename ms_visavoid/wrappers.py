@@ -31,6 +31,18 @@ REQUIRED_OBS_MODE = {"visual": "segmentation", "scalar": "state_dict"}
 STATE_DIM = {"visual": 23, "scalar": 26}
 
 
+def single_observation_space(model: str, camera_size: int = 64) -> gym.Space:
+    """One environment's observation space for ``model`` ("visual": image + state; "scalar": the 26-value vector)."""
+    if model == "visual":
+        return gym.spaces.Dict(
+            image=gym.spaces.Box(0, 255, (1, camera_size, camera_size), np.uint8),
+            state=gym.spaces.Box(-np.inf, np.inf, (STATE_DIM["visual"],), np.float32),
+        )
+    if model == "scalar":
+        return gym.spaces.Box(-np.inf, np.inf, (STATE_DIM["scalar"],), np.float32)
+    raise ValueError(f"model must be 'visual' or 'scalar', got {model!r}.")
+
+
 def canonical_quaternion(q: torch.Tensor) -> torch.Tensor:
     """q and -q are one rotation: pick the one with w >= 0."""
     return torch.where(q[:, :1] < 0, -q, q)
@@ -63,21 +75,10 @@ class VisAvoidObservation(gym.ObservationWrapper):
                 f"got obs_mode={base.obs_mode!r}."
             )
         self.model = model
-        n = base.num_envs
+        self.single_observation_space = single_observation_space(model, base.camera_size)
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, base.num_envs)
         if model == "visual":
-            size = base.camera_size
             self.grey = self._grey_lookup(base)
-            self.single_observation_space = gym.spaces.Dict(
-                image=gym.spaces.Box(0, 255, (1, size, size), np.uint8),
-                state=gym.spaces.Box(-np.inf, np.inf, (STATE_DIM["visual"],), np.float32),
-            )
-            self.observation_space = gym.spaces.Dict(
-                image=gym.spaces.Box(0, 255, (n, 1, size, size), np.uint8),
-                state=gym.spaces.Box(-np.inf, np.inf, (n, STATE_DIM["visual"]), np.float32),
-            )
-        else:
-            self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (STATE_DIM["scalar"],), np.float32)
-            self.observation_space = gym.spaces.Box(-np.inf, np.inf, (n, STATE_DIM["scalar"]), np.float32)
 
     @staticmethod
     def _grey_lookup(base) -> torch.Tensor:

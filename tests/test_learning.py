@@ -6,26 +6,13 @@ machines. Success is the deterministic policy's rate over 40 evaluation episodes
 the test asks that it reaches 90% within the budget. Measured here: 7.5%, 57.5%, 55%, 90% at 20k-80k steps.
 """
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def load_td3():
-    spec = importlib.util.spec_from_file_location("td3", ROOT / "baselines" / "td3.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["td3"] = module  # dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
+from baselines import td3
 
 
 @pytest.mark.slow
 def test_scalar_td3_learns_to_reach_without_obstacle(tmp_path):
-    td3 = load_td3()
     args = td3.Args(
         model="scalar", seed=0, total_timesteps=120_000, num_envs=8, num_workers=2, num_obstacles=0,
         learning_starts=5_000, replay_ratio=0.5, actor_lr=1e-3, critic_lr=1e-3, batch_size=256, gamma=0.98,

@@ -1,6 +1,5 @@
 """The Gen3 description: forward kinematics against Kinova's DH table, named poses, asset files."""
 
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -86,15 +85,10 @@ def test_start_configuration_is_the_dissertation_start_pose(env):
 
 
 def test_asset_folder_has_provenance_and_generated_files_are_current():
-    for name in ("README.md", "LICENSE", "gen3.urdf", "gen3_kinematics.urdf"):
+    for name in ("README.md", "PROVENANCE.md", "LICENSE", "gen3.urdf", "gen3_kinematics.urdf"):
         assert (ASSET_DIR / name).is_file(), name
-    import importlib.util
+    from ms_visavoid.assets.kinova_gen3 import generate_urdf as gen
 
-    spec = importlib.util.spec_from_file_location("generate_urdf", Path(ASSET_DIR) / "generate_urdf.py")
-    if spec is None or not (Path(ASSET_DIR) / "generate_urdf.py").exists():
-        pytest.skip("generator not shipped in this install")
-    gen = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(gen)
     assert gen.urdf(True) == (ASSET_DIR / "gen3.urdf").read_text()
     assert gen.urdf(False) == (ASSET_DIR / "gen3_kinematics.urdf").read_text()
 

@@ -1,5 +1,6 @@
 """The trained policies in baselines/policies/ are what the README says: small, documented, and they replay the
-first episodes of their recorded evaluation (eval/results/{model}.json) on this machine."""
+first episodes of their recorded evaluation (eval/results/*.json) on this machine. One model of each kind replays by
+default; ``pytest -m slow`` replays all of them."""
 
 from __future__ import annotations
 
@@ -9,11 +10,15 @@ from pathlib import Path
 
 import pytest
 
-from ms_visavoid.evaluation import evaluate, load_any_policy
+from ms_visavoid.evaluation import evaluate
+from ms_visavoid.policies import load_policy
 from ms_visavoid.vector import make_vec_env
 
 REPO = Path(__file__).resolve().parents[1]
 POLICIES = sorted((REPO / "baselines" / "policies").glob("*.pt"))
+DEFAULT_REPLAYS = ("visual_long_s1.pt", "scalar_s0.pt")
+"""One model of each kind replays in the default run (the demo's visual model, a scalar one); ``-m slow`` replays
+every shipped model."""
 REPLAYED_EPISODES = 3
 
 
@@ -24,12 +29,13 @@ def test_the_demo_policy_ships():
     assert (REPO / demo.group(1)) in POLICIES
 
 
-@pytest.mark.parametrize("path", POLICIES, ids=[p.stem for p in POLICIES])
+@pytest.mark.parametrize("path", [p if p.name in DEFAULT_REPLAYS else pytest.param(p, marks=pytest.mark.slow)
+                                  for p in POLICIES], ids=[p.stem for p in POLICIES])
 def test_shipped_policy_is_small_documented_and_replays_its_evaluation(path):
     assert path.stat().st_size < 2_000_000
     card = path.with_suffix(".md").read_text()
     assert "python baselines/td3.py" in card and "## Evaluation" in card
-    policy = load_any_policy(str(path))
+    policy = load_policy(path)
     rows = [(result, r) for result in map(json.loads, map(Path.read_text, (REPO / "eval" / "results").glob("*.json")))
             for r in result.get("per_seed", []) if Path(r.get("policy", "")).name == path.name]
     assert len(rows) == 1, f"{path.name} should have exactly one evaluation in eval/results/*.json"

@@ -6,11 +6,14 @@ import subprocess
 import sys
 import time
 
+import gymnasium as gym
 import pytest
 import torch
 
 from ms_visavoid.policies import NaivePolicy
+from ms_visavoid.task import INFO_KEYS
 from ms_visavoid.vector import make_vec_env
+from ms_visavoid.wrappers import single_observation_space
 
 
 def rollout(envs, steps=60, seed=7):
@@ -46,6 +49,26 @@ def test_workers_match_in_process(model):
         # after an auto-reset the obstacle label belongs to the new episode's observation
         torch.testing.assert_close(info_b["obstacle_pos"], obs_b[:, :3])
     assert trace_b.dtype == torch.float32
+    # a gymnasium VectorEnv whose spaces are set with or without workers, and hold what it returns
+    for envs, obs in ((local, obs_a), (workers, obs_b)):
+        assert isinstance(envs, gym.vector.VectorEnv)
+        assert envs.single_observation_space == single_observation_space(model)
+        assert envs.single_action_space.shape == (6,) and envs.action_space.shape == (3, 6)
+        as_numpy = {k: v.numpy() for k, v in obs.items()} if isinstance(obs, dict) else obs.numpy()
+        assert envs.observation_space.contains(as_numpy)
+    assert workers.closed
+
+
+def test_the_batch_carries_the_task_info_schema():
+    """The task declares its info keys once (task.INFO_SCHEMA); the batch carries exactly those, and the task's own
+    step info has every one of them."""
+    envs = make_vec_env(2, "scalar", seed=0, num_workers=0)
+    envs.reset()
+    _, _, _, _, info = envs.step(torch.zeros(2, 6))
+    task_info = envs.local.envs[0].unwrapped.get_info()
+    envs.close()
+    assert set(INFO_KEYS) <= set(task_info)
+    assert set(info["final_info"]) == set(INFO_KEYS) | {"episode_return", "episode_length", "episode_seed", "timeout"}
 
 
 def test_auto_reset_seeds_follow_the_schedule():

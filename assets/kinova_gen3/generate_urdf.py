@@ -1,7 +1,7 @@
 """Write ``gen3.urdf``: the 7-DOF Kinova Gen3 (spherical wrist, no gripper) from published numbers.
 
 Every number below is copied from Kinova's public robot description (``kortex_description``,
-BSD-3-Clause), as tabulated in ``shared/docs/gen3-kinematics.md``; see README.md beside this file.
+BSD-3-Clause), tabulated with their sources in PROVENANCE.md beside this file.
 Geometry is primitive: visuals are the two-cylinder envelopes of each link's mesh, collisions the
 single capsule from a link's origin to its child joint's origin (what the task's analytic collision
 check uses too); ``gen3_kinematics.urdf`` is the same chain without geometry, for the IK

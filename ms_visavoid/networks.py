@@ -1,0 +1,147 @@
+"""The dissertation's networks: the visual encoder with its auxiliary head, the actor and the critic.
+
+Sizes come from the environment's spaces (``net_kwargs(single_observation_space, single_action_space)``), so the
+same classes serve the visual model (a dict of a uint8 image and a state vector) and the scalar one (a vector with
+the obstacle position first). With the task's spaces they have the dissertation's sizes: a visual actor of 315,961
+parameters, a visual critic of 316,212; scalar 74,246 and 74,497.
+
+- ``ObstacleEncoder``: Conv1 (16, 4x4, stride 4) -> Conv2 (32, 4x4, stride 2) -> Fc1 (linear, 128); leaky ReLU between.
+- ``Actor``: [Fc1(image), state] -> Fc3 (256) -> Fc4 (256) -> Fc5 (actions, tanh). ``Critic``: the same on
+  [Fc1(image), state, action] with one linear output. Fc2 (``aux_head``) maps Fc1's features to the obstacle position.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+OBSTACLE_DIM = 3
+Obs = torch.Tensor | dict[str, torch.Tensor]
+
+
+def net_kwargs(observation_space: gym.Space, action_space: gym.Space, hidden_dim: int = 256,
+               feature_dim: int = 128) -> dict[str, Any]:
+    """The sizes of ``Actor`` / ``Critic`` for one environment's observation and action spaces (single, unbatched).
+
+    A ``Dict(image=Box(C, H, W), state=Box(S))`` space gives a visual network, a ``Box(S)`` a scalar one whose first
+    three values are the obstacle position. Plain Python values, so that they go into a checkpoint.
+    """
+    if isinstance(observation_space, gym.spaces.Dict):
+        image_shape = [int(x) for x in observation_space["image"].shape]
+        state_dim = int(observation_space["state"].shape[-1])
+    else:
+        image_shape, state_dim = None, int(observation_space.shape[-1])
+    return dict(state_dim=state_dim, action_dim=int(action_space.shape[-1]), image_shape=image_shape,
+                hidden_dim=hidden_dim, feature_dim=feature_dim)
+
+
+def legacy_net_kwargs(saved: dict[str, Any]) -> dict[str, Any]:
+    """``net_kwargs`` of a checkpoint written before the sizes were stored (it holds ``model`` instead)."""
+    if "model" not in saved:
+        return dict(saved)
+    visual = saved["model"] == "visual"
+    return dict(state_dim=23 if visual else 26, action_dim=6, image_shape=[1, 64, 64] if visual else None,
+                hidden_dim=saved.get("hidden_dim", 256), feature_dim=saved.get("feature_dim", 128))
+
+
+class ObstacleEncoder(nn.Module):
+    """uint8 images (N, C, H, W) to features (N, feature_dim); scaled to [0, 1] inside."""
+
+    def __init__(self, image_shape: tuple[int, int, int] | list[int] = (1, 64, 64), feature_dim: int = 128):
+        super().__init__()
+        channels, height, width = image_shape
+        self.conv1 = nn.Conv2d(channels, 16, kernel_size=4, stride=4)  # 64 -> 16
+        self.conv2 = nn.Conv2d(16, 32, kernel_size=4, stride=2)  # 16 -> 7
+        with torch.no_grad():
+            flat = self.conv2(self.conv1(torch.zeros(1, channels, height, width))).numel()
+        self.fc1 = nn.Linear(flat, feature_dim)
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        x = image.float() / 255.0
+        x = F.leaky_relu(self.conv1(x))
+        x = F.leaky_relu(self.conv2(x))
+        return self.fc1(x.flatten(1))
+
+
+class _ObsNet(nn.Module):
+    """What actor and critic share in shape: the observation as Fc3's input, and the auxiliary head Fc2."""
+
+    def __init__(self, state_dim: int, image_shape: list[int] | None, feature_dim: int):
+        super().__init__()
+        self.model = "visual" if image_shape is not None else "scalar"
+        if image_shape is not None:
+            self.encoder = ObstacleEncoder(image_shape, feature_dim)
+            self.aux_head = nn.Linear(feature_dim, OBSTACLE_DIM)  # Fc2
+            self.obs_dim = feature_dim + state_dim
+        else:
+            self.encoder = self.aux_head = None
+            self.obs_dim = state_dim
+
+    def embed(self, obs: Obs) -> torch.Tensor:
+        if self.encoder is None:
+            return obs
+        return torch.cat([self.encoder(obs["image"]), obs["state"]], dim=1)
+
+    def predict_obstacle(self, obs: Obs) -> torch.Tensor:
+        """Fc2's estimate of the obstacle position; the scalar model reads it from its input."""
+        if self.encoder is None:
+            return obs[:, :OBSTACLE_DIM]
+        return self.aux_head(self.encoder(obs["image"]))
+
+    def aux_parameters(self) -> list[nn.Parameter]:
+        """Encoder and auxiliary head: what the auxiliary MSE step updates."""
+        if self.encoder is None:
+            return []
+        return [*self.encoder.parameters(), *self.aux_head.parameters()]
+
+    def rl_parameters(self) -> list[nn.Parameter]:
+        """Everything but the auxiliary head: what the RL loss updates."""
+        aux_head = {id(p) for p in self.aux_head.parameters()} if self.aux_head is not None else set()
+        return [p for p in self.parameters() if id(p) not in aux_head]
+
+
+class Actor(_ObsNet):
+    """[Fc1(image), state] -> Fc3 -> Fc4 -> Fc5 (tanh); the scalar model starts at Fc3 on its state vector."""
+
+    def __init__(self, state_dim: int, action_dim: int, image_shape: list[int] | None = None, hidden_dim: int = 256,
+                 feature_dim: int = 128):
+        super().__init__(state_dim, image_shape, feature_dim)
+        self.fc3 = nn.Linear(self.obs_dim, hidden_dim)
+        self.fc4 = nn.Linear(hidden_dim, hidden_dim)
+        self.fc5 = nn.Linear(hidden_dim, action_dim)
+
+    def forward(self, obs: Obs) -> torch.Tensor:
+        x = F.leaky_relu(self.fc3(self.embed(obs)))
+        x = F.leaky_relu(self.fc4(x))
+        return torch.tanh(self.fc5(x))
+
+
+class Critic(_ObsNet):
+    """[Fc1(image), state, action] -> Fc3 -> Fc4 -> Fc5 (1, linear): Q(s, a) of shape (N,)."""
+
+    def __init__(self, state_dim: int, action_dim: int, image_shape: list[int] | None = None, hidden_dim: int = 256,
+                 feature_dim: int = 128):
+        super().__init__(state_dim, image_shape, feature_dim)
+        self.fc3 = nn.Linear(self.obs_dim + action_dim, hidden_dim)
+        self.fc4 = nn.Linear(hidden_dim, hidden_dim)
+        self.fc5 = nn.Linear(hidden_dim, 1)
+
+    def forward(self, obs: Obs, action: torch.Tensor) -> torch.Tensor:
+        x = F.leaky_relu(self.fc3(torch.cat([self.embed(obs), action], dim=1)))
+        x = F.leaky_relu(self.fc4(x))
+        return self.fc5(x).squeeze(-1)
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+def obs_to(obs: Any, device: torch.device | str) -> Obs:
+    """An observation (tensor, array, or dict of them) as tensors on ``device``."""
+    if isinstance(obs, dict):
+        return {k: torch.as_tensor(v, device=device) for k, v in obs.items()}
+    return torch.as_tensor(obs, device=device)

@@ -1,0 +1,111 @@
+"""The privileged whole-arm expert (ms_visavoid.expert): detours where the straight line collides, rotation
+where it is needed, determinism, labels from arbitrary states, and its kinematic model against SAPIEN."""
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import ms_visavoid  # noqa: F401
+from ms_visavoid.collision import point_segment_distance
+from ms_visavoid.expert import ExpertPolicy, Gen3Model
+from ms_visavoid.policies import NaivePolicy, RandomPolicy
+from ms_visavoid.wrappers import VisAvoidObservation
+
+# Scenes (target, obstacle centre; m, base frame) drawn from the task's own sampler (seeds 40000-40029),
+# where the naive straight line hits the obstacle.
+DETOUR_SCENES = {
+    "forearm-side": ([0.13003, -0.51882, 0.80372], [-0.02593, -0.30200, 0.66785]),  # seed 40004
+    "hold-orientation": ([0.07069, -0.55460, 0.54114], [0.07730, -0.32409, 0.46813]),  # seed 40020
+    "high-target": ([0.03100, 0.05740, 0.96412], [0.01241, 0.11996, 0.76615]),  # seed 40011
+    "low-front": ([0.47210, 0.14814, 0.71002], [0.25384, 0.12554, 0.56296]),  # seed 40014
+}
+# Seed 40022's scene: without turning the tool (expert restricted to its hold-orientation mode) the arm hits
+# the obstacle; the full expert turns the tool and passes.
+ROTATION_SCENE = ([0.19923, 0.28158, 0.73095], [-0.03577, 0.27993, 0.67375])
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = VisAvoidObservation(gym.make("Gen3ReachAvoid-v1", obs_mode="state_dict"), "scalar")
+    yield e
+    e.close()
+
+
+def play(env, policy, scene, steps=250):
+    target, obstacle = scene
+    obs, info = env.reset(options=dict(target_pos=target, obstacle_pos=obstacle))
+    for _ in range(steps):
+        obs, _, terminated, truncated, info = env.step(policy(obs))
+        if terminated.any() or truncated.any():
+            break
+    return {k: bool(info[k][0]) for k in ("success", "collision_obstacle", "collision_self", "collision_workspace")}
+
+
+@pytest.mark.parametrize("name", sorted(DETOUR_SCENES))
+def test_expert_goes_around_where_naive_collides(env, name):
+    scene = DETOUR_SCENES[name]
+    naive = play(env, NaivePolicy("scalar"), scene)
+    assert not naive["success"] and naive["collision_obstacle"], naive
+    expert = play(env, ExpertPolicy(), scene)
+    assert expert["success"], expert
+
+
+def test_expert_turns_the_tool_where_holding_it_collides(env):
+    hold = ExpertPolicy(modes=(0,))
+    assert not play(env, hold, ROTATION_SCENE)["success"]
+    expert = ExpertPolicy()
+    result = play(env, expert, ROTATION_SCENE)
+    assert result["success"], result
+    assert expert.plans[0]["info"]["mode"] != 0  # the chosen plan rotates the agent
+
+
+def test_expert_is_deterministic(env):
+    obs, _ = env.reset(options=dict(target_pos=ROTATION_SCENE[0], obstacle_pos=ROTATION_SCENE[1]))
+    expert = ExpertPolicy()
+    a1 = expert(obs)
+    a2 = expert(obs)  # same observation again (the cached plan is matched at the same point)
+    a3 = ExpertPolicy()(obs)  # a fresh expert
+    a4 = expert({"state": obs})  # dict observations
+    assert torch.equal(a1, a2) and torch.equal(a1, a3) and torch.equal(a1, a4)
+
+
+def test_expert_labels_an_arbitrary_state(env):
+    obs, _ = env.reset(seed=123)
+    random = RandomPolicy("scalar", seed=5)
+    for _ in range(40):
+        obs, _, terminated, truncated, info = env.step(random(obs))
+        if terminated.any() or truncated.any():
+            obs, _ = env.reset(seed=124)
+    batch = torch.cat([obs, obs.clone()])
+    batch[1, 6:9] += torch.tensor([0.05, -0.05, 0.05])  # a decoupled agent in the second row
+    action = ExpertPolicy()(batch)
+    assert action.shape == (2, 6) and action.dtype == torch.float32
+    assert torch.isfinite(action).all() and action.abs().max() <= 1.0
+
+
+def test_kinematic_model_matches_the_simulated_arm(env):
+    """Joint 3 (not observed) is recovered from the tool pose; FK then gives the task's capsules."""
+    base = env.unwrapped
+    base.reset(seed=0)
+    kin = Gen3Model()
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        q = np.clip(base.agent.robot.get_qpos()[0].numpy() + rng.uniform(-1, 1, 7), kin.lower, kin.upper)
+        base.agent.robot.set_qpos(torch.tensor(q, dtype=torch.float32)[None])
+        a, b = base.arm.segments()
+        tcp = base.agent.tcp_pose
+        q6 = q[[0, 1, 3, 4, 5, 6]]
+        full = kin.full_q(q6[None], tcp.q[0].numpy().astype(np.float64)[None])[0]
+        assert abs((full[2] - q[2] + math.pi) % (2 * math.pi) - math.pi) < 1e-4
+        state = kin.fk(full[None])
+        ka, kb = kin.capsules(state)
+        np.testing.assert_allclose(ka[0], a[0].numpy(), atol=1e-4)
+        np.testing.assert_allclose(kb[0], b[0].numpy(), atol=1e-4)
+        # The arm-obstacle clearance is the task's check (capsule distance minus radii).
+        centre = rng.uniform([-0.4, -0.4, 0.2], [0.4, 0.4, 0.9])
+        task = point_segment_distance(torch.tensor(centre, dtype=torch.float32), a[0], b[0]) - base.arm.radii
+        arm, *_ = kin.clearances(state, centre[None], centre[None])
+        assert abs(arm[0] - (task.min().item() - base.obstacle_radius)) < 1e-4

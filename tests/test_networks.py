@@ -1,0 +1,53 @@
+"""ms_visavoid.networks: the dissertation's sizes, shapes and image scaling."""
+
+from __future__ import annotations
+
+
+import torch
+
+from ms_visavoid.networks import Actor, count_parameters, legacy_net_kwargs, net_kwargs
+from tests.fakes import make_actor, make_batch, make_critic, spaces
+
+
+# ---------------------------------------------------------------------------------------------- networks
+def test_parameter_counts_match_the_dissertation():
+    count = count_parameters
+    assert count(make_actor("visual")) == 315_961
+    assert count(make_critic("visual")) == 316_212
+    assert count(make_actor("scalar")) == 74_246
+    assert count(make_critic("scalar")) == 74_497
+    actor, critic = make_actor("visual"), make_critic("visual")
+    layers = {"conv1": 272, "conv2": 8_224, "fc1": 200_832}
+    assert {k: count(getattr(actor.encoder, k)) for k in layers} == layers
+    assert count(actor.aux_head) == 387
+    assert (count(actor.fc3), count(actor.fc4), count(actor.fc5)) == (151 * 256 + 256, 65_792, 1_542)
+    assert (count(critic.fc3), count(critic.fc5)) == (157 * 256 + 256, 257)
+    assert make_actor("scalar").aux_parameters() == []
+
+
+def test_forward_shapes_ranges_and_image_scaling():
+    batch = make_batch("visual", n=5)
+    actor, critic = make_actor("visual"), make_critic("visual")
+    action = actor(batch.obs)
+    assert action.shape == (5, 6) and action.abs().max() <= 1
+    assert critic(batch.obs, action).shape == (5,)
+    assert actor.predict_obstacle(batch.obs).shape == (5, 3)
+    # uint8 images are scaled to [0, 1] inside the network: a float copy in [0, 1] gives the same features
+    as_float = batch.obs["image"].float() / 255.0
+    torch.testing.assert_close(actor.encoder(batch.obs["image"]), actor.encoder(as_float * 255.0))
+    x = torch.nn.functional.leaky_relu(actor.encoder.conv1(as_float))
+    x = torch.nn.functional.leaky_relu(actor.encoder.conv2(x))
+    torch.testing.assert_close(actor.encoder(batch.obs["image"]), actor.encoder.fc1(x.flatten(1)))
+
+
+def test_networks_are_sized_from_the_spaces_and_old_checkpoints_keep_their_sizes():
+    visual = net_kwargs(*spaces("visual"))
+    assert visual == dict(state_dim=23, action_dim=6, image_shape=[1, 64, 64], hidden_dim=256, feature_dim=128)
+    assert net_kwargs(*spaces("scalar"))["image_shape"] is None
+    # checkpoints written before the sizes were stored name the model instead
+    assert legacy_net_kwargs({"model": "visual", "hidden_dim": 256, "feature_dim": 128}) == visual
+    assert legacy_net_kwargs({"model": "scalar", "hidden_dim": 256, "feature_dim": 128}) == net_kwargs(*spaces("scalar"))
+    # two image channels (two camera views) widen Conv1 only
+    two_views = make_actor("visual")
+    wide = Actor(**{**visual, "image_shape": [2, 64, 64]})
+    assert count_parameters(wide) - count_parameters(two_views) == 16 * 4 * 4

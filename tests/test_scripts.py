@@ -1,0 +1,211 @@
+"""The scripts: eval/evaluate.py, eval/plot.py, eval/compare.py and baselines/export_policy.py."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from baselines import export_policy as export
+from baselines import td3
+from baselines.run_dir import TrainState, checkpoint_payload
+from eval import compare, plot
+from eval import evaluate as cli
+from ms_visavoid.checkpoint import CHECKPOINT_FORMAT, atomic_save
+from ms_visavoid.checkpoint import export_policy as export_checkpoint
+from ms_visavoid.policies import load_policy
+from tests.fakes import spaces
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+# ---------------------------------------------------------------------------------------------- eval/evaluate.py
+def test_evaluate_cli_writes_every_field(tmp_path):
+    out, md = tmp_path / "naive.json", tmp_path / "naive.md"
+    argv = ["--policy", "naive", "--episodes", "2", "--seeds", "3", "5", "--num-envs", "2", "--num-workers", "0",
+            "--json", str(out), "--md", str(md)]
+    cli.main(argv)
+    result = json.loads(out.read_text())
+    for key in ("policy", "model", "seeds", "episodes_per_seed", "per_seed", "command", "git_commit", "wall_time_s",
+                "num_envs", "num_workers", "dissertation"):
+        assert key in result, key
+    assert result["command"] == "python eval/evaluate.py " + " ".join(argv)
+    assert re.fullmatch(r"unknown|[0-9a-f]{40}(\+dirty)?", result["git_commit"])
+    assert [s["seed"] for s in result["per_seed"]] == [3, 5]
+    for metric in ("success_rate", "fail_rate", "timeout_rate", "episodic_reward", "episode_length"):
+        values = [s[metric] for s in result["per_seed"]]
+        assert result[metric] == pytest.approx({"mean": np.mean(values), "std": np.std(values)})
+    for s in result["per_seed"]:
+        first = 1_000_000_000 + s["seed"] * 100_000
+        assert [r["seed"] for r in s["records"]] == [first, first + 1]
+        assert s["success_rate"] + s["fail_rate"] + s["timeout_rate"] == pytest.approx(1.0)
+        assert all((r["collision"] in ("obstacle", "workspace", "self")) == r["fail"] for r in s["records"])
+        kinds = sum(s[f"collision_{k}_rate"] for k in ("obstacle", "workspace", "self"))
+        assert kinds == pytest.approx(s["fail_rate"])
+        assert s["episodic_reward"] == pytest.approx(np.mean([r["return"] for r in s["records"]]))
+    assert result["per_seed"][0]["records"] != result["per_seed"][1]["records"]
+    text = md.read_text()
+    assert "| policy | success rate (%) | episodic reward | episode length |" in text
+    assert "| Naive (dissertation, 5 seeds) | 48.48 ± 1.60 | -41.49 ± 0.62 | 44.82 ± 0.76 |" in text
+    sr = result["success_rate"]
+    assert f"| naive (ours, 2 seeds × 2 episodes) | {100 * sr['mean']:.2f} ± {100 * sr['std']:.2f} |" in text
+    assert "obstacle_hidden" not in result and "hidden" not in text  # the scalar observation has no image
+    # on the camera image: how much of the obstacle the policy saw, per seed and over seeds
+    visual = cli.main(["--policy", "naive", "--model", "visual", "--episodes", "1", "--seeds", "3", "--num-envs", "1",
+                       "--num-workers", "0", "--md", str(md)])
+    hidden = visual["per_seed"][0]["obstacle_hidden"]
+    assert visual["obstacle_hidden"] == {"mean": hidden, "std": 0.0} and visual["obstacle_pixels"]["mean"] > 0
+    assert f"is hidden (out of the picture or behind the arm) on {100 * hidden:.2f} ± 0.00 % of the steps" in md.read_text()
+
+
+# ---------------------------------------------------------------------------------------------- eval/plot.py
+def test_plot_aggregates_runs_and_writes_the_figures(tmp_path):
+    grid, mean, low, high = plot.aggregate([(np.array([0, 10, 20]), np.array([0.0, 1.0, 2.0])),
+                                            (np.array([0, 20, 30]), np.array([2.0, 4.0, 9.0]))], "minmax")
+    assert grid.tolist() == [0, 10, 20]  # where both runs are defined
+    assert mean.tolist() == [1.0, 2.0, 3.0] and low.tolist() == [0.0, 1.0, 2.0] and high.tolist() == [2.0, 3.0, 4.0]
+    runs = []
+    for k, model in enumerate(["visual", "visual", "scalar"]):
+        run = tmp_path / f"td3_{model}_s{k}"
+        run.mkdir()
+        lines = [{"kind": "eval", "step": s, "success_rate": s / 400 + k / 10, "episodic_reward": -50 + s / 10,
+                  "episode_length": 100 - s / 10} for s in (100, 200, 300)]
+        lines += [{"kind": "train", "step": s, "aux_loss": 1.0 / s if model == "visual" else None} for s in (50, 150, 250)]
+        (run / "log.jsonl").write_text("".join(json.dumps(line) + "\n" for line in lines))
+        runs.append(run)
+    baseline = {m: {"mean": v, "std": 0.01} for m, v in
+                (("success_rate", 0.48), ("episodic_reward", -41.0), ("episode_length", 44.0))}
+    (tmp_path / "naive.json").write_text(json.dumps(baseline))
+    out = tmp_path / "figs"
+    written = plot.main(plot.Args(runs=runs, out=out, naive=tmp_path / "naive.json"))
+    names = {p.name for p in written}
+    assert names == {"success_rate.png", "episodic_reward.png", "episode_length.png", "figure24.png", "aux_loss.png"}
+    assert all((out / n).stat().st_size > 5000 for n in names)
+    assert plot.run_model(runs[2]) == "scalar"
+    with pytest.raises(ValueError, match="one label per run"):
+        plot.main(plot.Args(runs=runs, out=out, labels=["a"]))
+    timed = [{"kind": "eval", "step": 100, "wall_time": 1800.0, "success_rate": 0.5}]
+    assert [a.tolist() for a in plot.series(timed, "eval", "success_rate", "wall_time")] == [[0.5], [0.5]]  # hours
+    assert [a.tolist() for a in plot.series(timed, "eval", "success_rate", "wall_time", max_x=0.25)] == [[], []]
+
+
+# ---------------------------------------------------------------------------------------------- shipped policies
+def test_exported_policies_evaluate_per_seed_and_carry_a_model_card(tmp_path):
+    """export_policy keeps the actor only (same actions, a fraction of the bytes); eval/evaluate.py's {seed}
+    template evaluates model s on evaluation seed s; the card quotes the training command and that row."""
+    obs = torch.randn(4, 26)
+    for seed in (0, 1):
+        torch.manual_seed(seed)
+        agent = td3.TD3(*spaces("scalar"), hidden_dim=16)
+        args = td3.Args(model="scalar", seed=seed, replay_ratio=0.25, run_dir=tmp_path / f"run{seed}")
+        state = TrainState(global_step=1000 * (seed + 1), wall_time=61.0,
+                               segments=[{"step": 0, "commit": "abc123", "machine": "test cpu", "argv": [], "started": ""}])
+        atomic_save(checkpoint_payload(args, agent, state, np.random.default_rng(0)), tmp_path / f"c{seed}.pt")
+        export.main([str(tmp_path / f"c{seed}.pt"), str(tmp_path / "policies" / f"scalar_s{seed}")])
+        shipped = tmp_path / "policies" / f"scalar_s{seed}.pt"
+        assert shipped.stat().st_size < (tmp_path / f"c{seed}.pt").stat().st_size / 3
+        torch.testing.assert_close(load_policy(shipped)(obs), agent.actor(obs))
+    template = str(tmp_path / "policies" / "scalar_s{seed}.pt")
+    out = tmp_path / "scalar.json"
+    result = cli.main(["--policy", template, "--episodes", "1", "--seeds", "0", "1", "--num-envs", "1", "--num-workers",
+                       "0", "--json", str(out), "--md", str(tmp_path / "scalar.md")])
+    assert result["model"] == "scalar" and result["reference"] == "scalar"
+    # the scalar model's "estimate" is the obstacle position its observation holds: off by nothing
+    assert result["obstacle_error"] == {"mean": 0.0, "std": 0.0}
+    assert result["obstacle_error_xyz"] == {"mean": [0.0] * 3, "std": [0.0] * 3}
+    assert ("The scalar actor is given the obstacle's position; its estimate (that position) is off by 0.0 ± 0.0 cm"
+            in (tmp_path / "scalar.md").read_text())
+    assert "along each axis by x 0.0 ± 0.0, y 0.0 ± 0.0, z 0.0 ± 0.0 cm" in (tmp_path / "scalar.md").read_text()
+    assert [r["policy"] for r in result["per_seed"]] == [template.format(seed=s) for s in (0, 1)]
+
+    export.main([str(tmp_path / "c1.pt"), str(tmp_path / "policies" / "scalar_s1"), "--eval", str(out)])
+    card = (tmp_path / "policies" / "scalar_s1.md").read_text()
+    assert f"python baselines/td3.py --model scalar --seed 1 --run-dir {tmp_path / 'run1'} --replay-ratio 0.25\n" in card
+    assert "commit `abc123`; test cpu" in card and "0 h 01 min 01 s" in card
+    row = result["per_seed"][1]
+    assert f"| 1 | {100 * row['success_rate']:.1f} | {100 * row['fail_rate']:.1f} |" in card
+    # a shipped file exported again onto itself (its training checkpoint gone) keeps its card and weights
+    export.main([str(shipped), str(tmp_path / "policies" / "scalar_s1"), "--eval", str(out)])
+    assert (tmp_path / "policies" / "scalar_s1.md").read_text() == card
+    torch.testing.assert_close(load_policy(shipped)(obs), agent.actor(obs))
+    # a checkpoint from before td3.py recorded its commit: --commit / --machine reach the card and stay in the shipped
+    # file, so exporting that file again keeps them
+    atomic_save(checkpoint_payload(td3.Args(model="scalar", seed=1), agent, TrainState(segments=[]),
+                                                 np.random.default_rng(0)), tmp_path / "old.pt")
+    export.main([str(tmp_path / "old.pt"), str(tmp_path / "old_s1"), "--commit", "def456", "--machine", "old cpu"])
+    assert "commit `def456`; old cpu" in (tmp_path / "old_s1.md").read_text()
+    export.main([str(tmp_path / "old_s1.pt"), str(tmp_path / "old_s1")])
+    assert "commit `def456`; old cpu" in (tmp_path / "old_s1.md").read_text()
+    with pytest.raises(ValueError, match="no evaluation seed 2"):
+        export.eval_row(out, 2, tmp_path / "policies" / "scalar_s2.pt")
+    mixed = td3.TD3(*spaces("visual"), hidden_dim=16, feature_dim=8)
+    atomic_save(checkpoint_payload(td3.Args(), mixed, TrainState(), np.random.default_rng(0)),
+                          tmp_path / "policies" / "scalar_s2.pt")
+    with pytest.raises(ValueError, match="models of different kinds"):
+        cli.main(["--policy", template, "--episodes", "1", "--seeds", "0", "1", "2", "--num-workers", "0"])
+    torch.save({"format": CHECKPOINT_FORMAT, "actor": {}}, tmp_path / "partial.pt")
+    with pytest.raises(ValueError, match="not a training checkpoint"):
+        export_checkpoint(tmp_path / "partial.pt", tmp_path / "x.pt")
+
+
+def test_compare_pairs_episodes_by_seed(tmp_path):
+    """eval/compare.py pairs two evaluations on the episodes both played and profiles how each one's episodes end."""
+
+    def result(outcomes):  # seed -> (success, collision or None, length)
+        records = [{"seed": seed, "success": ok, "fail": hit is not None, "collision": hit, "length": length}
+                   for seed, (ok, hit, length) in outcomes.items()]
+        return {"per_seed": [{"records": records}]}
+
+    a = {1: (True, None, 40), 2: (False, "obstacle", 20), 3: (False, "obstacle", 30), 4: (True, None, 50)}
+    b = {2: (True, None, 45), 3: (False, None, 250), 4: (True, None, 44), 5: (True, None, 41)}
+    for name, outcomes in (("a", a), ("b", b)):
+        (tmp_path / f"{name}.json").write_text(json.dumps(result(outcomes)))
+    out = compare.main(compare.Args(results=[tmp_path / "a.json", tmp_path / "b.json"], json_path=tmp_path / "c.json"))
+    assert out["profiles"][str(tmp_path / "a.json")] == {
+        "episodes": 4, "outcomes": {"collision_obstacle": 2, "success": 2},
+        "median_length_collision_obstacle": 25.0, "median_length_success": 45.0}
+    assert out["profiles"][str(tmp_path / "b.json")]["outcomes"] == {"success": 3, "timeout": 1}
+    pair = out["pairs"][0]
+    assert (pair["shared_episodes"], pair["both"], pair["first_only"], pair["second_only"], pair["neither"]) == (3, 1, 0, 1, 1)
+    assert json.loads((tmp_path / "c.json").read_text()) == out
+    # with obstacle estimates: their mean error for each outcome
+    estimated = result(a)
+    for record, error in zip(estimated["per_seed"][0]["records"], (0.01, 0.10, 0.20, 0.03), strict=True):
+        record["obstacle_error"], record["obstacle_error_xyz"] = error, [0.0, 0.0, error]
+    (tmp_path / "e.json").write_text(json.dumps(estimated))
+    errors = compare.main(compare.Args(results=[tmp_path / "e.json"]))["profiles"][str(tmp_path / "e.json")]
+    assert errors["mean_obstacle_error_by_outcome"] == pytest.approx({"collision_obstacle": 0.15, "success": 0.02})
+    assert errors["mean_obstacle_error_xyz_by_outcome"]["collision_obstacle"] == pytest.approx([0.0, 0.0, 0.15])
+    assert "mean_obstacle_hidden_by_outcome" not in errors
+    for record, hidden in zip(estimated["per_seed"][0]["records"], (0.0, 0.5, 0.3, 0.1), strict=True):
+        record["obstacle_hidden"] = hidden
+        record["target_pos"], record["obstacle_pos"] = [0.0, 0.0, 10 * hidden], [0.0, 0.0, hidden]
+    (tmp_path / "h.json").write_text(json.dumps(estimated))
+    seen = compare.main(compare.Args(results=[tmp_path / "h.json"]))["profiles"][str(tmp_path / "h.json")]
+    assert seen["mean_obstacle_hidden_by_outcome"] == pytest.approx({"collision_obstacle": 0.4, "success": 0.05})
+    assert seen["mean_target_pos_by_outcome"]["collision_obstacle"] == pytest.approx([0.0, 0.0, 4.0])
+    assert seen["mean_obstacle_pos_by_outcome"]["success"] == pytest.approx([0.0, 0.0, 0.05])
+    with pytest.raises(ValueError, match="not an eval/evaluate.py result"):
+        compare.episodes(tmp_path / "c.json")
+
+
+def test_evaluate_refuses_seeds_outside_its_scheme_before_starting_anything(tmp_path):
+    with pytest.raises(ValueError, match=r"--seeds 90001: evaluation seeds must be in 0 \.\. 4999"):
+        cli.main(["--policy", "naive", "--episodes", "1", "--seeds", "0", "90001", "--num-workers", "0"])
+    for bad in (-1, 5000):
+        with pytest.raises(ValueError, match=rf"--seeds {bad}: evaluation seeds must be in 0 \.\. 4999"):
+            cli.run(cli.Args(policy="naive", episodes=1, seeds=[0, bad], num_workers=0))
+    # the largest valid seed plays its episodes below the in-training evaluation's seeds and below 2^32 - 1
+    last = cli.EVAL_SEED_BASE + cli.MAX_SEED * cli.SEED_STRIDE + cli.SEED_STRIDE - 1
+    assert last < td3.Args().eval_seed_offset < 2**32 - 1
+
+
+def test_the_scalar_models_line_says_it_is_given_the_obstacle_position():
+    given = {"obstacle_error": 0.0, "obstacle_error_xyz": [0.0] * 3}
+    assert cli.perception(given, "scalar") == ", given the obstacle position"
+    assert cli.perception({"obstacle_error": 0.05, "obstacle_error_xyz": [0.01, 0.02, 0.03]}, "visual") == (
+        ", obstacle estimate off by 5.0 cm (x 1.0, y 2.0, z 3.0)")
