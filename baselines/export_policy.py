@@ -136,4 +136,7 @@ def main(argv: list[str] | None = None) -> Path:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except (ValueError, FileNotFoundError) as e:  # bad input: say what was wrong, without a traceback
+        raise SystemExit(f"baselines/export_policy.py: error: {e}") from None

@@ -424,4 +424,7 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except (ValueError, FileNotFoundError) as e:  # bad input: say what was wrong, without a traceback
+        raise SystemExit(f"baselines/td3.py: error: {e}") from None

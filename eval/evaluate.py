@@ -49,8 +49,9 @@ DISSERTATION = {
 @dataclass
 class Args:
     policy: str = "naive"
-    """random, naive, naive-align, or a TD3 checkpoint (.pt) written by baselines/td3.py; a path with {seed} in it
-    names one model per seed (seed s evaluates the model trained with seed s, as Table 3)"""
+    """random, naive, naive-align, expert (privileged), expert:VISUAL.pt (the expert on that visual model's obstacle
+    estimate), or a TD3 checkpoint (.pt) written by baselines/td3.py; a path with {seed} in it names one model per
+    seed (seed s evaluates the model trained with seed s, as Table 3)"""
     episodes: int = 100
     """episodes per seed"""
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2, 3, 4])
@@ -142,7 +143,8 @@ def markdown(result: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def run(args: Args, argv: list[str] | None = None) -> dict[str, Any]:
+def validate(args: Args) -> None:
+    """Refuse what the seeding scheme cannot play, before anything starts."""
     if not 1 <= args.episodes <= SEED_STRIDE:
         raise ValueError(f"--episodes must be in 1 .. {SEED_STRIDE}, got {args.episodes}")
     if not args.seeds:
@@ -152,11 +154,20 @@ def run(args: Args, argv: list[str] | None = None) -> dict[str, Any]:
         raise ValueError(f"--seeds {' '.join(map(str, bad))}: evaluation seeds must be in 0 .. {MAX_SEED} (seed s plays "
                          f"the episodes seeded {EVAL_SEED_BASE:,} + s * {SEED_STRIDE:,} + k, below the in-training "
                          "evaluation's 1.5 * 10^9)")
+
+
+def run(args: Args, argv: list[str] | None = None) -> dict[str, Any]:
+    validate(args)
     t0, commit = time.time(), git_commit()  # the code that runs, not what HEAD is when it ends
     recording = args.rerun is not None
     num_workers = args.num_workers if args.num_workers is not None else (0 if recording else 2)
     per_seed_models = "{seed}" in args.policy
-    if args.policy in POLICY_NAMES:
+    if args.policy == "expert":  # privileged: it reads the obstacle position
+        model = "scalar"
+        if args.model == "visual":
+            raise ValueError("--policy expert reads the scalar observation (the obstacle position); use --model auto or "
+                             "scalar, or --policy expert:VISUAL.pt for the expert on a visual model's estimate")
+    elif args.policy in POLICY_NAMES:
         model = ("visual" if recording else "scalar") if args.model == "auto" else args.model
     else:
         checkpoints = {seed: load_policy(args.policy.replace("{seed}", str(seed)))
@@ -226,4 +237,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except (ValueError, FileNotFoundError) as e:  # bad input: say what was wrong, without a traceback
+        raise SystemExit(f"eval/evaluate.py: error: {e}") from None

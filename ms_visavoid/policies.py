@@ -15,12 +15,14 @@ from typing import Any
 import torch
 
 from ms_visavoid.checkpoint import load_actor
+from ms_visavoid.expert import ExpertPolicy
 from ms_visavoid.networks import Actor, obs_to
 from ms_visavoid.robot import KinovaGen3
 from ms_visavoid.wrappers import STATE_DIM
 
-POLICY_NAMES = ("random", "naive", "naive-align")
-"""Policies ``load_policy`` knows by name; anything else is a checkpoint or shipped policy (.pt)."""
+POLICY_NAMES = ("random", "naive", "naive-align", "expert")
+"""Policies ``load_policy`` knows by name; ``expert:FILE.pt`` is the modular baseline; anything else is a checkpoint or
+shipped policy (.pt)."""
 
 # Where the 23 shared values start in each model's state vector.
 _OFFSET = {"visual": 0, "scalar": STATE_DIM["scalar"] - STATE_DIM["visual"]}
@@ -88,16 +90,40 @@ class Policy:
         return self.actor.predict_obstacle(obs_to(obs, self.device))
 
 
-def load_policy(spec: str | Path, model: str = "visual", seed: int = 0, device: torch.device | str = "cpu"):
-    """A policy by name or file: "random" (seeded with ``seed``), "naive", "naive-align", or a .pt written by
-    baselines/td3.py (a shipped policy, best.pt or latest.pt; it brings its own model).
+class ModularPolicy:
+    """The modular visual baseline: a visual checkpoint's auxiliary head estimates the obstacle position from the
+    image, and the expert plans with that estimate. It sees what the visual actor sees (the image and the 23 values);
+    its ``predict_obstacle`` is the head's estimate, which evaluation scores and Rerun shows beside the true obstacle."""
 
-    ``model`` is the observation the named policies read ("visual" or "scalar"; their actions do not depend on it).
+    def __init__(self, perception: Policy, expert: ExpertPolicy | None = None):
+        if perception.model != "visual":
+            raise ValueError(f"expert:FILE needs a visual model (its auxiliary head sees the image); got a "
+                             f"{perception.model} one")
+        self.perception, self.expert, self.model = perception, expert or ExpertPolicy(), "visual"
+
+    def predict_obstacle(self, obs: Any) -> torch.Tensor:
+        return self.perception.predict_obstacle(obs)
+
+    def __call__(self, obs: Any) -> torch.Tensor:
+        estimate = self.predict_obstacle(obs).cpu()
+        return self.expert(torch.cat([estimate, torch.as_tensor(obs["state"]).cpu()], dim=1))
+
+
+def load_policy(spec: str | Path, model: str = "visual", seed: int = 0, device: torch.device | str = "cpu"):
+    """A policy by name or file: "random" (seeded with ``seed``), "naive", "naive-align", "expert" (privileged: the
+    scalar observation), "expert:FILE.pt" (the expert on FILE's obstacle estimate: ``ModularPolicy``), or a .pt
+    written by baselines/td3.py (a shipped policy, best.pt or latest.pt; it brings its own model).
+
+    ``model`` is the observation random and naive read ("visual" or "scalar"; their actions do not depend on it).
     """
     if spec == "random":
         return RandomPolicy(model, seed)
     if spec in ("naive", "naive-align"):
         return NaivePolicy(model, align=spec == "naive-align")
+    if spec == "expert":
+        return ExpertPolicy()
+    if str(spec).startswith("expert:"):
+        return ModularPolicy(load_policy(str(spec)[len("expert:"):], device=device))
     path = Path(spec)
     if path.suffix != ".pt" and not path.exists():
         raise ValueError(f"unknown policy {str(spec)!r}: use one of {', '.join(POLICY_NAMES)} or a policy file (.pt)")

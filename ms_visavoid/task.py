@@ -281,6 +281,9 @@ class Gen3ReachAvoidEnv(BaseEnv):
 
         obs_mode = kwargs.get("obs_mode") or "state"
         needs_camera = any(m in CAMERA_OBS_MODES for m in obs_mode.split("+")) or kwargs.get("render_mode") is not None
+        if needs_camera and kwargs.get("render_backend") == "none":
+            raise ValueError(f"{TASK_ID}: obs_mode={obs_mode!r} needs a camera, but render_backend='none' was given; "
+                             "leave render_backend out (the task picks the renderer) or use obs_mode='state'.")
         if needs_camera:
             require_renderer(kwargs.get("render_backend"))
         kwargs.setdefault("reward_mode", "dense")  # the dissertation's reward; ManiSkill's default is normalized

@@ -1,0 +1,574 @@
+"""A privileged closed-loop expert for Gen3ReachAvoid-v1 (scalar observation), planning with the whole arm.
+
+``ExpertPolicy(model="scalar")`` reads only the 26-value scalar observation (obstacle position, target,
+agent pose, joints 1, 2, 4, 5, 6, 7 over pi, tool pose) and the robot's kinematic model (the URDF's joint
+chain and the task's capsule envelope, ``ms_visavoid.collision.read_capsules``). It never touches the
+simulator: its action is computed from the observation (plus a cached plan for the same scene), so it
+can act, or label a learner's states, from any state.
+
+Method
+------
+1. *State reconstruction.* Joint 3 (the IK's free parameter) is not in the observation; it is recovered
+   in closed form from the tool orientation: R_tool = A(q1, q2) Rz(q3) B(q4..q7), so
+   Rz(q3) = A^T R_tool B^T. Forward kinematics of the full configuration then gives every link capsule.
+2. *Candidate agent paths.* From the agent's position (and, when the agent is decoupled from the tool,
+   also from the tool point: first bring the agent back) to the target: the straight line, and
+   polylines through one waypoint at the obstacle centre + r * d, for 8 directions d perpendicular to
+   the line and radii r in ``radii``. Each path is combined with orientation modes: hold the agent's
+   orientation, turn the tool axis towards the motion (the current waypoint), towards the target, or
+   away from the robot's shoulder (the reach-friendly pose for far, high targets).
+3. *Whole-body rollout.* Every candidate is rolled out step by step with a model of the task's
+   controller: 1 cm / 2 degree agent steps (XYZ Euler rotation as the controller), the agent clamped to
+   the workspace box and to 0.3 m from the tool point; the joint target is one damped least-squares IK
+   step from the current configuration (the minimum-norm joint motion the controller's CLIK converges to
+   for small moves), a success only within the joint limits and with the wrist centre within reach of
+   the shoulder (else the target is held and the agent decouples, as in the task); and the joints follow
+   their target as first-order lags (``TRACKING``: the PD drives cover ~40% of the way per control step,
+   which is why the real tool trails the agent by ~1.5 cm and why the model must include it). At each
+   step the rollout evaluates the task's capsule collision model (every link and the agent against the
+   obstacle sphere, link pairs three apart for self-collision on every other step, floor and walls) and
+   flags joint jumps (a branch switch of the IK, whose swing the model cannot predict).
+4. *Choice.* A candidate is safe when its clearances stay above margins (``obstacle_margin`` for the
+   arm against the obstacle, ``margin`` for the rest) and no joint jump occurs; among safe candidates
+   that reach the target (tool within ``success_distance``) the cheapest wins: steps plus a penalty for
+   clearance under ``soft_clearance``. Without one, the candidate with the most clearance / progress
+   is taken and a replan is forced a few steps later.
+5. *Closed-loop tracking.* The chosen rollout is cached per environment row, keyed on (target,
+   obstacle). At every call the observed agent pose, tool point and link origins are matched against
+   the rollout; the action is the step from the observed agent pose to the rollout's next agent pose.
+   When the state departs from the rollout (the arm branches or lags otherwise than modelled, the agent is
+   decoupled unexpectedly, another scene, or the plan ran out) the row is replanned from the
+   observation. The whole computation is deterministic (no randomness; numpy float64).
+
+All rows needing a plan in one call are planned in one batched rollout (rows x candidates).
+"""
+
+from __future__ import annotations
+
+import math
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import torch
+from transforms3d.euler import euler2mat
+
+from ms_visavoid.collision import read_capsules
+from ms_visavoid.robot import ARM_LINKS, KINEMATICS_URDF_PATH, URDF_PATH, KinovaGen3
+
+POS_STEP = KinovaGen3.pos_step
+ROT_STEP = KinovaGen3.rot_step
+STATE_JOINTS = [0, 1, 3, 4, 5, 6]
+TRACKING = 1.0 - np.exp(-0.05 * np.array(KinovaGen3.arm_stiffness) / np.array(KinovaGen3.arm_damping))
+"""Fraction of the way to its joint target a joint covers in one control step (0.05 s): the PD drives
+(gravity compensated) behave as first-order lags of time constant damping / stiffness (fitted: 0.39 for
+joints 1-4, 0.45-0.46 for joints 5-7)."""
+SHOULDER = np.array([0.0, 0.0, 0.28481])
+"""Joint 2's axis height on the base axis (m): mode 3 points the tool away from it."""
+SELF_PAIRS = [(i, j) for i in range(len(ARM_LINKS)) for j in range(i + 3, len(ARM_LINKS))]
+"""The task's self-collision pairs (links at least three apart in the chain)."""
+
+
+# ------------------------------------------------------------------------------------------ small math
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """wxyz (..., 4) -> (..., 3, 3)."""
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ], -1).reshape(q.shape[:-1] + (3, 3))  # fmt: skip
+
+
+def euler_xyz_matrix(e: np.ndarray) -> np.ndarray:
+    """Rx(e0) Ry(e1) Rz(e2), (B, 3) -> (B, 3, 3): the controller's rotation of the agent per step."""
+    ca, cb, cc = np.cos(e[:, 0]), np.cos(e[:, 1]), np.cos(e[:, 2])
+    sa, sb, sc = np.sin(e[:, 0]), np.sin(e[:, 1]), np.sin(e[:, 2])
+    return np.stack([
+        cb * cc, -cb * sc, sb,
+        ca * sc + sa * sb * cc, ca * cc - sa * sb * sc, -sa * cb,
+        sa * sc - ca * sb * cc, sa * cc + ca * sb * sc, ca * cb,
+    ], 1).reshape(-1, 3, 3)  # fmt: skip
+
+
+def rotation_log(m: np.ndarray) -> np.ndarray:
+    """Rotation vector of rotation matrices (..., 3, 3)."""
+    cos = np.clip((np.trace(m, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)
+    angle = np.arccos(cos)
+    v = 0.5 * np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], -1)
+    sin = np.sin(angle)
+    scale = np.where(sin > 1e-6, angle / np.maximum(sin, 1e-12), 1.0)
+    return v * scale[..., None]
+
+
+# ------------------------------------------------------------------------------------------ kinematics
+def _origin(joint) -> np.ndarray:
+    o = joint.find("origin")
+    xyz = [float(v) for v in o.get("xyz", "0 0 0").split()]
+    rpy = [float(v) for v in o.get("rpy", "0 0 0").split()]
+    t = np.eye(4)
+    t[:3, :3] = euler2mat(*rpy, axes="sxyz")
+    t[:3, 3] = xyz
+    return t
+
+
+class Gen3Model:
+    """Batched numpy forward kinematics, Jacobian, IK and capsule collision model of the Gen3 (URDF-read).
+
+    A kinematic state is a tuple ``(R, P, tool_R, tool_p)``: link rotations (B, 8, 3, 3) and origins
+    (B, 8, 3) in ARM_LINKS order (base frame), and the tool frame's rotation (B, 3, 3) and point (B, 3).
+    """
+
+    def __init__(self, kinematics_urdf=KINEMATICS_URDF_PATH, capsule_urdf=URDF_PATH, obstacle_radius: float = 0.075):
+        root = ET.parse(kinematics_urdf).getroot()
+        joints = {j.get("name"): j for j in root.iter("joint")}
+        names = [f"joint_{i}" for i in range(1, 8)]
+        for n in names:
+            axis = [float(v) for v in joints[n].find("axis").get("xyz").split()]
+            assert np.allclose(axis, [0, 0, 1]), f"{n}: expected a z axis"
+        origins = np.stack([_origin(joints[n]) for n in names])
+        # origin @ Rz(q) = cos(q) * _oc + sin(q) * _os + _o0
+        self._oc = np.zeros_like(origins)
+        self._os = np.zeros_like(origins)
+        self._o0 = origins.copy()
+        self._oc[:, :, 0], self._oc[:, :, 1] = origins[:, :, 0], origins[:, :, 1]
+        self._os[:, :, 0], self._os[:, :, 1] = origins[:, :, 1], -origins[:, :, 0]
+        self._o0[:, :, :2] = 0.0
+        self._tool = _origin(joints["end_effector"]) @ _origin(joints["tool_frame_joint"])
+        self.lower = np.array([float(joints[n].find("limit").get("lower")) for n in names])
+        self.upper = np.array([float(joints[n].find("limit").get("upper")) for n in names])
+        caps = read_capsules(capsule_urdf)
+        self.cap_a = np.stack([caps[n][0] for n in ARM_LINKS])
+        self.cap_b = np.stack([caps[n][1] for n in ARM_LINKS])
+        self.cap_ends = np.stack([self.cap_a, self.cap_b], axis=2)  # (8, 3, 2): both ends as columns
+        self.radii = np.array([caps[n][2] for n in ARM_LINKS])
+        self.obstacle_radius = float(obstacle_radius)
+        self.pair_i = np.array([p[0] for p in SELF_PAIRS])
+        self.pair_j = np.array([p[1] for p in SELF_PAIRS])
+        self.pair_r = self.radii[self.pair_i] + self.radii[self.pair_j]
+        self._rad_obs = self.radii + self.obstacle_radius
+        rot, pos, tool_r, tool_p = self.fk(np.zeros((1, 7)))
+        self.wrist_in_tool = tool_r[0].T @ (pos[0, 6] - tool_p[0])  # the wrist centre (J6) in the tool frame
+        self.eye6 = np.eye(6)
+
+    # forward kinematics ------------------------------------------------------------
+    def fk(self, q: np.ndarray):
+        """The kinematic state (R, P, tool_R, tool_p) of configurations q (B, 7)."""
+        b = len(q)
+        c, s = np.cos(q)[:, :, None, None], np.sin(q)[:, :, None, None]
+        m = c * self._oc + s * self._os + self._o0  # (B, 7, 4, 4): origin_i @ Rz(q_i)
+        t = np.empty((b, 8, 4, 4))
+        t[:, 0] = np.eye(4)
+        cur = m[:, 0]
+        t[:, 1] = cur
+        for i in range(1, 7):
+            cur = cur @ m[:, i]
+            t[:, i + 1] = cur
+        tool = cur @ self._tool
+        return t[:, :, :3, :3], t[:, :, :3, 3], tool[:, :3, :3], tool[:, :3, 3]
+
+    def recover_q3(self, q6: np.ndarray, tool_quat: np.ndarray) -> np.ndarray:
+        """Joint 3 from joints 1, 2, 4, 5, 6, 7 and the tool orientation (closed form)."""
+        q = np.zeros((len(q6), 7))
+        q[:, STATE_JOINTS] = q6
+        rot, _, tool_r, _ = self.fk(q)  # with q3 = 0: half_arm_2's frame is A, the tool's is A B
+        a_t = np.swapaxes(rot[:, 3], 1, 2)
+        b_t = np.swapaxes(a_t @ tool_r, 1, 2)
+        m = a_t @ quat_to_matrix(tool_quat) @ b_t
+        return np.arctan2(m[:, 1, 0], m[:, 0, 0])
+
+    def full_q(self, q6: np.ndarray, tool_quat: np.ndarray) -> np.ndarray:
+        q = np.zeros((len(q6), 7))
+        q[:, STATE_JOINTS] = q6
+        q[:, 2] = self.recover_q3(q6, tool_quat)
+        return q
+
+    def capsules(self, state) -> tuple[np.ndarray, np.ndarray]:
+        """World capsule ends (B, 8, 3) each."""
+        ends = state[0] @ self.cap_ends + state[1][..., None]
+        return ends[..., 0], ends[..., 1]
+
+    @staticmethod
+    def jacobian(state) -> np.ndarray:
+        """Geometric Jacobian (B, 6, 7) of the tool point: linear rows, then angular (world frame)."""
+        z = state[0][:, 1:, :, 2]
+        d = state[3][:, None] - state[1][:, 1:]
+        j = np.empty((len(z), 6, 7))
+        j[:, 0] = z[..., 1] * d[..., 2] - z[..., 2] * d[..., 1]
+        j[:, 1] = z[..., 2] * d[..., 0] - z[..., 0] * d[..., 2]
+        j[:, 2] = z[..., 0] * d[..., 1] - z[..., 1] * d[..., 0]
+        j[:, 3:] = np.swapaxes(z, 1, 2)
+        return j
+
+    # inverse kinematics -------------------------------------------------------------
+    @staticmethod
+    def pose_error(state, p: np.ndarray, r: np.ndarray) -> np.ndarray:
+        """(B, 6): position error and sin(angle) * axis of the rotation error (world frame)."""
+        m = r @ np.swapaxes(state[2], 1, 2)
+        err = np.empty((len(p), 6))
+        err[:, :3] = p - state[3]
+        err[:, 3] = 0.5 * (m[:, 2, 1] - m[:, 1, 2])
+        err[:, 4] = 0.5 * (m[:, 0, 2] - m[:, 2, 0])
+        err[:, 5] = 0.5 * (m[:, 1, 0] - m[:, 0, 1])
+        return err
+
+    def ik_step(self, q, state, p, r, damping: float = 1e-5, max_step: float = 0.6):
+        """The controller's IK, modelled: one damped least-squares step from ``q`` (kinematic state
+        ``state``) to tool pose (p, R), the minimum-norm joint motion the controller's CLIK converges to
+        for small moves. Success needs the joint limits and the wrist centre within the arm's reach
+        (shoulder to wrist distance in (0.237, 0.7345) m: elbow at its limit / stretched).
+        Returns (q_target, success)."""
+        err = self.pose_error(state, p, r)
+        j = self.jacobian(state)
+        jt = np.swapaxes(j, 1, 2)
+        dq = (jt @ np.linalg.solve(j @ jt + damping * self.eye6, err[..., None]))[..., 0]
+        big = np.abs(dq).max(1)
+        q_new = q + dq * np.minimum(1.0, max_step / np.maximum(big, 1e-12))[:, None]
+        w = p + (r @ self.wrist_in_tool) - state[1][:, 2]
+        reach = np.sqrt((w * w).sum(1))
+        ok = (q_new >= self.lower).all(1) & (q_new <= self.upper).all(1) & (reach < 0.7345) & (reach > 0.237)
+        return q_new, ok & (big < max_step)
+
+    # collision model ----------------------------------------------------------------
+    def clearances(self, state, agent_pos, obstacle, self_check: bool = True):
+        """Per row: arm-obstacle, agent-obstacle, self, workspace clearances (m; <= 0 is a collision).
+
+        ``self_check=False`` skips the (costlier) self-collision term (returned as +inf)."""
+        a, b = self.capsules(state)
+        a = np.moveaxis(a, 2, 0)  # (3, B, 8): coordinates first, elementwise arithmetic below
+        b = np.moveaxis(b, 2, 0)
+        o = obstacle.T[:, :, None]
+        arm = (_psd(o, a, b) - self._rad_obs).min(1)
+        da = agent_pos - obstacle
+        agent = np.sqrt((da * da).sum(1)) - self.obstacle_radius
+        if self_check:
+            i, j = self.pair_i, self.pair_j
+            selfc = (_ssd(a[:, :, i], b[:, :, i], a[:, :, j], b[:, :, j]) - self.pair_r).min(1)
+        else:
+            selfc = np.full(len(agent), np.inf)
+        floor = np.minimum(a[2, :, 1:] - self.radii[1:], b[2, :, 1:] - self.radii[1:]).min(1)
+        ext = np.maximum(np.maximum(np.abs(a[0, :, 1:]), np.abs(a[1, :, 1:])),
+                         np.maximum(np.abs(b[0, :, 1:]), np.abs(b[1, :, 1:])))
+        wall = 1.0 - (ext + self.radii[1:]).max(1)
+        return arm, agent, selfc, np.minimum(floor, wall)
+
+
+def _dot(u, v):
+    return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
+
+
+def _psd(p, a, b):
+    """Point-segment distance on coordinate-first arrays (3, ...), as ``collision.point_segment_distance``."""
+    ab, ap = b - a, p - a
+    t = np.minimum(np.maximum(_dot(ap, ab) / np.maximum(_dot(ab, ab), 1e-12), 0.0), 1.0)
+    d = ap - t * ab
+    return np.sqrt(_dot(d, d))
+
+
+def _ssd(a1, b1, a2, b2):
+    """Segment-segment distance on coordinate-first arrays (3, ...), as ``collision.segment_segment_distance``."""
+    d1, d2, r = b1 - a1, b2 - a2, a1 - a2
+    a = np.maximum(_dot(d1, d1), 1e-12)
+    e = np.maximum(_dot(d2, d2), 1e-12)
+    f, c, b = _dot(d2, r), _dot(d1, r), _dot(d1, d2)
+    s = np.minimum(np.maximum((b * f - c * e) / np.maximum(a * e - b * b, 1e-12), 0.0), 1.0)
+    t = (b * s + f) / e
+    tc = np.minimum(np.maximum(t, 0.0), 1.0)
+    s = np.where(t != tc, np.minimum(np.maximum((b * tc - c) / a, 0.0), 1.0), s)
+    d = r + s * d1 - tc * d2
+    return np.sqrt(_dot(d, d))
+
+
+# ------------------------------------------------------------------------------------------ the expert
+class ExpertPolicy:
+    """Privileged whole-arm expert on the scalar observation (see the module docstring for the method).
+
+    ``policy(obs) -> (N, 6)`` float32 actions in [-1, 1], ordered (dx, dy, dz, droll, dpitch, dyaw);
+    ``obs`` is the (N, 26) scalar observation, or a dict with it under ``"state"``.
+    """
+
+    def __init__(self, model: str = "scalar", radii=(0.2, 0.27, 0.35), directions: int = 8,
+                 obstacle_margin: float = 0.02, margin: float = 0.01, soft_clearance: float = 0.05,
+                 soft_weight: float = 300.0, success_distance: float = 0.085, horizon: int = 180,
+                 max_decoupling: float = 0.3, obstacle_radius: float = 0.075, jump: float = 0.35,
+                 tool_tolerance: float = 0.02, link_tolerance: float = 0.03, alpha=None, modes=(0, 1, 2, 3)):
+        if model != "scalar":
+            raise ValueError(f"ExpertPolicy reads the obstacle position: model must be 'scalar', got {model!r}")
+        self.model = model
+        self.kin = Gen3Model(obstacle_radius=obstacle_radius)
+        self.radii = tuple(radii)
+        self.directions = int(directions)
+        self.obstacle_margin, self.margin = obstacle_margin, margin
+        self.soft_clearance, self.soft_weight = soft_clearance, soft_weight
+        self.success_distance = success_distance
+        self.horizon = int(horizon)
+        self.max_decoupling = max_decoupling
+        self.jump = jump
+        self.tool_tolerance, self.link_tolerance = tool_tolerance, link_tolerance
+        self.modes = tuple(modes)
+        self.alpha = np.asarray(TRACKING if alpha is None else alpha, dtype=np.float64)
+        self.plans: dict[int, dict] = {}
+        self.stats = dict(calls=0, rows=0, replans=0, plan_rows=0)
+        self.debug: list | None = None
+
+    # ------------------------------------------------------------------ public
+    @torch.no_grad()
+    def __call__(self, obs) -> torch.Tensor:
+        state = obs["state"] if isinstance(obs, dict) else obs
+        device = state.device if isinstance(state, torch.Tensor) else None
+        s = state.detach().cpu().double().numpy() if isinstance(state, torch.Tensor) else np.asarray(state, np.float64)
+        s = np.atleast_2d(s)
+        n = len(s)
+        self.stats["calls"] += 1
+        self.stats["rows"] += n
+        obstacle, target = s[:, 0:3], s[:, 3:6]
+        agent_p, agent_q = s[:, 6:9], s[:, 9:13]
+        q = self.kin.full_q(s[:, 13:19] * math.pi, s[:, 22:26])
+        kstate = self.kin.fk(q)
+        links = kstate[1]
+        tool_p = s[:, 19:22]
+        agent_r = quat_to_matrix(agent_q)
+        actions = np.zeros((n, 6))
+        replan = []
+        index = np.zeros(n, dtype=np.int64)
+        for i in range(n):
+            k = self._match(i, s[i], links[i], tool_p[i], agent_r[i])
+            if k is None:
+                replan.append(i)
+            else:
+                index[i] = k
+        if replan:
+            rows = np.array(replan)
+            self.stats["replans"] += 1
+            self.stats["plan_rows"] += len(rows)
+            self._plan(rows, obstacle[rows], target[rows], agent_p[rows], agent_q[rows], q[rows], tool_p[rows],
+                       s[rows, 22:26], tuple(x[rows] for x in kstate))
+            index[rows] = 0
+        for i in range(n):
+            plan = self.plans[i]
+            k = int(index[i])
+            plan["k"] = k
+            actions[i, :3] = np.clip((plan["P"][k + 1] - agent_p[i]) / POS_STEP, -1, 1)
+            actions[i, 3:] = plan["U"][k, 3:]
+        out = torch.as_tensor(actions, dtype=torch.float32)
+        return out.to(device) if device is not None else out
+
+    def reset(self):
+        """Forget every cached plan."""
+        self.plans.clear()
+
+    # ------------------------------------------------------------------ plan tracking
+    def _match(self, i: int, s: np.ndarray, links: np.ndarray, tool_p: np.ndarray, agent_r: np.ndarray) -> int | None:
+        """Index of the cached plan's point this observation is at, or None (replan)."""
+        plan = self.plans.get(i)
+        if plan is None:
+            return None
+        if np.abs(plan["key"] - s[0:6]).max() > 1e-5:
+            return None
+        valid = plan["valid"]
+        for k in (plan["k"] + 1, plan["k"]):
+            if k < valid and self._close(plan, k, s, links, tool_p, agent_r):
+                return k
+        d = np.linalg.norm(plan["P"][:valid] - s[6:9], axis=1)
+        for k in np.argsort(d)[:3]:
+            if d[k] < 3e-3 and self._close(plan, int(k), s, links, tool_p, agent_r):
+                return int(k)
+        return None
+
+    def _close(self, plan, k, s, links, tool_p, agent_r) -> bool:
+        why = None
+        if np.linalg.norm(plan["P"][k] - s[6:9]) > 3e-3:
+            why = "agent"
+        elif np.trace(plan["R"][k].T @ agent_r) < 2.999:
+            why = "quat"
+        elif np.linalg.norm(plan["X"][k] - tool_p) > self.tool_tolerance:
+            why = "tool"
+        elif np.linalg.norm(plan["L"][k] - links, axis=1).max() > self.link_tolerance:
+            why = "links"
+        if why is not None and self.debug is not None:
+            self.debug.append((k, len(plan["U"]), why, float(np.linalg.norm(plan["X"][k] - tool_p)),
+                               float(np.linalg.norm(plan["L"][k] - links, axis=1).max())))
+        return why is None
+
+    # ------------------------------------------------------------------ planning
+    def _candidates(self, obstacle, target, agent_p, tool_p):
+        """Per row, a list of (vertices (V, 3), return_first) agent paths."""
+        out = []
+        for r in range(len(target)):
+            c, g = obstacle[r], target[r]
+            starts = [agent_p[r]]
+            if np.linalg.norm(agent_p[r] - tool_p[r]) > 0.02:
+                starts.append(tool_p[r])
+            paths = []
+            for si, s0 in enumerate(starts):
+                pre = [s0] if si > 0 else []
+                paths.append(np.array(pre + [g]))
+                u = g - s0
+                u = u / max(np.linalg.norm(u), 1e-9)
+                e1 = np.array([0.0, 0.0, 1.0]) - u[2] * u
+                if np.linalg.norm(e1) < 1e-3:
+                    e1 = np.array([0.0, 1.0, 0.0]) - u[1] * u
+                e1 /= np.linalg.norm(e1)
+                e2 = np.cross(u, e1)
+                for k in range(self.directions):
+                    ang = 2 * math.pi * k / self.directions
+                    d = math.cos(ang) * e1 + math.sin(ang) * e2
+                    for rad in self.radii:
+                        paths.append(np.array(pre + [c + rad * d, g]))
+            out.append(paths)
+        return out
+
+    def _plan(self, rows, obstacle, target, agent_p, agent_q, q, tool_p, tool_q, kstate):
+        paths = self._candidates(obstacle, target, agent_p, tool_p)
+        decoupled = np.linalg.norm(agent_p - tool_p, axis=1) > 0.02
+        # Flatten (row, path, mode) into one batch.
+        owner, verts, mode = [], [], []
+        for r, row_paths in enumerate(paths):
+            for path in row_paths:
+                for m in self.modes + (4,) if decoupled[r] else self.modes:
+                    owner.append(r)
+                    verts.append(path)
+                    mode.append(m)
+        owner = np.array(owner)
+        mode = np.array(mode)
+        b = len(owner)
+        vmax = max(len(v) for v in verts)
+        vert = np.zeros((b, vmax, 3))
+        nvert = np.zeros(b, dtype=np.int64)
+        for j, v in enumerate(verts):
+            vert[j, : len(v)] = v
+            vert[j, len(v):] = v[-1]
+            nvert[j] = len(v)
+        obs_c, goal = obstacle[owner], target[owner]
+        h = self.horizon
+        P = np.zeros((h + 1, b, 3))
+        RA = np.zeros((h + 1, b, 3, 3))
+        U = np.zeros((h, b, 6))
+        X = np.zeros((h + 1, b, 3))
+        L = np.zeros((h + 1, b, 8, 3))
+        min_arm = np.full(b, np.inf)
+        min_other = np.full(b, np.inf)
+        jumped = np.zeros(b, dtype=bool)
+        done_at = np.full(b, -1)
+        dead_at = np.full(b, -1)
+        best = np.full(len(rows), np.inf)
+        # The live candidates' state (compacted as candidates finish).
+        live = np.arange(b)
+        p = agent_p[owner].copy()
+        ra = quat_to_matrix(agent_q[owner])
+        tool_r = quat_to_matrix(tool_q[owner])
+        qc = q[owner].copy()
+        q_goal = qc.copy()  # the joint target the controller holds
+        ks = tuple(x[owner] for x in kstate)
+        vi = np.zeros(b, dtype=np.int64)
+        P[0], RA[0], X[0], L[0] = p, ra, ks[3], ks[1]
+        c_obs, c_goal, c_mode, c_vert, c_nvert, c_owner, c_tool_r = obs_c, goal, mode, vert, nvert, owner, tool_r
+        low, high = np.array([-1.0, -1.0, 0.0]), np.array([1.0, 1.0, 2.0])
+        steps = 0
+        for t in range(h):
+            m = len(live)
+            rng = np.arange(m)
+            # ---- the action: translation towards the current vertex, rotation by mode
+            cur = c_vert[rng, vi]
+            off = cur - p
+            dist = np.sqrt((off * off).sum(1))
+            reached = (dist < 1e-6) & (vi < c_nvert - 1)
+            if reached.any():
+                vi = vi + reached
+                cur = c_vert[rng, vi]
+                off = cur - p
+                dist = np.sqrt((off * off).sum(1))
+            move = off * (np.minimum(dist, POS_STEP) / np.maximum(dist, 1e-12))[:, None]
+            advance = (dist <= POS_STEP) & (vi < c_nvert - 1)
+            rot = self._rotation(c_mode, ra, p, cur, c_goal, c_tool_r)
+            # ---- the controller model
+            ra = euler_xyz_matrix(rot * ROT_STEP) @ ra
+            newp = np.minimum(np.maximum(p + move, low), high)
+            offset = newp - ks[3]
+            od = np.sqrt((offset * offset).sum(1))
+            newp = ks[3] + offset * np.minimum(self.max_decoupling / np.maximum(od, 1e-9), 1.0)[:, None]
+            q_new, ok = self.kin.ik_step(qc, ks, newp, ra)
+            jumped[live] |= ok & (np.abs(q_new - qc).max(1) > self.jump)
+            q_goal = np.where(ok[:, None], q_new, q_goal)
+            qc = qc + self.alpha * (q_goal - qc)  # the joints' first-order response over one control step
+            ks = self.kin.fk(qc)
+            p = newp
+            vi = vi + advance
+            arm, agent, selfc, ws = self.kin.clearances(ks, p, c_obs, self_check=t % 2 == 1)
+            other = np.minimum(np.minimum(agent, selfc), ws)
+            min_arm[live] = np.minimum(min_arm[live], arm)
+            min_other[live] = np.minimum(min_other[live], other)
+            U[t, live, :3] = move / POS_STEP
+            U[t, live, 3:] = rot
+            P[t + 1, live], RA[t + 1, live], X[t + 1, live], L[t + 1, live] = p, ra, ks[3], ks[1]
+            steps = t + 1
+            dead = (arm <= 0) | (other <= 0)
+            dead_at[live[dead]] = t + 1
+            gd = ks[3] - c_goal
+            success = ~dead & ((gd * gd).sum(1) <= self.success_distance**2)
+            done_at[live[success]] = t + 1
+            keep = ~(dead | success)
+            sl = live[success]
+            safe = sl[(min_arm[sl] > self.obstacle_margin) & (min_other[sl] > self.margin) & ~jumped[sl]]
+            if len(safe):
+                np.minimum.at(best, owner[safe], self._cost(done_at[safe], min_arm[safe]))
+            keep &= (t + 1) < best[c_owner]  # rows whose best cannot be beaten any more
+            if not keep.all():
+                if not keep.any():
+                    break
+                live = live[keep]
+                p, ra, qc, q_goal, vi = p[keep], ra[keep], qc[keep], q_goal[keep], vi[keep]
+                ks = tuple(x[keep] for x in ks)
+                c_obs, c_goal, c_mode, c_vert, c_nvert = c_obs[keep], c_goal[keep], c_mode[keep], c_vert[keep], c_nvert[keep]
+                c_owner, c_tool_r = c_owner[keep], c_tool_r[keep]
+        # ---- choose per row
+        cost = np.full(b, np.inf)
+        ok_safe = (done_at > 0) & (min_arm > self.obstacle_margin) & (min_other > self.margin) & ~jumped
+        cost[ok_safe] = self._cost(done_at, min_arm)[ok_safe]
+        for r, row in enumerate(rows):
+            cand = np.flatnonzero(owner == r)
+            c = cost[cand]
+            if np.isfinite(c).any():
+                j = cand[int(np.argmin(c))]
+                n_steps = int(done_at[j])
+            else:
+                # No safe candidate: the one keeping the most clearance (then progress); replan soon.
+                safety = np.minimum(min_arm[cand] - self.obstacle_margin, min_other[cand] - self.margin)
+                safety = np.minimum(safety, 0.0) - 0.05 * jumped[cand]
+                end = np.where(done_at[cand] > 0, done_at[cand], np.where(dead_at[cand] > 0, dead_at[cand], steps))
+                progress = -np.linalg.norm(X[end, cand] - goal[cand], axis=1)
+                score = 10 * safety + 0.1 * progress + 0.01 * (done_at[cand] > 0)
+                best_i = int(np.argmax(score))
+                j = cand[best_i]
+                limit = int(dead_at[j]) - 1 if dead_at[j] > 0 else int(end[best_i])
+                n_steps = max(1, min(8, limit))
+            self.plans[int(row)] = dict(
+                key=np.concatenate([obstacle[r], target[r]]),
+                P=P[: n_steps + 1, j].copy(), R=RA[: n_steps + 1, j].copy(), U=U[:n_steps, j].copy(),
+                X=X[: n_steps + 1, j].copy(), L=L[: n_steps + 1, j].copy(), k=0, valid=n_steps,
+                info=dict(cost=float(cost[j]), mode=int(mode[j]), vertices=verts[j], min_arm=float(min_arm[j]),
+                          min_other=float(min_other[j]), done_at=int(done_at[j]), jumped=bool(jumped[j])),
+            )
+
+    def _cost(self, done_at, min_arm):
+        return done_at + self.soft_weight * np.maximum(0.0, self.soft_clearance - min_arm)
+
+    @staticmethod
+    def _rotation(mode, ra, p, cur, goal, tool_r):
+        """Rotation action (B, 3) in [-1, 1]: 0 hold, 1 tool axis to the motion, 2 to the target, 3 radial
+        (away from the shoulder), 4 back to the tool's observed orientation (for a decoupled agent)."""
+        axis = ra[:, :, 2]
+        want = np.where((mode == 1)[:, None], cur - p, np.where((mode == 2)[:, None], goal - p, p - SHOULDER))
+        norm = np.sqrt((want * want).sum(1))
+        want = want / np.maximum(norm, 1e-9)[:, None]
+        cross = np.stack([axis[:, 1] * want[:, 2] - axis[:, 2] * want[:, 1],
+                          axis[:, 2] * want[:, 0] - axis[:, 0] * want[:, 2],
+                          axis[:, 0] * want[:, 1] - axis[:, 1] * want[:, 0]], 1)
+        sin = np.sqrt((cross * cross).sum(1))
+        angle = np.arctan2(sin, (axis * want).sum(1))
+        scale = np.where((norm > 0.02) & (mode > 0), angle / np.maximum(sin, 1e-9), 0.0)
+        rotvec = cross * scale[:, None]
+        restore = mode == 4
+        if restore.any():
+            rotvec[restore] = rotation_log(tool_r[restore] @ np.swapaxes(ra[restore], 1, 2))
+        return np.minimum(np.maximum(rotvec / ROT_STEP, -1.0), 1.0)

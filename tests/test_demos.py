@@ -1,0 +1,39 @@
+"""ms_visavoid.demos: demonstrations in ManiSkill's format, replayed into the segmentation camera by ManiSkill's own
+replay tool through the documented command, with the same outcomes."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+
+from ms_visavoid.demos import Args, record
+
+
+def test_record_then_replay_into_segmentation_keeps_the_outcomes(tmp_path):
+    out = record(Args(policy="expert", episodes=2, seed=7, out=tmp_path))
+    assert out["kept"] == 2 and out["successes"] >= 2  # only successful episodes are kept
+    meta = json.loads((tmp_path / "expert.json").read_text())
+    assert meta["env_info"]["env_id"] == "Gen3ReachAvoid-v1" and meta["source_type"] == "motionplanning"
+    assert [e["success"] for e in meta["episodes"]] == [True, True]
+    with h5py.File(tmp_path / "expert.h5") as f:
+        actions = [f[f"traj_{i}"]["actions"][()] for i in range(2)]
+        assert all(a.dtype == np.float32 and a.shape[1] == 6 and np.abs(a).max() <= 1 for a in actions)
+        assert "env_states" in f["traj_0"]
+
+    replay = subprocess.run([sys.executable, "-m", "ms_visavoid.replay_trajectory", "--traj-path",
+                             str(tmp_path / "expert.h5"), "--use-env-states", "-o", "segmentation", "--save-traj"],
+                            capture_output=True, text=True, timeout=600)
+    assert replay.returncode == 0, replay.stderr[-3000:]
+    converted = tmp_path / "expert.segmentation.pd_ee_target_delta_pose.physx_cpu"
+    replayed = json.loads(converted.with_suffix(".json").read_text())
+    assert [e["success"] for e in replayed["episodes"]] == [True, True]
+    assert [e["episode_seed"] for e in replayed["episodes"]] == [e["episode_seed"] for e in meta["episodes"]]
+    with h5py.File(converted.with_suffix(".h5")) as f:
+        for i, a in enumerate(actions):
+            seg = f[f"traj_{i}"]["obs"]["sensor_data"]["policy_camera"]["segmentation"]
+            assert seg.shape == (len(a) + 1, 64, 64, 1)
+            np.testing.assert_array_equal(f[f"traj_{i}"]["actions"][()], a)
