@@ -392,7 +392,7 @@ class ExpertPolicy:
 
     # ------------------------------------------------------------------ planning
     def _candidates(self, obstacle, target, agent_p, tool_p):
-        """Per row, a list of (vertices (V, 3), return_first) agent paths."""
+        """Per row, a list of agent paths, each its vertices (V, 3) after the agent's position (the last the target)."""
         out = []
         for r in range(len(target)):
             c, g = obstacle[r], target[r]
