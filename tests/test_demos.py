@@ -28,11 +28,11 @@ def test_record_then_replay_into_segmentation_keeps_the_outcomes(tmp_path):
                              str(tmp_path / "expert.h5"), "--use-env-states", "-o", "segmentation", "--save-traj"],
                             capture_output=True, text=True, timeout=600)
     assert replay.returncode == 0, replay.stderr[-3000:]
-    converted = tmp_path / "expert.segmentation.pd_ee_target_delta_pose.physx_cpu"
-    replayed = json.loads(converted.with_suffix(".json").read_text())
+    converted = tmp_path / "expert.segmentation.pd_ee_target_delta_pose.physx_cpu"  # ManiSkill's naming
+    replayed = json.loads(converted.with_name(converted.name + ".json").read_text())
     assert [e["success"] for e in replayed["episodes"]] == [True, True]
     assert [e["episode_seed"] for e in replayed["episodes"]] == [e["episode_seed"] for e in meta["episodes"]]
-    with h5py.File(converted.with_suffix(".h5")) as f:
+    with h5py.File(converted.with_name(converted.name + ".h5")) as f:
         for i, a in enumerate(actions):
             seg = f[f"traj_{i}"]["obs"]["sensor_data"]["policy_camera"]["segmentation"]
             assert seg.shape == (len(a) + 1, 64, 64, 1)

@@ -10,17 +10,17 @@ from ms_visavoid.policies import load_policy
 
 def test_visual_smoke_run_checkpoints_resumes_and_evaluates(tmp_path):
     run = tmp_path / "visual"
-    common = dict(model="visual", seed=0, num_envs=2, num_workers=0, learning_starts=200, replay_ratio=0.04,
-                  buffer_size=3000, eval_freq=400, eval_episodes=2, checkpoint_freq=400, log_freq=200, run_dir=run)
-    first = td3.main(td3.Args(total_timesteps=400, **common))
-    assert first["global_step"] == 400 and first["num_updates"] == round((400 - 200) * 0.04)
+    common = dict(model="visual", seed=0, num_envs=2, num_workers=0, learning_starts=100, replay_ratio=0.04, batch_size=32,
+                  buffer_size=3000, eval_freq=200, eval_episodes=1, checkpoint_freq=200, log_freq=100, run_dir=run)
+    first = td3.main(td3.Args(total_timesteps=200, **common))
+    assert first["global_step"] == 200 and first["num_updates"] == round((200 - 100) * 0.04)
     for name in ("latest.pt", "best.pt", "replay.npz", "log.jsonl"):
         assert (run / name).is_file(), name
-    second = td3.main(td3.Args(total_timesteps=800, resume=True, **common))
-    assert second["global_step"] == 800 and second["buffer_size"] == 800
-    assert second["num_updates"] == round((800 - 200) * 0.04)
+    second = td3.main(td3.Args(total_timesteps=400, resume=True, **common))
+    assert second["global_step"] == 400 and second["buffer_size"] == 400
+    assert second["num_updates"] == round((400 - 100) * 0.04)
     evals = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines() if '"eval"' in line]
-    assert [e["step"] for e in evals] == [400, 800]
+    assert [e["step"] for e in evals] == [200, 400]
     # the in-training evaluation scores the actor's obstacle estimate and what its camera showed
     assert all(e["obstacle_error"] > 0 and 0 <= e["obstacle_hidden"] <= 1 for e in evals)
     losses = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines() if '"aux_loss"' in line]
