@@ -143,3 +143,11 @@ def test_recording_only_the_failures(tmp_path, visual_envs):
         assert text.startswith(f"episode {r['episode']} (seed {r['seed']}): {r['outcome']} after {r['length']} steps")
     with pytest.raises(ValueError, match="unknown outcomes"):
         EpisodeRecorder(tmp_path / "x.rrd", outcomes=("crash",))
+
+
+def test_the_recorder_reads_only_keys_the_task_declares():
+    from ms_visavoid import viz
+    from ms_visavoid.task import INFO_KEYS
+
+    assert set(viz._STEP_KEYS) <= set(INFO_KEYS)
+    assert {k for k in viz.REWARD_TERMS.values() if k} | set(viz.DISTANCES.values()) <= set(INFO_KEYS)
