@@ -37,7 +37,8 @@ def test_shipped_policy_is_small_documented_and_replays_its_evaluation(path):
     assert "python baselines/td3.py" in card and "## Evaluation" in card
     policy = load_policy(path)
     rows = [(result, r) for result in map(json.loads, map(Path.read_text, (REPO / "eval" / "results").glob("*.json")))
-            for r in result.get("per_seed", []) if Path(r.get("policy", "")).name == path.name]
+            for r in result.get("per_seed", []) if Path(r.get("policy", "")).name == path.name
+            and not r["policy"].startswith("expert:")]  # the modular baseline's perception is not the model's own row
     assert len(rows) == 1, f"{path.name} should have exactly one evaluation in eval/results/*.json"
     result, row = rows[0]
     assert f"| {row['episodes']} | {100 * row['success_rate']:.1f} |" in card  # the card quotes that evaluation
