@@ -1,4 +1,5 @@
-"""Fixtures shared by the test files: the task in this process (num_workers=0), one batch of two of each model."""
+"""Fixtures shared by the test files: the task in this process (num_workers=0), one batch of two of each model, made
+once per test run."""
 
 from __future__ import annotations
 
@@ -12,14 +13,14 @@ from ms_visavoid.vector import make_vec_env
 torch.set_num_threads(1)
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def visual_envs():
     envs = make_vec_env(2, "visual", seed=0, num_workers=0)
     yield envs
     envs.close()
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def scalar_envs():
     envs = make_vec_env(2, "scalar", seed=0, num_workers=0)
     yield envs

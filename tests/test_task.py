@@ -42,7 +42,8 @@ def state_env():
     env.close()
 
 
-@pytest.mark.parametrize("obs_mode", ["state", "state_dict", "segmentation", "rgb", "rgb+segmentation"])
+@pytest.mark.parametrize("obs_mode", ["state", "state_dict", "segmentation", pytest.param("rgb", marks=pytest.mark.slow),
+                                      pytest.param("rgb+segmentation", marks=pytest.mark.slow)])
 def test_obs_modes_shapes_and_dtypes(obs_mode):
     env = make(obs_mode)
     obs, info = env.reset(seed=0)
@@ -76,8 +77,15 @@ def test_gym_make_with_module_prefix_needs_no_import():
     assert out.stdout.strip().endswith("ok"), out.stderr[-2000:]
 
 
-def test_visual_wrapper_layout():
-    env = VisAvoidObservation(make("segmentation"), "visual")
+@pytest.fixture(scope="module")
+def segmentation_env():
+    env = make("segmentation")
+    yield env
+    env.close()
+
+
+def test_visual_wrapper_layout(segmentation_env):
+    env = VisAvoidObservation(segmentation_env, "visual")
     obs, info = env.reset(seed=3)
     assert obs["image"].shape == (1, 1, 64, 64) and obs["image"].dtype == torch.uint8
     assert obs["state"].shape == (1, 23) and obs["state"].dtype == torch.float32
@@ -89,7 +97,6 @@ def test_visual_wrapper_layout():
     np.testing.assert_allclose(s[16:19], info["tcp_pos"][0], atol=1e-6)
     assert s[6] >= 0 and s[19] >= 0  # canonical quaternions
     assert env.single_observation_space["image"].shape == (1, 64, 64)
-    env.close()
 
 
 def test_scalar_wrapper_puts_obstacle_first():
@@ -102,8 +109,8 @@ def test_scalar_wrapper_puts_obstacle_first():
     env.close()
 
 
-def test_obstacle_visible_and_target_hidden_in_policy_camera():
-    env = make("segmentation")
+def test_obstacle_visible_and_target_hidden_in_policy_camera(segmentation_env):
+    env = segmentation_env
     base = env.unwrapped
     # Target in open view, far from the arm; the obstacle elsewhere in view.
     obs, _ = env.reset(seed=0, options=CLEAR)
@@ -113,7 +120,6 @@ def test_obstacle_visible_and_target_hidden_in_policy_camera():
     assert (seg == ids["target"]).sum() == 0
     image = VisAvoidObservation(env, "visual").observation(obs)["image"]
     assert (image == GREY["obstacle"]).sum() > 10 and (image == GREY["arm"]).sum() > 10
-    env.close()
 
 
 def test_seeded_reset_and_rollout_are_deterministic(state_env):
@@ -248,6 +254,7 @@ def test_sampled_scenes_follow_the_spec_and_never_overlap(state_env):
     assert (obstacle.abs()[:, :2] < 1).all() and (obstacle[:, 2] > 0).all()
 
 
+@pytest.mark.slow
 def test_every_sampled_target_is_reachable(state_env):
     """Position IK (any orientation) from the start configuration converges for every target."""
     n = 3000

@@ -30,7 +30,7 @@ def rollout(envs, steps=60, seed=7):
     return obs, torch.stack(trace), ends, info
 
 
-@pytest.mark.parametrize("model", ["visual", "scalar"])
+@pytest.mark.parametrize("model", [pytest.param("visual", marks=pytest.mark.slow), "scalar"])
 def test_workers_match_in_process(model):
     local = make_vec_env(3, model, seed=7, num_workers=0)
     obs_a, trace_a, ends_a, info_a = rollout(local)
