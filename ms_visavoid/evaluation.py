@@ -1,4 +1,4 @@
-"""One evaluation path for every policy: random, naive, or a trained TD3 checkpoint.
+"""One evaluation path for every policy: random, naive, the expert, the modular baseline, or a trained TD3 checkpoint.
 
 ``evaluate(policy, envs, episodes)`` plays exactly ``episodes`` deterministic episodes on a
 ``VisAvoidVecEnv`` (or anything with its contract) and returns per-episode records and their
