@@ -163,13 +163,12 @@ def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed
                 recorder.record_step(recorded, episode, info["final_observation"], action, reward, final, prediction,
                                      {"terminated": terminated, "truncated": truncated})
             for i in np.flatnonzero(ended & (counted < quota)):
-                j = int(episode[i])
+                j, kind = int(episode[i]), collision_kind(final, i)
                 env_seed = final.get("episode_seed")
                 records[j] = {"episode": j, "seed": int(env_seed[i]) if env_seed is not None else base_seed + j,
                               "success": bool(final["success"][i]), "fail": bool(final["fail"][i]),
                               "timeout": bool(truncated[i] & ~terminated[i]),
-                              "collision": collision_kind(final, i),
-                              "outcome": outcome(bool(final["success"][i]), collision_kind(final, i)),
+                              "collision": kind, "outcome": outcome(bool(final["success"][i]), kind),
                               "return": float(returns[i]), "length": int(lengths[i]),
                               **{key: final[key][i].tolist() for key in SCENE_KEYS if key in final}}
                 if scored:

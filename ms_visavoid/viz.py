@@ -38,7 +38,7 @@ import rerun.blueprint as rrb
 import torch
 
 from ms_visavoid.collision import read_capsules
-from ms_visavoid.evaluation import COLLISION_KINDS, outcome
+from ms_visavoid.evaluation import COLLISION_KINDS, collision_kind, outcome
 from ms_visavoid.robot import ARM_LINKS, URDF_PATH
 from ms_visavoid.wrappers import GREY
 
@@ -255,8 +255,7 @@ class EpisodeRecorder:
                 ep.add("rgb", _jpeg(frame, self.jpeg_quality))
             if terminated[i] or truncated[i]:
                 ep.finished = True
-                kind = next((k for k in COLLISION_KINDS if data[f"collision_{k}"][i]), None)
-                ep.outcome = outcome(bool(data["success"][i]), kind)
+                ep.outcome = outcome(bool(data["success"][i]), collision_kind(data, i))
                 if self.outcomes is not None:
                     full = self.max_episodes is not None and self._kept >= self.max_episodes
                     if full or ep.outcome.split("_")[0] not in self.outcomes:
