@@ -1,8 +1,10 @@
-"""The replay buffer of baselines/td3.py and the n-step returns that feed it.
+"""The replay buffer of baselines/td3.py, the n-step returns that feed it, and the labelled states of baselines/dagger.py.
 
 ``ReplayBuffer`` is a preallocated ring of transitions sized from the environment's spaces (images stay uint8:
 8,430 bytes per visual transition, 262 per scalar one); it saves to and restores from an uncompressed ``.npz`` for
 resuming. ``NStepReturns`` turns the one-step transitions of N environments into n-step ones, each exactly once.
+``LabelledStates`` is the same kind of ring for DAgger's aggregate dataset: observations with the expert's action and
+the obstacle position (4,213 bytes per visual state).
 """
 
 from __future__ import annotations
@@ -62,12 +64,12 @@ def _numpy(x: Any) -> np.ndarray:
     return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
 
 
-class ReplayBuffer:
-    """Preallocated ring of transitions; the oldest are overwritten once ``capacity`` is reached."""
+class _Ring:
+    """Preallocated named arrays of ``capacity`` rows, filled as a ring (the oldest overwritten once full), saved to and
+    restored from an uncompressed ``.npz``."""
 
-    def __init__(self, capacity: int, observation_space: gym.Space, action_space: gym.Space):
-        self.capacity, self.model = capacity, space_model(observation_space)
-        fields = replay_fields(observation_space, action_space)
+    def __init__(self, capacity: int, model: str, fields: dict[str, tuple[tuple[int, ...], type]]):
+        self.capacity, self.model = capacity, model
         self.data = {k: np.zeros((capacity, *shape), dtype=dtype) for k, (shape, dtype) in fields.items()}
         self.pos = 0
         self.size = 0
@@ -81,26 +83,21 @@ class ReplayBuffer:
             return t[f"{prefix}_state"]
         return {"image": t[f"{prefix}_image"], "state": t[f"{prefix}_state"]}
 
-    def add(self, obs: Obs, action, reward, next_obs: Obs, done, obstacle_pos, next_obstacle_pos, n_steps=None) -> None:
-        n = len(reward)
-        rows = {**self._split("obs", obs), **self._split("next_obs", next_obs), "action": action, "reward": reward,
-                "done": done, "obstacle_pos": obstacle_pos, "next_obstacle_pos": next_obstacle_pos,
-                "n_steps": np.ones(n, np.uint8) if n_steps is None else n_steps}
+    def _put(self, rows: dict[str, Any]) -> None:
+        n = len(next(iter(rows.values())))
         if n > self.capacity:
-            raise ValueError(f"cannot add {n} transitions at once to a buffer of {self.capacity}")
+            raise ValueError(f"cannot add {n} rows at once to a store of {self.capacity}")
         idx = (self.pos + np.arange(n)) % self.capacity
         for k, v in rows.items():
             self.data[k][idx] = _numpy(v)
         self.pos = (self.pos + n) % self.capacity
         self.size = min(self.size + n, self.capacity)
 
-    def sample(self, batch_size: int, generator: np.random.Generator, device: torch.device | str = "cpu") -> Batch:
+    def _draw(self, batch_size: int, generator: np.random.Generator, device: torch.device | str) -> dict[str, torch.Tensor]:
         if self.size == 0:
-            raise ValueError("cannot sample from an empty replay buffer")
+            raise ValueError(f"cannot sample from an empty {type(self).__name__}")
         idx = generator.integers(0, self.size, size=batch_size)
-        t = {k: torch.from_numpy(v[idx]).to(device) for k, v in self.data.items()}
-        return Batch(self._join("obs", t), t["action"], t["reward"], self._join("next_obs", t), t["done"].float(),
-                     t["obstacle_pos"], t["next_obstacle_pos"], t["n_steps"])
+        return {k: torch.from_numpy(v[idx]).to(device) for k, v in self.data.items()}
 
     def save(self, path: Path, step: int) -> None:
         """Write the filled part to ``path`` (an .npz, uncompressed), atomically."""
@@ -117,17 +114,54 @@ class ReplayBuffer:
                 capacity, pos, size, step = (int(x) for x in f["meta"])
                 model = str(f["model"])
                 if (model, capacity) != (self.model, self.capacity):
-                    raise ValueError(f"it holds a {model} buffer of {capacity}; this run needs {self.model}, {self.capacity}")
+                    raise ValueError(f"it holds a {model} store of {capacity}; this run needs {self.model}, {self.capacity}")
                 for k in self.data:
                     if k == "n_steps" and k not in f:  # saved before n-step returns: all one-step
                         self.data[k][:size] = 1
                     else:
                         self.data[k][:size] = f[k]
         except Exception as e:
-            raise ValueError(f"{path}: cannot restore the replay buffer ({e}); delete the file to resume with an "
-                             "empty buffer") from e
+            raise ValueError(f"{path}: cannot restore the {type(self).__name__} ({e}); delete the file to resume with "
+                             "an empty one") from e
         self.pos, self.size = pos, size
         return step
+
+
+class ReplayBuffer(_Ring):
+    """Preallocated ring of transitions; the oldest are overwritten once ``capacity`` is reached."""
+
+    def __init__(self, capacity: int, observation_space: gym.Space, action_space: gym.Space):
+        super().__init__(capacity, space_model(observation_space), replay_fields(observation_space, action_space))
+
+    def add(self, obs: Obs, action, reward, next_obs: Obs, done, obstacle_pos, next_obstacle_pos, n_steps=None) -> None:
+        n = len(reward)
+        self._put({**self._split("obs", obs), **self._split("next_obs", next_obs), "action": action, "reward": reward,
+                   "done": done, "obstacle_pos": obstacle_pos, "next_obstacle_pos": next_obstacle_pos,
+                   "n_steps": np.ones(n, np.uint8) if n_steps is None else n_steps})
+
+    def sample(self, batch_size: int, generator: np.random.Generator, device: torch.device | str = "cpu") -> Batch:
+        t = self._draw(batch_size, generator, device)
+        return Batch(self._join("obs", t), t["action"], t["reward"], self._join("next_obs", t), t["done"].float(),
+                     t["obstacle_pos"], t["next_obstacle_pos"], t["n_steps"])
+
+
+class LabelledStates(_Ring):
+    """DAgger's aggregate dataset: visited observations, each with the expert's action for it and the obstacle position
+    (the auxiliary head's label)."""
+
+    def __init__(self, capacity: int, observation_space: gym.Space, action_space: gym.Space):
+        fields = {k: v for k, v in replay_fields(observation_space, action_space).items()
+                  if k.startswith("obs_") or k in ("action", "obstacle_pos")}
+        super().__init__(capacity, space_model(observation_space), fields)
+
+    def add(self, obs: Obs, expert_action, obstacle_pos) -> None:
+        self._put({**self._split("obs", obs), "action": expert_action, "obstacle_pos": obstacle_pos})
+
+    def sample(self, batch_size: int, generator: np.random.Generator,
+               device: torch.device | str = "cpu") -> tuple[Obs, torch.Tensor, torch.Tensor]:
+        """(observations, expert actions, obstacle positions) of ``batch_size`` rows drawn uniformly."""
+        t = self._draw(batch_size, generator, device)
+        return self._join("obs", t), t["action"], t["obstacle_pos"]
 
 
 class NStepReturns:

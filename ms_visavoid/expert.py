@@ -291,7 +291,8 @@ class ExpertPolicy:
                  obstacle_margin: float = 0.02, margin: float = 0.01, soft_clearance: float = 0.05,
                  soft_weight: float = 300.0, success_distance: float = 0.085, horizon: int = 180,
                  max_decoupling: float = 0.3, obstacle_radius: float = 0.075, jump: float = 0.35,
-                 tool_tolerance: float = 0.02, link_tolerance: float = 0.03, alpha=None, modes=(0, 1, 2, 3)):
+                 tool_tolerance: float = 0.02, link_tolerance: float = 0.03, alpha=None, modes=(0, 1, 2, 3),
+                 track_tolerance: float | None = None, track_angle: float = 0.35):
         if model != "scalar":
             raise ValueError(f"ExpertPolicy reads the obstacle position: model must be 'scalar', got {model!r}")
         self.model = model
@@ -306,9 +307,10 @@ class ExpertPolicy:
         self.jump = jump
         self.tool_tolerance, self.link_tolerance = tool_tolerance, link_tolerance
         self.modes = tuple(modes)
+        self.track_tolerance, self.track_cos = track_tolerance, math.cos(track_angle)
         self.alpha = np.asarray(TRACKING if alpha is None else alpha, dtype=np.float64)
         self.plans: dict[int, dict] = {}
-        self.stats = dict(calls=0, rows=0, replans=0, plan_rows=0)
+        self.stats = dict(calls=0, rows=0, replans=0, plan_rows=0, tracked_rows=0)
         self.debug: list | None = None
 
     # ------------------------------------------------------------------ public
@@ -331,12 +333,16 @@ class ExpertPolicy:
         actions = np.zeros((n, 6))
         replan = []
         index = np.zeros(n, dtype=np.int64)
+        tracked = {}
         for i in range(n):
             k = self._match(i, s[i], links[i], tool_p[i], agent_r[i])
-            if k is None:
-                replan.append(i)
-            else:
+            if k is not None:
                 index[i] = k
+            elif (action := self._track(i, s[i], agent_r[i])) is not None:
+                tracked[i] = action
+            else:
+                replan.append(i)
+        self.stats["tracked_rows"] += len(tracked)
         if replan:
             rows = np.array(replan)
             self.stats["replans"] += 1
@@ -345,6 +351,9 @@ class ExpertPolicy:
                        s[rows, 22:26], tuple(x[rows] for x in kstate))
             index[rows] = 0
         for i in range(n):
+            if i in tracked:
+                actions[i] = tracked[i]
+                continue
             plan = self.plans[i]
             k = int(index[i])
             plan["k"] = k
@@ -374,6 +383,24 @@ class ExpertPolicy:
             if d[k] < 3e-3 and self._close(plan, int(k), s, links, tool_p, agent_r):
                 return int(k)
         return None
+
+    def _track(self, i: int, s: np.ndarray, agent_r: np.ndarray) -> np.ndarray | None:
+        """With ``track_tolerance`` (labelling a learner's states, DAgger): the action back onto the cached plan for an
+        agent that left it by at most ``track_tolerance`` (m) and ``track_angle`` (rad), instead of a replan: the
+        step from the observed agent pose to the plan's pose after the nearest one. None: replan."""
+        plan = self.plans.get(i)
+        if self.track_tolerance is None or plan is None or np.abs(plan["key"] - s[0:6]).max() > 1e-5:
+            return None
+        valid = plan["valid"]
+        d = np.linalg.norm(plan["P"][:valid] - s[6:9], axis=1)
+        k = int(np.argmin(d))
+        if d[k] > self.track_tolerance or (np.trace(plan["R"][k].T @ agent_r) - 1) / 2 < self.track_cos:
+            return None
+        plan["k"] = k
+        action = np.empty(6)
+        action[:3] = np.clip((plan["P"][k + 1] - s[6:9]) / POS_STEP, -1, 1)
+        action[3:] = np.clip(rotation_log(plan["R"][k + 1] @ agent_r.T) / ROT_STEP, -1, 1)
+        return action
 
     def _close(self, plan, k, s, links, tool_p, agent_r) -> bool:
         why = None

@@ -1,0 +1,318 @@
+"""DAgger from the privileged expert into the dissertation's actor: the fast recipe for Gen3ReachAvoid-v1.
+
+Read top to bottom: arguments, the learner (one supervised step), collecting a round, the training loop.
+
+The student is the dissertation's actor (``ms_visavoid.networks.Actor``; visual: 315,961 parameters, the 64x64
+segmentation image and the 23 values; scalar: 74,246 on the 26 values), the same class and checkpoint format as
+``baselines/td3.py``, so it loads, evaluates and ships like every policy. At test time it sees only its observation.
+While training, every state it visits is labelled by the expert (``ms_visavoid.expert.ExpertPolicy``), which reads the
+true obstacle position (``info["obstacle_pos"]``): DAgger (Ross, Gordon and Bagnell, AISTATS 2011).
+
+- Round 0: the expert drives for ``expert_steps`` transitions (all environments together).
+- Round r >= 1: at every step each environment executes the expert's action with probability ``beta ** r``, else the
+  student's (deterministic, plus N(0, ``noise``)), for ``round_steps`` transitions. Every visited observation is
+  stored with the expert's action for it and the obstacle position, in one aggregate dataset (``LabelledStates``).
+  Labels come from the expert in tracking mode (``track_tolerance``): an agent that left the expert's plan by at most
+  that much is steered back onto it, a larger departure is replanned (about ten times cheaper per label than
+  replanning every step; the expert with N(0, 0.8) noise on every action still solved 48 of 48 episodes).
+- After each round: ``updates`` Adam steps on batches of ``batch_size`` drawn uniformly from everything gathered;
+  loss = MSE(actor(obs), expert action) + ``aux_weight`` * MSE(Fc2(Fc1(image)), obstacle position) (visual model:
+  the auxiliary head of the dissertation, trained on the true position as in TD3's feature augmentation).
+- Then an in-training evaluation on ``eval_episodes`` fixed episodes (seeds far from eval/evaluate.py's);
+  best.pt keeps the best mean return, latest.pt and replay.npz (the dataset) are written after every round.
+
+Resume: ``--resume`` continues after the last completed round with the saved arguments (a larger
+``--total-timesteps`` may be given); the round in flight at a kill is collected again.
+
+    python baselines/dagger.py --model visual --seed 0
+    python baselines/dagger.py --model scalar --seed 0 --total-timesteps 64000
+    python eval/evaluate.py --policy runs/dagger_visual_s0/best.pt --episodes 200 --seeds 0
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import random
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn.functional as F
+import tyro
+
+from baselines.replay import LabelledStates
+from baselines.run_dir import (Means, TrainState, args_from_dict, log_line, new_segment, read_log, restore, save_best,
+                               save_latest, truncate_log)
+from baselines.td3 import evaluate_policy
+from ms_visavoid.checkpoint import load_checkpoint
+from ms_visavoid.expert import ExpertPolicy
+from ms_visavoid.networks import Actor, Obs, count_parameters, net_kwargs, obs_to
+from ms_visavoid.policies import Policy
+
+
+@dataclass
+class Args:
+    model: Literal["visual", "scalar"] = "visual"
+    """visual: segmented 64x64 image + 23-value state (the dissertation's CNN actor); scalar: the 26 values"""
+    seed: int = 0
+    """seed of torch, numpy, python random and the training environments"""
+    total_timesteps: int = 200_000
+    """labelled transitions to collect, all rounds and environments together"""
+    expert_steps: int = 16_000
+    """transitions of round 0, driven by the expert alone"""
+    round_steps: int = 8_000
+    """transitions per later round, driven by the mixture"""
+    beta: float = 0.5
+    """round r executes the expert's action with probability beta ** r (round 0: 1)"""
+    noise: float = 0.1
+    """std of the Gaussian noise on the student's actions while collecting (not on the expert's)"""
+    track_tolerance: float = 0.05
+    """the labelling expert steers an agent back onto its plan within this distance (m), else replans"""
+    updates: int = 3_000
+    """Adam steps after each round, on the whole aggregate dataset"""
+    batch_size: int = 256
+    """states per Adam step"""
+    lr: float = 1e-3
+    """Adam learning rate of the actor (its encoder and auxiliary head included)"""
+    aux_weight: float = 10.0
+    """weight of the auxiliary obstacle-position MSE beside the action MSE (visual model)"""
+    num_envs: int = 8
+    """parallel training environments"""
+    num_workers: int = 2
+    """CPU worker processes stepping the environments (0: this process)"""
+    run_dir: Path | None = None
+    """checkpoints and logs; default runs/dagger_{model}_s{seed}"""
+    resume: bool = False
+    """continue from run_dir/latest.pt and replay.npz, with the saved arguments unless given again"""
+    eval_episodes: int = 50
+    """episodes per in-training evaluation (after every round)"""
+    eval_seed_offset: int = 1_500_000_000
+    """evaluations reset with seed + eval_seed_offset: the same episodes each time, not eval/evaluate.py's"""
+    buffer_size: int = 200_000
+    """capacity of the aggregate dataset in states (the oldest are dropped beyond it)"""
+    num_obstacles: int = 1
+    """obstacles per scene"""
+    device: str = "auto"
+    """torch device of the actor: auto (cuda if available), cpu, cuda, ..."""
+    torch_threads: int = 2
+    """torch CPU threads while learning (collection uses one: the workers hold the cores then)"""
+
+
+def resolve_args(args: Args) -> Args:
+    """Fill in the default run directory and reject values the loop cannot run with."""
+    run_dir = args.run_dir if args.run_dir is not None else Path(f"runs/dagger_{args.model}_s{args.seed}")
+    args = dataclasses.replace(args, run_dir=Path(run_dir))
+    for name in ("total_timesteps", "expert_steps", "round_steps", "updates", "batch_size", "num_envs",
+                 "eval_episodes", "buffer_size"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    for name in ("expert_steps", "round_steps"):
+        if getattr(args, name) % args.num_envs:
+            raise ValueError(f"--{name.replace('_', '-')} ({getattr(args, name)}) must be a multiple of --num-envs "
+                             f"({args.num_envs}): rounds end on whole steps of every environment")
+    if not 0.0 <= args.beta <= 1.0 or args.noise < 0 or args.track_tolerance < 0 or args.aux_weight < 0:
+        raise ValueError(f"need 0 <= beta <= 1 and noise, track_tolerance, aux_weight >= 0: {args}")
+    return args
+
+
+def round_of(step: int, args: Args) -> int:
+    """The round that collects the transitions after ``step``."""
+    return 0 if step < args.expert_steps else 1 + (step - args.expert_steps) // args.round_steps
+
+
+# ------------------------------------------------------------------------------------------------ the learner
+class DAgger:
+    """The student actor, its optimiser and ``update``: one supervised step on labelled states."""
+
+    def __init__(self, observation_space: gym.Space, action_space: gym.Space, *, lr: float = 1e-3,
+                 aux_weight: float = 10.0, device: torch.device | str = "cpu"):
+        self.device = torch.device(device)
+        self.net_kwargs = net_kwargs(observation_space, action_space)
+        self.actor = Actor(**self.net_kwargs).to(self.device)
+        self.model = self.actor.model
+        self.optimizer = torch.optim.Adam(self.actor.parameters(), lr=lr)
+        self.aux_weight = aux_weight
+        self.num_updates = 0
+
+    @torch.no_grad()
+    def act(self, obs: Obs, noise: float = 0.0) -> torch.Tensor:
+        action = self.actor(obs_to(obs, self.device))
+        if noise > 0:
+            action = (action + noise * torch.randn_like(action)).clamp(-1.0, 1.0)
+        return action
+
+    def update(self, obs: Obs, expert_action: torch.Tensor, obstacle_pos: torch.Tensor) -> dict[str, float]:
+        action_loss = F.mse_loss(self.actor(obs), expert_action)
+        loss, out = action_loss, {"action_loss": action_loss.item()}
+        if self.model == "visual":
+            obstacle_loss = F.mse_loss(self.actor.predict_obstacle(obs), obstacle_pos)
+            loss = loss + self.aux_weight * obstacle_loss
+            out["obstacle_loss"] = obstacle_loss.item()
+        self.optimizer.zero_grad()
+        loss.backward()
+        self.optimizer.step()
+        self.num_updates += 1
+        return out
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"actor": self.actor.state_dict(), "actor_optimizer": self.optimizer.state_dict(),
+                "num_updates": self.num_updates, "net_kwargs": dict(self.net_kwargs)}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.actor.load_state_dict(state["actor"])
+        self.optimizer.load_state_dict(state["actor_optimizer"])
+        self.num_updates = state["num_updates"]
+
+
+# ------------------------------------------------------------------------------------------------ collection
+def expert_input(obs: Obs, obstacle_pos: torch.Tensor) -> torch.Tensor:
+    """The expert's scalar observation: the obstacle position and the 23 values (the scalar model's own obs)."""
+    return torch.cat([obstacle_pos, obs["state"]], dim=1) if isinstance(obs, dict) else obs
+
+
+def collect_round(envs, obs: Obs, obstacle_pos: torch.Tensor, student: DAgger, expert: ExpertPolicy,
+                  dataset: LabelledStates, steps: int, beta: float, noise: float, generator: torch.Generator,
+                  stats: Means) -> tuple[Obs, torch.Tensor]:
+    """``steps`` transitions under the mixture (expert with probability ``beta``), every observation stored with the
+    expert's action; returns the observation (and obstacle position) to continue from."""
+    n = envs.num_envs
+    for _ in range(steps // n):
+        label = expert(expert_input(obs, obstacle_pos))
+        action = label
+        if beta < 1.0:
+            student_action = student.act(obs, noise).cpu()
+            use_expert = torch.rand(n, 1, generator=generator) < beta
+            action = torch.where(use_expert, label, student_action)
+            stats.add({"label_gap": (student_action - label).abs().mean().item()})
+        dataset.add(obs, label, obstacle_pos)
+        obs, _, terminated, truncated, info = envs.step(action)
+        final = info["final_info"]
+        for i in (terminated | truncated).nonzero().flatten().tolist():
+            stats.add({"train_return": final["episode_return"][i], "train_success": final["success"][i]})
+        obstacle_pos = info["obstacle_pos"]
+    return obs, obstacle_pos
+
+
+def make_envs(args: Args, num_envs: int, seed: int):
+    """The training (or in-training evaluation) environments: a ``VisAvoidVecEnv``."""
+    from ms_visavoid.vector import make_vec_env
+
+    return make_vec_env(num_envs, args.model, seed=seed, num_workers=args.num_workers,
+                        task_kwargs=dict(num_obstacles=args.num_obstacles))
+
+
+# ------------------------------------------------------------------------------------------------ training loop
+def train_loop(args: Args, student: DAgger, dataset: LabelledStates, rng: np.random.Generator, state: TrainState,
+               envs, eval_envs, train_seed: int) -> None:
+    run_dir, log_path = args.run_dir, args.run_dir / "log.jsonl"
+    expert = ExpertPolicy(track_tolerance=args.track_tolerance)
+    generator = torch.Generator().manual_seed(train_seed)
+    start, wall0 = time.time(), state.wall_time
+    obs, info = envs.reset(seed=train_seed)
+    obstacle_pos = info["obstacle_pos"]
+    while state.global_step < args.total_timesteps:
+        r = round_of(state.global_step, args)
+        steps = args.expert_steps if r == 0 else min(args.round_steps, args.total_timesteps - state.global_step)
+        steps -= steps % envs.num_envs
+        if steps == 0:
+            break
+        beta = args.beta**r
+        stats, round_start = Means(), time.time()
+        torch.set_num_threads(1)
+        obs, obstacle_pos = collect_round(envs, obs, obstacle_pos, student, expert, dataset, steps, beta, args.noise,
+                                          generator, stats)
+        collect_time = time.time() - round_start
+        state.global_step += steps
+        torch.set_num_threads(args.torch_threads)
+        learn_start = time.time()
+        for _ in range(args.updates):
+            stats.add(student.update(*dataset.sample(args.batch_size, rng, student.device)))
+        learn_time = time.time() - learn_start
+        state.wall_time = wall0 + time.time() - start
+        log_line(log_path, {"kind": "train", "step": state.global_step, "wall_time": state.wall_time, "round": r,
+                            "beta": beta, "dataset": dataset.size, "num_updates": student.num_updates,
+                            "collect_time": collect_time, "learn_time": learn_time, "sps": steps / collect_time,
+                            **stats.pop()})
+        torch.set_num_threads(1)
+        result = evaluate_policy(Policy(student.actor, student.device), eval_envs, args.eval_episodes,
+                                 seed=args.seed + args.eval_seed_offset)
+        state.wall_time = wall0 + time.time() - start
+        record = {"kind": "eval", "step": state.global_step, "wall_time": state.wall_time, "time": time.time(),
+                  "round": r, **result}
+        state.eval_history.append(record)
+        state.last_eval_step = state.global_step
+        log_line(log_path, record)
+        if result["episodic_reward"] > state.best_return:
+            state.best_return = result["episodic_reward"]
+            save_best(run_dir, args, student, state, rng)
+        save_latest(run_dir, args, student, state, dataset, rng)
+        error = f", obstacle error {result['obstacle_error'] * 100:.1f} cm" if student.model == "visual" else ""
+        print(f"round {r} (beta {beta:.3f}): step {state.global_step:,}, dataset {dataset.size:,}, "
+              f"success {result['success_rate']:.0%}{error}, return {result['episodic_reward']:.2f}; "
+              f"collect {collect_time:.0f} s, learn {learn_time:.0f} s, {state.wall_time / 60:.1f} min", flush=True)
+
+
+def main(args: Args | None = None, env_fn=make_envs) -> dict[str, Any]:
+    """Train (or resume) one run; returns a summary. ``env_fn(args, num_envs, seed)`` makes a vector env."""
+    args = resolve_args(parse_args() if args is None else args)
+    run_dir, latest, log_path = args.run_dir, args.run_dir / "latest.pt", args.run_dir / "log.jsonl"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    resuming = args.resume and latest.is_file()
+    if latest.exists() and not resuming:
+        raise ValueError(f"{latest} exists: pass --resume to continue that run, or choose another --run-dir")
+    device = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device)
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    # On resume, seeds past any the earlier segments can have used (row i's k-th episode: seed + i + k * num_envs).
+    train_seed = args.seed + (load_checkpoint(latest)["global_step"] + args.num_envs if resuming else 0)
+    envs = env_fn(args, args.num_envs, train_seed)
+    try:
+        eval_envs = env_fn(args, min(args.eval_episodes, args.num_envs), args.seed + args.eval_seed_offset)
+        try:
+            obs_space, act_space = envs.single_observation_space, envs.single_action_space
+            student = DAgger(obs_space, act_space, lr=args.lr, aux_weight=args.aux_weight, device=device)
+            dataset = LabelledStates(args.buffer_size, obs_space, act_space)
+            gb = sum(v.nbytes for v in dataset.data.values()) / 1e9
+            print(f"dagger {args.model}: actor {count_parameters(student.actor):,} params, dataset up to "
+                  f"{args.buffer_size:,} states ({gb:.2f} GB); device {device}; run dir {run_dir}")
+            if resuming:
+                state = restore(run_dir, args, student, dataset, rng)
+                truncate_log(log_path, state.global_step)
+            else:
+                if args.resume:
+                    print(f"resume: no {latest}; starting a fresh run")
+                log_path.unlink(missing_ok=True)
+                state = TrainState()
+            state.segments.append(new_segment(state.global_step, device))
+            train_loop(args, student, dataset, rng, state, envs, eval_envs, train_seed)
+        finally:
+            eval_envs.close()
+    finally:
+        envs.close()
+    return {"global_step": state.global_step, "num_updates": student.num_updates, "dataset_size": dataset.size,
+            "best_return": state.best_return, "eval_history": state.eval_history, "run_dir": run_dir,
+            "log": read_log(log_path)}
+
+
+def parse_args(argv: Sequence[str] | None = None) -> Args:
+    """tyro's CLI; with ``--resume`` and an existing latest.pt, the saved arguments become the defaults."""
+    args = tyro.cli(Args, args=argv)
+    latest = resolve_args(args).run_dir / "latest.pt"
+    if args.resume and latest.is_file():
+        saved = dataclasses.replace(args_from_dict(Args, load_checkpoint(latest)["args"]), resume=True)
+        args = tyro.cli(Args, args=argv, default=saved)
+    return args
+
+
+if __name__ == "__main__":
+    try:
+        main()
+    except (ValueError, FileNotFoundError) as e:  # bad input: say what was wrong, without a traceback
+        raise SystemExit(f"baselines/dagger.py: error: {e}") from None
