@@ -6,7 +6,8 @@ Measures in one run: (1) collection with the actor in the loop (25 environments 
 processes, as `baselines/td3.py` defaults), per model; (2) gradient updates/s of the full TD3 step
 (auxiliary steps + critic update, actor and targets every 2nd) at batch 128 from a filled buffer, per
 model; (3) from those, the share of a training second spent in the learner at replay ratio 0.04; (4) updates/s
-at each of ``--batch-sizes`` (what a larger batch costs per update: the input to "what it buys per hour").
+at each of ``--batch-sizes`` (what a larger batch costs per update: the input to "what it buys per hour"); (5) beside
+them, the supervised step of ``baselines/dagger.py`` (the same actor; action MSE + auxiliary MSE) at its batch of 256.
 Collection and updates run one after the other in the training loop, so
 time per 25 transitions = 25 / collection rate + 1 / update rate.
 """
@@ -24,8 +25,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from baselines import td3
-from baselines.replay import ReplayBuffer
+from baselines import dagger, td3
+from baselines.replay import LabelledStates, ReplayBuffer
 from ms_visavoid.vector import make_vec_env
 from ms_visavoid.wrappers import single_observation_space
 
@@ -69,6 +70,25 @@ def update_rate(model: str, batch_size: int, updates: int) -> float:
     return updates / (time.perf_counter() - start)
 
 
+def dagger_update_rate(model: str, batch_size: int, updates: int) -> float:
+    """Supervised steps/s of baselines/dagger.py's learner, from a filled dataset."""
+    rng = np.random.default_rng(0)
+    n = 4096
+    dataset = LabelledStates(n, single_observation_space(model), ACTION_SPACE)
+    if model == "visual":
+        obs = {"image": torch.randint(0, 256, (n, 1, 64, 64), dtype=torch.uint8), "state": torch.randn(n, 23)}
+    else:
+        obs = torch.randn(n, 26)
+    dataset.add(obs, torch.rand(n, 6) * 2 - 1, torch.randn(n, 3))
+    student = dagger.DAgger(single_observation_space(model), ACTION_SPACE)
+    for _ in range(5):
+        student.update(*dataset.sample(batch_size, rng))
+    start = time.perf_counter()
+    for _ in range(updates):
+        student.update(*dataset.sample(batch_size, rng))
+    return updates / (time.perf_counter() - start)
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=2500, help="collected transitions per model")
@@ -93,6 +113,7 @@ def main():
         }
         for batch in args.batch_sizes:
             row["updates_per_s_by_batch"][batch] = round(update_rate(model, batch, max(args.updates * 128 // batch, 10)), 1)
+        row["dagger_updates_per_s_batch256"] = round(dagger_update_rate(model, 256, max(args.updates // 2, 10)), 1)
         out["models"][model] = row
         print(model, row, flush=True)
     args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,114 @@
+"""DAgger: the expert's tracking labels, the labelled dataset, the supervised step, and a short run on the real task."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from baselines import dagger
+from baselines.replay import LabelledStates
+from ms_visavoid.checkpoint import export_policy
+from ms_visavoid.expert import ExpertPolicy
+from ms_visavoid.policies import load_policy
+from tests.fakes import spaces
+
+
+def test_tracking_labels_equal_the_experts_on_its_plan_and_steer_an_agent_back_onto_it(scalar_envs):
+    plain, tracking = ExpertPolicy(), ExpertPolicy(track_tolerance=0.05)
+    obs, _ = scalar_envs.reset(seed=3)
+    for _ in range(15):  # on the plan the tracking mode is never used: the same actions
+        action = plain(obs)
+        assert torch.equal(tracking(obs), action)
+        obs, *_ = scalar_envs.step(action)
+    assert tracking.stats["tracked_rows"] == 0
+    replans = tracking.stats["replans"]
+    shifted = obs.clone()
+    shifted[:, 6:9] += torch.tensor([0.02, 0.0, -0.01])  # the agent 2.2 cm off the plan
+    action = tracking(shifted)
+    assert tracking.stats["tracked_rows"] == 2 and tracking.stats["replans"] == replans  # labelled without a replan
+    back = torch.tensor([-0.02, 0.0, 0.01])
+    assert (action[:, :3] @ back > 0).all()  # towards the plan
+    far = obs.clone()
+    far[:, 6:9] += torch.tensor([0.0, 0.08, 0.0])  # 8 cm off: beyond the tolerance, replanned
+    tracking(far)
+    assert tracking.stats["replans"] == replans + 1
+
+
+@pytest.mark.parametrize("model", ["visual", "scalar"])
+def test_labelled_states_sample_what_was_added_and_survive_a_save(model, tmp_path):
+    obs_space, act_space = spaces(model)
+    data = LabelledStates(10, obs_space, act_space)
+    n = 4
+    if model == "visual":
+        obs = {"image": torch.randint(0, 256, (n, 1, 64, 64), dtype=torch.uint8), "state": torch.randn(n, 23)}
+    else:
+        obs = torch.randn(n, 26)
+    action, obstacle = torch.rand(n, 6) * 2 - 1, torch.randn(n, 3)
+    data.add(obs, action, obstacle)
+    data.save(tmp_path / "d.npz", step=4)
+    restored = LabelledStates(10, obs_space, act_space)
+    assert restored.load(tmp_path / "d.npz") == 4 and restored.size == 4
+    o, a, p = restored.sample(32, np.random.default_rng(0))
+    assert a.shape == (32, 6) and a.dtype == torch.float32 and p.shape == (32, 3)
+    state = o["state"] if model == "visual" else o
+    assert state.shape == (32, 23 if model == "visual" else 26) and state.dtype == torch.float32
+    if model == "visual":
+        assert o["image"].dtype == torch.uint8 and o["image"].shape == (32, 1, 64, 64)
+    # every sampled row is one of the added rows, its label beside it
+    rows = {tuple(np.round(x, 5)) for x in action.numpy()}
+    assert all(tuple(np.round(x, 5)) in rows for x in a.numpy())
+    with pytest.raises(ValueError, match="cannot restore"):
+        LabelledStates(20, obs_space, act_space).load(tmp_path / "d.npz")
+
+
+def test_the_supervised_step_fits_the_experts_actions_and_the_obstacle():
+    torch.manual_seed(0)
+    obs_space, act_space = spaces("visual")
+    student = dagger.DAgger(obs_space, act_space, lr=1e-3)
+    n = 64
+    obstacle = torch.rand(n, 3)
+    image = torch.zeros(n, 1, 64, 64, dtype=torch.uint8)
+    for i, (x, y) in enumerate((obstacle[:, :2] * 56).long().tolist()):
+        image[i, 0, y : y + 8, x : x + 8] = 85
+    obs = {"image": image, "state": torch.randn(n, 23)}
+    target = torch.tanh(obs["state"][:, :6])
+    first = student.update(obs, target, obstacle)
+    for _ in range(300):
+        last = student.update(obs, target, obstacle)
+    assert last["action_loss"] < 0.1 * first["action_loss"]
+    assert last["obstacle_loss"] < 0.1 * first["obstacle_loss"]
+    assert student.num_updates == 301
+
+
+def test_visual_dagger_run_checkpoints_resumes_and_ships(tmp_path):
+    run = tmp_path / "visual"
+    common = dict(model="visual", seed=0, num_envs=2, num_workers=0, expert_steps=32, round_steps=16, updates=5,
+                  batch_size=16, eval_episodes=1, buffer_size=1000, run_dir=run, torch_threads=1)
+    first = dagger.main(dagger.Args(total_timesteps=48, **common))
+    assert first["global_step"] == 48 and first["dataset_size"] == 48 and first["num_updates"] == 10
+    for name in ("latest.pt", "best.pt", "replay.npz", "log.jsonl"):
+        assert (run / name).is_file(), name
+    with pytest.raises(ValueError, match="--resume"):
+        dagger.main(dagger.Args(total_timesteps=64, **common))
+    second = dagger.main(dagger.Args(total_timesteps=64, resume=True, **common))
+    assert second["global_step"] == 64 and second["dataset_size"] == 64 and second["num_updates"] == 15
+    log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+    assert [(r["kind"], r["round"], r["step"]) for r in log] == [
+        ("train", 0, 32), ("eval", 0, 32), ("train", 1, 48), ("eval", 1, 48), ("train", 2, 64), ("eval", 2, 64)]
+    assert log[0]["beta"] == 1.0 and log[2]["beta"] == 0.5 and log[2]["action_loss"] > 0 and log[2]["obstacle_loss"] > 0
+    assert all(r["obstacle_error"] > 0 for r in log if r["kind"] == "eval")
+    shipped = export_policy(run / "best.pt", tmp_path / "student.pt")
+    assert len(shipped["segments"]) >= 1
+    policy = load_policy(tmp_path / "student.pt")
+    obs = {"image": torch.zeros(3, 1, 64, 64, dtype=torch.uint8), "state": torch.zeros(3, 23)}
+    assert policy.model == "visual" and policy(obs).shape == (3, 6) and policy.predict_obstacle(obs).shape == (3, 3)
+
+
+def test_bad_arguments_are_refused_with_what_to_change():
+    with pytest.raises(ValueError, match="multiple of --num-envs"):
+        dagger.resolve_args(dagger.Args(round_steps=1001, num_envs=8))
+    with pytest.raises(ValueError, match="beta"):
+        dagger.resolve_args(dagger.Args(beta=1.5))
+    with pytest.raises(ValueError, match="--updates"):
+        dagger.resolve_args(dagger.Args(updates=0))
