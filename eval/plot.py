@@ -1,10 +1,11 @@
-"""Training curves as the dissertation's Figures 24 and 25, from TD3 run directories.
+"""Training curves as the dissertation's Figures 24 and 25, from run directories or shipped policies.
 
     python eval/plot.py runs/td3_visual_s* runs/td3_scalar_s* --random results/random.json --naive results/naive.json \
         --out figures
 
-Reads each run's ``log.jsonl`` (baselines/td3.py: ``kind: eval`` lines with step, success_rate, episodic_reward,
-episode_length; ``kind: train`` lines with aux_loss), groups the runs by model (the checkpoint's, else "visual" /
+Reads each run's ``log.jsonl`` (baselines/td3.py or baselines/dagger.py: ``kind: eval`` lines with step, wall_time,
+success_rate, episodic_reward, episode_length; ``kind: train`` lines with TD3's aux_loss or DAgger's obstacle_loss), or
+a shipped policy's ``eval_history`` (a .pt in baselines/policies/, whose run directory is gone), groups the runs by model (the checkpoint's, else "visual" /
 "scalar" in the directory name, else the directory name; ``--labels`` overrides) and plots per group the mean
 over runs with a min-max band (``--band std``: mean +- std). Runs are interpolated onto the steps of the group's
 runs where they overlap. Random and naive are horizontal lines (mean, with a +-std band over seeds) read from
@@ -36,7 +37,7 @@ PANELS = [("success_rate", "success rate (%)", 100.0), ("episodic_reward", "epis
 @dataclass
 class Args:
     runs: tyro.conf.Positional[list[Path]]
-    """TD3 run directories (each with a log.jsonl)"""
+    """run directories (each with a log.jsonl) or shipped policies (.pt, their in-training evaluations)"""
     out: Path = Path("figures")
     """output directory for the PNGs"""
     random: Path | None = None
@@ -57,10 +58,20 @@ def read_log(path: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
+def read_run(run: Path) -> list[dict]:
+    """A run directory's log, or a shipped policy's in-training evaluations (as ``kind: eval`` records)."""
+    if run.suffix == ".pt":
+        return [dict(r, kind="eval") for r in load_checkpoint(run)["eval_history"]]
+    log = run / "log.jsonl"
+    if not log.is_file():
+        raise FileNotFoundError(f"{log}: no such training log; pass run directories written by baselines/td3.py or "
+                                "baselines/dagger.py, or shipped policies (.pt)")
+    return read_log(log)
+
+
 def run_model(run_dir: Path) -> str:
     """The model a run trained: its checkpoint's, else guessed from the directory name."""
-    for name in ("latest.pt", "best.pt"):
-        path = run_dir / name
+    for path in ([run_dir] if run_dir.suffix == ".pt" else [run_dir / "latest.pt", run_dir / "best.pt"]):
         if path.is_file():
             try:
                 model = load_checkpoint(path).get("model")
@@ -140,11 +151,8 @@ def main(args: Args) -> list[Path]:
     if args.labels and len(args.labels) != len(args.runs):
         raise ValueError(f"--labels needs one label per run directory ({len(args.runs)}), got {len(args.labels)}")
     groups: dict[str, list[list[dict]]] = defaultdict(list)
-    for k, run_dir in enumerate(args.runs):
-        log = run_dir / "log.jsonl"
-        if not log.is_file():
-            raise FileNotFoundError(f"{log}: no such training log; pass run directories written by baselines/td3.py")
-        groups[args.labels[k] if args.labels else run_model(run_dir)].append(read_log(log))
+    for k, run in enumerate(args.runs):
+        groups[args.labels[k] if args.labels else run_model(run)].append(read_run(run))
     args.out.mkdir(parents=True, exist_ok=True)
     written = []
     for key, title, scale in PANELS:
@@ -163,7 +171,8 @@ def main(args: Args) -> list[Path]:
     fig, ax = plt.subplots(figsize=(6, 4))
     drawn = False
     for label, logs in sorted(groups.items()):
-        agg = aggregate([series(log, "train", "aux_loss", args.x, args.max_x) for log in logs], args.band)
+        key = "aux_loss" if any("aux_loss" in r for log in logs for r in log) else "obstacle_loss"  # TD3's or DAgger's
+        agg = aggregate([series(log, "train", key, args.x, args.max_x) for log in logs], args.band)
         if agg is None:
             continue
         grid, mean, low, high = agg

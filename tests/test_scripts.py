@@ -22,6 +22,8 @@ from tests.fakes import spaces
 
 REPO = Path(__file__).resolve().parents[1]
 
+REPO = Path(__file__).resolve().parents[1]
+
 
 # ---------------------------------------------------------------------------------------------- eval/evaluate.py
 def test_evaluate_cli_writes_every_field(tmp_path):
@@ -91,6 +93,16 @@ def test_plot_aggregates_runs_and_writes_the_figures(tmp_path):
     timed = [{"kind": "eval", "step": 100, "wall_time": 1800.0, "success_rate": 0.5}]
     assert [a.tolist() for a in plot.series(timed, "eval", "success_rate", "wall_time")] == [[0.5], [0.5]]  # hours
     assert [a.tolist() for a in plot.series(timed, "eval", "success_rate", "wall_time", max_x=0.25)] == [[], []]
+
+
+def test_plot_reads_a_shipped_policys_in_training_evaluations():
+    shipped = REPO / "baselines" / "policies" / "visual_long_s1.pt"
+    records = plot.read_run(shipped)
+    steps, success = plot.series(records, "eval", "success_rate")
+    assert len(steps) == 20 and steps[-1] == 1_000_000 and 0 <= success.min() <= success.max() <= 1
+    assert plot.run_model(shipped) == "visual"
+    with pytest.raises(FileNotFoundError, match="dagger.py"):
+        plot.read_run(REPO / "no_such_run")
 
 
 # ---------------------------------------------------------------------------------------------- shipped policies
