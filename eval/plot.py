@@ -8,9 +8,9 @@ success_rate, episodic_reward, episode_length; ``kind: train`` lines with TD3's 
 a shipped policy's ``eval_history`` (a .pt in baselines/policies/, whose run directory is gone), groups the runs by
 model (the checkpoint's, else "visual" / "scalar" in the directory name, else the directory name; ``--labels``
 overrides) and plots per group the mean over runs with a min-max band (``--band std``: mean +- std). Runs are
-interpolated onto the steps of the group's runs where they overlap. Random and naive are horizontal lines (mean, with a +-std band over seeds) read from
-eval/evaluate.py JSON files. Writes success_rate.png, episodic_reward.png, episode_length.png, figure24.png (the
-three side by side) and aux_loss.png (Figure 25) into ``--out``.
+interpolated onto the steps of the group's runs where they overlap. Random and naive are horizontal lines (mean,
+with a +-std band over seeds) read from eval/evaluate.py JSON files. Writes success_rate.png, episodic_reward.png,
+episode_length.png, figure24.png (the three side by side) and aux_loss.png (Figure 25) into ``--out``.
 """
 
 from __future__ import annotations
