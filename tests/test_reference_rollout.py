@@ -1,0 +1,57 @@
+"""The task's numbers stay put: a fixed seeded rollout replays to the recorded reference.
+
+The reference (``tests/data/reference_rollout.npz``, made by ``scripts/record_reference_rollout.py``)
+holds successes, every kind of collision, a timeout, decoupling and resets, in the state, scalar and
+visual (64x64 segmentation camera) configurations. Speed work must leave all of it equal, to float
+tolerance; the images exactly.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from scripts.record_reference_rollout import CONFIGS, EPISODES, REFERENCE_PATH, is_trajectory_key, make_env, replay
+
+FLOAT_TOLERANCE = dict(rtol=1e-5, atol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def reference() -> dict[str, np.ndarray]:
+    with np.load(REFERENCE_PATH) as data:
+        return dict(data)
+
+
+def reference_actions(reference) -> list[np.ndarray]:
+    return [reference[f"actions/{i}"] for i in range(len(EPISODES))]
+
+
+def assert_matches(played: dict[str, np.ndarray], reference: dict[str, np.ndarray], config: str) -> None:
+    """Every key of ``played`` equals the reference's: booleans and integers exactly, floats to tolerance."""
+    for key, value in played.items():
+        expected = reference[key if is_trajectory_key(key) else f"{config}/{key}"]
+        assert value.shape == expected.shape, f"{config}: {key} has shape {value.shape}, reference {expected.shape}"
+        if np.issubdtype(expected.dtype, np.floating):
+            np.testing.assert_allclose(value, expected, **FLOAT_TOLERANCE, err_msg=f"{config}: {key}")
+        else:
+            np.testing.assert_array_equal(value, expected, err_msg=f"{config}: {key}")
+
+
+def test_reference_covers_every_outcome(reference):
+    """The reference is worth testing against: each way an episode ends, decoupling and resets are in it."""
+    terminated, truncated = reference["terminated"], reference["truncated"]
+    for key in ("success", "collision_obstacle", "collision_workspace", "collision_self"):
+        assert (reference[f"info/{key}"] & terminated).any(), key
+    assert (truncated & ~terminated).any()
+    assert not reference["info/ik_success"].all()
+    assert len(reference["reset_info/target_pos"]) == len(EPISODES) > 1
+
+
+@pytest.mark.parametrize("config", list(CONFIGS))
+def test_rollout_equals_reference(config, reference):
+    env = make_env(config)
+    try:
+        played = replay(env, reference_actions(reference))
+    finally:
+        env.close()
+    assert_matches(played, reference, config)
