@@ -1,8 +1,9 @@
 """The arm's capsule envelope and the batched distances the task's collision check is made of.
 
 Each arm link's collision geometry in ``gen3.urdf`` is one capsule; reading them from the URDF keeps
-the physics, the rendering and this analytic check on the same numbers. Everything is batched in
-torch, so the check runs the same for one CPU environment or thousands of GPU sub-scenes.
+the physics, the rendering and this analytic check on the same numbers. Everything is batched and
+written once for torch (thousands of GPU sub-scenes) and numpy (the CPU backend's one scene, where
+numpy is several times faster on arrays this small); see ``ms_visavoid.arrays``.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from transforms3d.euler import euler2mat
 
 from mani_skill.utils.geometry.rotation_conversions import quaternion_to_matrix
 from mani_skill.utils.structs import Articulation
+from ms_visavoid.arrays import namespace
 
 
 def read_capsules(urdf_path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
@@ -35,31 +37,33 @@ def read_capsules(urdf_path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarr
     return capsules
 
 
-def point_segment_distance(p: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Distance from points ``p`` to segments ``ab``; all (..., 3), broadcast."""
+def point_segment_distance(p, a, b):
+    """Distance from points ``p`` to segments ``ab``; all (..., 3), broadcast; numpy or torch."""
+    xp = namespace(p, a, b)
     ab = b - a
-    t = ((p - a) * ab).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-12)
-    closest = a + t.clamp(0, 1).unsqueeze(-1) * ab
-    return torch.linalg.norm(p - closest, dim=-1)
+    t = ((p - a) * ab).sum(-1) / (ab * ab).sum(-1).clip(1e-12, None)
+    closest = a + t.clip(0, 1)[..., None] * ab
+    return xp.linalg.norm(p - closest, axis=-1)
 
 
-def segment_segment_distance(a1, b1, a2, b2) -> torch.Tensor:
-    """Distance between segments ``a1b1`` and ``a2b2``; all (..., 3), broadcast (Ericson, RTCD 5.1.9)."""
+def segment_segment_distance(a1, b1, a2, b2):
+    """Distance between segments ``a1b1`` and ``a2b2``; all (..., 3), broadcast; numpy or torch (Ericson, RTCD 5.1.9)."""
+    xp = namespace(a1, b1, a2, b2)
     d1, d2, r = b1 - a1, b2 - a2, a1 - a2
-    a = (d1 * d1).sum(-1).clamp_min(1e-12)
-    e = (d2 * d2).sum(-1).clamp_min(1e-12)
+    a = (d1 * d1).sum(-1).clip(1e-12, None)
+    e = (d2 * d2).sum(-1).clip(1e-12, None)
     f = (d2 * r).sum(-1)
     c = (d1 * r).sum(-1)
     b = (d1 * d2).sum(-1)
-    denom = (a * e - b * b).clamp_min(1e-12)
-    s = ((b * f - c * e) / denom).clamp(0, 1)
+    denom = (a * e - b * b).clip(1e-12, None)
+    s = ((b * f - c * e) / denom).clip(0, 1)
     t = (b * s + f) / e
     # Where t leaves [0, 1], clamp it and recompute s for that end of the second segment.
-    t_clamped = t.clamp(0, 1)
-    s = torch.where(t != t_clamped, ((b * t_clamped - c) / a).clamp(0, 1), s)
-    p1 = a1 + s.unsqueeze(-1) * d1
-    p2 = a2 + t_clamped.unsqueeze(-1) * d2
-    return torch.linalg.norm(p1 - p2, dim=-1)
+    t_clamped = t.clip(0, 1)
+    s = xp.where(t != t_clamped, ((b * t_clamped - c) / a).clip(0, 1), s)
+    p1 = a1 + s[..., None] * d1
+    p2 = a2 + t_clamped[..., None] * d2
+    return xp.linalg.norm(p1 - p2, axis=-1)
 
 
 class ArmCapsules:
@@ -77,13 +81,18 @@ class ArmCapsules:
 
     def segments(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Segment ends in the sub-scene frame, each (N, L, 3)."""
-        if self.gpu:
-            p = torch.stack([link.pose.p for link in self.links], dim=1)
-            rot = quaternion_to_matrix(torch.stack([link.pose.q for link in self.links], dim=1))
-        else:  # one array from the CPU scenes' link poses: ManiSkill's Link.pose costs ~35 us a call here
-            poses = [obj.entity_pose.to_transformation_matrix() for link in self.links for obj in link._objs]
-            mats = torch.from_numpy(np.array(poses, dtype=np.float32)).reshape(len(self.links), -1, 4, 4).transpose(0, 1)
-            p, rot = mats[..., :3, 3], mats[..., :3, :3]
+        if not self.gpu:
+            return tuple(torch.from_numpy(ends) for ends in self.segments_numpy())
+        p = torch.stack([link.pose.p for link in self.links], dim=1)
+        rot = quaternion_to_matrix(torch.stack([link.pose.q for link in self.links], dim=1))
         a = p + torch.einsum("nlij,lj->nli", rot, self.a)
         b = p + torch.einsum("nlij,lj->nli", rot, self.b)
         return a, b
+
+    def segments_numpy(self) -> tuple[np.ndarray, np.ndarray]:
+        """``segments`` as numpy arrays, on a CPU backend: one array from the scenes' SAPIEN link poses
+        (ManiSkill's batched ``Link.pose`` costs ~35 us a call here)."""
+        poses = [obj.entity_pose.to_transformation_matrix() for link in self.links for obj in link._objs]
+        mats = np.array(poses, dtype=np.float32).reshape(len(self.links), -1, 4, 4).transpose(1, 0, 2, 3)
+        p, rot = mats[..., :3, 3], mats[..., :3, :3]
+        return tuple(p + (rot @ ends.numpy()[:, :, None])[..., 0] for ends in (self.a, self.b))

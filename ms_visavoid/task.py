@@ -24,6 +24,7 @@ from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs import Pose
 from mani_skill.utils.structs.types import SimConfig
 
+from ms_visavoid.arrays import namespace, to_torch
 from ms_visavoid.collision import ArmCapsules, point_segment_distance, segment_segment_distance
 from ms_visavoid.render_check import CAMERA_OBS_MODES, renderer_available, require_renderer
 from ms_visavoid.robot import ARM_LINKS, KINEMATICS_URDF_PATH, START_QPOS, URDF_PATH, KinovaGen3
@@ -63,10 +64,10 @@ read these keys. The four ``reward_*`` terms sum to the reward. With ``num_obsta
 INFO_KEYS = tuple(INFO_SCHEMA)
 
 
-def huber(x: torch.Tensor, delta: float) -> torch.Tensor:
-    """Huber loss: x^2/2 for |x| <= delta, else delta * (|x| - delta/2)."""
-    ax = x.abs()
-    return torch.where(ax <= delta, 0.5 * x * x, delta * (ax - 0.5 * delta))
+def huber(x, delta: float):
+    """Huber loss: x^2/2 for |x| <= delta, else delta * (|x| - delta/2); numpy or torch."""
+    ax = abs(x)
+    return namespace(x).where(ax <= delta, 0.5 * x * x, delta * (ax - 0.5 * delta))
 
 
 @register_env(TASK_ID, max_episode_steps=250)
@@ -235,6 +236,11 @@ class Gen3ReachAvoidEnv(BaseEnv):
     SUPPORTED_OBS_MODES = ("none", "state", "state_dict", "sensor_data", "rgb", "segmentation", "rgb+segmentation",
                            "rgb+depth", "depth", "rgb+depth+segmentation")
     agent: KinovaGen3
+    numpy_on_cpu = True
+    """On the CPU backend (one scene per process) the step's small arithmetic (the agent, collisions, reward
+    terms) runs in numpy, several times faster than torch on arrays this small, from the same code as the
+    batched torch path (``ms_visavoid.arrays``). False runs the torch path on CPU, as the GPU does (the tests
+    compare the two)."""
 
     def __init__(
         self,
@@ -308,11 +314,17 @@ class Gen3ReachAvoidEnv(BaseEnv):
         pose = sapien_utils.look_at(eye=[0.9, -0.9, 1.3], target=[0.0, 0.0, 0.45])
         return CameraConfig("render_camera", pose, 512, 512, math.radians(70), 0.01, 10)
 
+    @property
+    def numpy_path(self) -> bool:
+        """Whether this step's arithmetic runs in numpy (``numpy_on_cpu`` on a CPU backend)."""
+        return self.numpy_on_cpu and not self.gpu_sim_enabled
+
     def _load_agent(self, options: dict):
         super()._load_agent(options, sapien.Pose())
         for controller in self.agent.controllers.values():
             if hasattr(controller.config, "max_decoupling"):
                 controller.config.max_decoupling = self.max_decoupling
+                controller.numpy_path = self.numpy_path
 
     def _build(self, name: str, color, body_type: str, pose, *, half_size=None, radius=None, collision: bool = True):
         """A box (``half_size``) or sphere (``radius``) actor; visuals only where a renderer exists."""
@@ -352,8 +364,8 @@ class Gen3ReachAvoidEnv(BaseEnv):
                                   collision=False)
         self._hidden_objects.append(self.target)
         self.arm = ArmCapsules(self.agent.robot, URDF_PATH, ARM_LINKS)
-        pairs = torch.tensor(SELF_COLLISION_PAIRS, device=self.device).T
-        self._self_pair_i, self._self_pair_j = pairs[0], pairs[1]
+        pairs = np.array(SELF_COLLISION_PAIRS).T
+        self._self_pairs = pairs if self.numpy_path else torch.as_tensor(pairs, device=self.device)
 
     # ------------------------------------------------------------------ episodes
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
@@ -443,36 +455,60 @@ class Gen3ReachAvoidEnv(BaseEnv):
         controller = self.agent.controller
         return controller._target_pose if getattr(controller, "_target_pose", None) is not None else self.agent.tcp_pose
 
-    def collisions(self, agent_pos: torch.Tensor) -> dict[str, torch.Tensor]:
-        a, b = self.arm.segments()
-        radii = self.arm.radii
+    def task_state(self) -> dict:
+        """What a step's evaluation reads: the tool point, the agent, the target, the obstacles, the arm's
+        capsules and the IK's success, as copies (numpy on the numpy path, else torch), batched (N, ...)."""
+        ik_success = getattr(self.agent.controller, "ik_success", None)
+        if ik_success is None:  # a joint-space control mode: no IK, never decoupled
+            ik_success = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
+        if not self.numpy_path:
+            return dict(
+                tcp_pos=self.agent.tcp_pose.p, agent_pos=self.agent_pose.p.clone(), target_pos=self._target_pos.clone(),
+                obstacle_pos=self._obstacle_pos.clone(), segments=self.arm.segments(), radii=self.arm.radii,
+                ik_success=ik_success.clone(),
+            )
+        return dict(
+            tcp_pos=self.agent.tcp._objs[0].entity_pose.p[None], agent_pos=self.agent_pose.p.numpy().copy(),
+            target_pos=self._target_pos.numpy().copy(), obstacle_pos=self._obstacle_pos.numpy().copy(),
+            segments=self.arm.segments_numpy(), radii=self.arm.radii.numpy(), ik_success=ik_success.numpy().copy(),
+        )
+
+    def collisions(self, state: dict) -> dict:
+        """The three collision kinds (N,) and the capsule segments (N, L, 2, 3) of a ``task_state``."""
+        a, b = state["segments"]
+        radii = state["radii"]
+        xp = namespace(a)
         if self.num_obstacles:
-            obs = self._obstacle_pos
+            obs = state["obstacle_pos"]
             dist = point_segment_distance(obs[:, :, None], a[:, None], b[:, None]) - radii  # (N, K, L)
             obstacle = (dist <= self.obstacle_radius).any(-1).any(-1)
-            obstacle |= (torch.linalg.norm(obs - agent_pos[:, None], dim=-1) <= self.obstacle_radius).any(-1)
+            obstacle |= (xp.linalg.norm(obs - state["agent_pos"][:, None], axis=-1) <= self.obstacle_radius).any(-1)
         else:
-            obstacle = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
-        ends = torch.cat([a[:, 1:], b[:, 1:]], dim=1)  # every link but the fixed base
-        r = radii[1:].repeat(2)
-        floor_or_wall = ((ends[..., 2] - r) <= 0).any(-1) | ((ends[..., :2].abs() + r[:, None]) >= 1.0).any(-1).any(-1)
-        i, j = self._self_pair_i, self._self_pair_j
+            obstacle = xp.zeros_like(a[:, 0, 0], dtype=bool)
+        ends = xp.concatenate([a[:, 1:], b[:, 1:]], axis=1)  # every link but the fixed base
+        r = xp.concatenate([radii[1:], radii[1:]])
+        floor_or_wall = ((ends[..., 2] - r) <= 0).any(-1) | ((abs(ends[..., :2]) + r[:, None]) >= 1.0).any(-1).any(-1)
+        i, j = self._self_pairs
         gap = segment_segment_distance(a[:, i], b[:, i], a[:, j], b[:, j]) - radii[i] - radii[j]
         self_collision = (gap <= 0).any(-1)
         return dict(collision_obstacle=obstacle, collision_workspace=floor_or_wall, collision_self=self_collision,
-                    arm_segments=torch.stack([a, b], dim=2))
+                    arm_segments=xp.stack([a, b], axis=2))
 
     def evaluate(self) -> dict[str, Any]:
-        tcp_pos = self.agent.tcp_pose.p
-        agent_pos = self.agent_pose.p
-        target_pos = self._target_pos
-        d_target = torch.linalg.norm(tcp_pos - target_pos, dim=1)
+        info = self.evaluate_state(self.task_state())
+        return to_torch(info, self.device) if self.numpy_path else info
+
+    def evaluate_state(self, state: dict) -> dict:
+        """The step info (``INFO_SCHEMA``) of a ``task_state``, in its array type."""
+        tcp_pos, agent_pos, obstacle_pos = state["tcp_pos"], state["agent_pos"], state["obstacle_pos"]
+        xp = namespace(tcp_pos)
+        d_target = xp.linalg.norm(tcp_pos - state["target_pos"], axis=1)
         if self.num_obstacles:
-            d_obstacle = torch.linalg.norm(self._obstacle_pos - tcp_pos[:, None], dim=-1).min(dim=1).values
+            d_obstacle = xp.amin(xp.linalg.norm(obstacle_pos - tcp_pos[:, None], axis=-1), axis=1)
         else:
-            d_obstacle = torch.full_like(d_target, float("inf"))
-        d_decoupling = torch.linalg.norm(agent_pos - tcp_pos, dim=1)
-        collisions = self.collisions(agent_pos)
+            d_obstacle = xp.full_like(d_target, float("inf"))
+        d_decoupling = xp.linalg.norm(agent_pos - tcp_pos, axis=1)
+        collisions = self.collisions(state)
         arm_segments = collisions.pop("arm_segments")
         fail = collisions["collision_obstacle"] | collisions["collision_workspace"] | collisions["collision_self"]
         success = (d_target <= self.success_distance) & ~fail
@@ -480,22 +516,22 @@ class Gen3ReachAvoidEnv(BaseEnv):
             success=success,
             fail=fail,
             **collisions,
-            target_pos=target_pos.clone(),
-            obstacle_pos=self._obstacle_pos[:, 0].clone() if self.num_obstacles else torch.zeros_like(tcp_pos),
+            target_pos=state["target_pos"],
+            obstacle_pos=obstacle_pos[:, 0] if self.num_obstacles else xp.zeros_like(tcp_pos),
             tcp_pos=tcp_pos,
-            agent_pos=agent_pos.clone(),
+            agent_pos=agent_pos,
             d_target=d_target,
             d_obstacle=d_obstacle,
             d_decoupling=d_decoupling,
             arm_segments=arm_segments,
-            ik_success=getattr(self.agent.controller, "ik_success", torch.ones_like(success)).clone(),
+            ik_success=state["ik_success"],
         )
         if self.num_obstacles > 1:
-            info["obstacles_pos"] = self._obstacle_pos.clone()
+            info["obstacles_pos"] = obstacle_pos
         info.update(self.reward_terms(info))
         return info
 
-    def reward_terms(self, info: dict) -> dict[str, torch.Tensor]:
+    def reward_terms(self, info: dict) -> dict:
         """The reward's signed terms; their sum is the reward at every step.
 
         Shaping: -c_target*Huber(d_target) - c_obstacle*(d_ref/(d_obstacle+d_ref))^p - c_decoupling*d_decoupling
@@ -503,16 +539,17 @@ class Gen3ReachAvoidEnv(BaseEnv):
         0 and ``reward_outcome`` is +20; on a collision ``reward_outcome`` is -15, added to the shaping.
         """
         success, fail = info["success"], info["fail"]
+        xp = namespace(success)
         r_target = -self.c_target * huber(info["d_target"], self.huber_delta)
         r_obstacle = -self.c_obstacle * (self.d_ref / (info["d_obstacle"] + self.d_ref)) ** self.obstacle_power
         d_dec = info["d_decoupling"]
-        r_decoupling = -self.c_decoupling * torch.where(d_dec < self.decoupling_deadband, torch.zeros_like(d_dec), d_dec)
-        zero = torch.zeros_like(r_target)
-        outcome = torch.where(success, zero + self.success_reward, torch.where(fail, zero + self.collision_reward, zero))
+        r_decoupling = -self.c_decoupling * xp.where(d_dec < self.decoupling_deadband, xp.zeros_like(d_dec), d_dec)
+        zero = xp.zeros_like(r_target)
+        outcome = xp.where(success, zero + self.success_reward, xp.where(fail, zero + self.collision_reward, zero))
         return dict(
-            reward_target=torch.where(success, zero, r_target),
-            reward_obstacle=torch.where(success, zero, r_obstacle),
-            reward_decoupling=torch.where(success, zero, r_decoupling),
+            reward_target=xp.where(success, zero, r_target),
+            reward_obstacle=xp.where(success, zero, r_obstacle),
+            reward_decoupling=xp.where(success, zero, r_decoupling),
             reward_outcome=outcome,
         )
 

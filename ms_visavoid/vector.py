@@ -33,6 +33,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from ms_visavoid.arrays import to_numpy, to_torch
 from ms_visavoid.task import INFO_KEYS
 from ms_visavoid.wrappers import single_observation_space
 
@@ -79,24 +80,6 @@ def _cat(parts):
 
 def _clone(obs):
     return {k: v.clone() for k, v in obs.items()} if isinstance(obs, dict) else obs.clone()
-
-
-def _to_numpy(tree):
-    # Tensors must not cross the pipe as tensors: torch pickles them as shared-memory handles, which
-    # costs milliseconds per message on this path.
-    if isinstance(tree, dict):
-        return {k: _to_numpy(v) for k, v in tree.items()}
-    if isinstance(tree, (tuple, list)):
-        return type(tree)(_to_numpy(v) for v in tree)
-    return tree.cpu().numpy() if isinstance(tree, torch.Tensor) else tree
-
-
-def _to_torch(tree, device):
-    if isinstance(tree, dict):
-        return {k: _to_torch(v, device) for k, v in tree.items()}
-    if isinstance(tree, (tuple, list)):
-        return type(tree)(_to_torch(v, device) for v in tree)
-    return torch.from_numpy(tree).to(device) if isinstance(tree, np.ndarray) else tree
 
 
 class EnvGroup:
@@ -208,7 +191,9 @@ def _worker(conn, model: str, n: int, task_kwargs: dict | None, threads: int):
                 group.close()
                 conn.send(("ok", None))
                 return
-            conn.send(("ok", _to_numpy(out)))
+            # Tensors must not cross the pipe as tensors: torch pickles them as shared-memory handles, which
+            # costs milliseconds per message on this path.
+            conn.send(("ok", to_numpy(out)))
         except Exception as e:
             conn.send(("error", f"{type(e).__name__}: {e}"))
 
@@ -290,7 +275,7 @@ class VisAvoidVecEnv(gym.vector.VectorEnv):
         for conn, _, count in self.workers:
             conn.send(("reset", (seeds[start : start + count], self.num_envs)))
             start += count
-        parts = [_to_torch(self._receive(conn), self.device) for conn, _, _ in self.workers]
+        parts = [to_torch(self._receive(conn), self.device) for conn, _, _ in self.workers]
         obs = _cat([p[0] for p in parts])
         return obs, {k: torch.cat([p[1][k] for p in parts]) for k in parts[0][1]}
 
@@ -306,7 +291,7 @@ class VisAvoidVecEnv(gym.vector.VectorEnv):
         for conn, _, count in self.workers:
             conn.send(("step", action[start : start + count]))
             start += count
-        parts = [_to_torch(self._receive(conn), self.device) for conn, _, _ in self.workers]
+        parts = [to_torch(self._receive(conn), self.device) for conn, _, _ in self.workers]
         obs = _cat([p[0] for p in parts])
         reward, terminated, truncated = (torch.cat([p[k] for p in parts]) for k in (1, 2, 3))
         info = {
