@@ -19,6 +19,13 @@ def namespace(*arrays):
     return torch if any(isinstance(a, torch.Tensor) for a in arrays) else np
 
 
+def like(data, array):
+    """``data`` as an array of ``array``'s module, dtype (and device)."""
+    if isinstance(array, torch.Tensor):
+        return torch.as_tensor(data, dtype=array.dtype, device=array.device)
+    return np.asarray(data, dtype=array.dtype)
+
+
 def to_numpy(tree):
     """Tensors (in dicts, tuples, lists) as numpy arrays; anything else as it is."""
     if isinstance(tree, dict):

@@ -30,13 +30,13 @@ from mani_skill.agents.base_agent import BaseAgent, Keyframe
 from mani_skill.agents.controllers import PDJointPosControllerConfig
 from mani_skill.agents.controllers.pd_ee_pose import PDEEPoseController, PDEEPoseControllerConfig
 from mani_skill.agents.registration import register_agent
-from mani_skill.utils import common
 from mani_skill.utils.geometry.rotation_conversions import (
     matrix_to_quaternion,
     quaternion_to_axis_angle,
     quaternion_to_matrix,
 )
 from mani_skill.utils.structs import Pose
+from ms_visavoid.arrays import like, namespace, to_numpy, to_torch
 
 ASSET_DIR = Path(__file__).resolve().parent / "assets" / "kinova_gen3"
 if not ASSET_DIR.exists():  # a source checkout used without installing
@@ -116,25 +116,26 @@ def dls_ik(
     return q, (pos_err < pos_tol) & ((rot_err < rot_tol) | position_only)
 
 
-def quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Hamilton product of wxyz quaternions, batched."""
-    aw, ax, ay, az = a.unbind(-1)
-    bw, bx, by, bz = b.unbind(-1)
-    return torch.stack([
+def quat_mul(a, b):
+    """Hamilton product of wxyz quaternions, batched; numpy or torch."""
+    aw, ax, ay, az = (a[..., k] for k in range(4))
+    bw, bx, by, bz = (b[..., k] for k in range(4))
+    return namespace(a, b).stack([
         aw * bw - ax * bx - ay * by - az * bz,
         aw * bx + ax * bw + ay * bz - az * by,
         aw * by - ax * bz + ay * bw + az * bx,
         aw * bz + ax * by - ay * bx + az * bw,
-    ], -1)  # fmt: skip
+    ], axis=-1)  # fmt: skip
 
 
-def quat_from_euler_xyz(e: torch.Tensor) -> torch.Tensor:
-    """wxyz quaternion of R = Rx(e0) Ry(e1) Rz(e2), as ManiSkill's ``euler_angles_to_matrix(e, "XYZ")``."""
-    c, s = torch.cos(e / 2), torch.sin(e / 2)
-    zero = torch.zeros_like(c[:, 0])
-    qx = torch.stack([c[:, 0], s[:, 0], zero, zero], -1)
-    qy = torch.stack([c[:, 1], zero, s[:, 1], zero], -1)
-    qz = torch.stack([c[:, 2], zero, zero, s[:, 2]], -1)
+def quat_from_euler_xyz(e):
+    """wxyz quaternion of R = Rx(e0) Ry(e1) Rz(e2), as ManiSkill's ``euler_angles_to_matrix(e, "XYZ")``; numpy or torch."""
+    xp = namespace(e)
+    c, s = xp.cos(e / 2), xp.sin(e / 2)
+    zero = xp.zeros_like(c[:, 0])
+    qx = xp.stack([c[:, 0], s[:, 0], zero, zero], axis=-1)
+    qy = xp.stack([c[:, 1], zero, s[:, 1], zero], axis=-1)
+    qz = xp.stack([c[:, 2], zero, zero, s[:, 2]], axis=-1)
     return quat_mul(quat_mul(qx, qy), qz)
 
 
@@ -144,9 +145,15 @@ class AgentPoseController(PDEEPoseController):
     Action (normalized to [-1, 1]): ``(dx, dy, dz, droll, dpitch, dyaw)``; translation scaled to
     ``pos_upper`` metres, each rotation component to ``rot_upper`` radians (XYZ Euler angles in the
     root frame). With ``use_target=True`` the controller's target pose is the agent.
+
+    Poses inside ``set_action`` are raw (N, 7) arrays (position, quaternion wxyz in the base frame):
+    torch tensors, or numpy arrays where ``numpy_path`` is set (the task sets it on a CPU backend, where
+    the same arithmetic in numpy is several times faster on one scene).
     """
 
     config: AgentPoseControllerConfig
+    numpy_path = False
+    """Run ``set_action`` in numpy (one CPU scene; the task's ``numpy_on_cpu``)."""
 
     def _initialize_joints(self):
         super()._initialize_joints()
@@ -159,81 +166,106 @@ class AgentPoseController(PDEEPoseController):
         self.ik_success[self.scene._reset_mask] = True
 
     @property
+    def moves_in_base_frame(self) -> bool:
+        """The task's action: deltas of position and XYZ Euler rotation, both in the base frame."""
+        return self.config.frame == "root_translation:root_aligned_body_rotation" and self.config.use_delta
+
+    @property
     def ee_pose_at_base(self) -> Pose:
         if self.scene.gpu_sim_enabled:
             return super().ee_pose_at_base
-        # CPU: SAPIEN's own pose algebra; ManiSkill's batched Pose inverse and product cost ~0.5 ms here.
+        return Pose.create(torch.from_numpy(self.ee_raw_pose_at_base()).to(self.device))
+
+    def ee_raw_pose_at_base(self) -> np.ndarray:
+        """The tool pose in the base frame (N, 7) on a CPU backend, by SAPIEN's own pose algebra (ManiSkill's
+        batched Pose inverse and product cost ~0.5 ms here)."""
         pairs = zip(self.root_link._objs, self.ee_link._objs, strict=True)
         poses = [root.entity_pose.inv() * ee.entity_pose for root, ee in pairs]
-        raw = torch.from_numpy(np.array([np.concatenate([p.p, p.q]) for p in poses], dtype=np.float32))
-        return Pose.create(raw.to(self.device))
-
-    def compute_target_pose(self, prev_ee_pose_at_base: Pose, action: torch.Tensor) -> Pose:
-        if self.config.frame != "root_translation:root_aligned_body_rotation" or not self.config.use_delta:
-            return super().compute_target_pose(prev_ee_pose_at_base, action)
-        q = quat_mul(quat_from_euler_xyz(action[:, 3:6]), prev_ee_pose_at_base.q)
-        return Pose.create_from_pq(prev_ee_pose_at_base.p + action[:, :3], q / torch.linalg.norm(q, dim=1, keepdim=True))
+        return np.array([np.concatenate([p.p, p.q]) for p in poses], dtype=np.float32)
 
     def _clip_and_scale_action(self, action):
-        action = torch.clamp(action, -1.0, 1.0)
-        return torch.hstack([action[:, :3] * self.config.pos_upper, action[:, 3:] * self.config.rot_upper])
+        scale = [self.config.pos_upper] * 3 + [self.config.rot_upper] * 3
+        return action.clip(-1.0, 1.0) * like(scale, action)
 
-    def limit_agent(self, agent: Pose) -> Pose:
-        """Clamp the agent to the workspace box and to ``max_decoupling`` metres from the tool point."""
-        low = torch.as_tensor(self.config.agent_low, device=self.device, dtype=agent.p.dtype)
-        high = torch.as_tensor(self.config.agent_high, device=self.device, dtype=agent.p.dtype)
-        p = torch.clamp(agent.p, low, high)
-        tcp = self.ee_pose_at_base.p
-        offset = p - tcp
-        dist = torch.linalg.norm(offset, dim=1, keepdim=True)
-        scale = torch.clamp(self.config.max_decoupling / dist.clamp_min(1e-9), max=1.0)
-        return Pose.create_from_pq(tcp + offset * scale, agent.q)
+    def move_agent(self, previous, action):
+        """The agent (N, 7) after ``action`` (scaled) from the ``previous`` agent (N, 7)."""
+        if not self.moves_in_base_frame:
+            return super().compute_target_pose(Pose.create(previous), action).raw_pose
+        xp = namespace(previous)
+        q = quat_mul(quat_from_euler_xyz(action[:, 3:6]), previous[:, 3:])
+        return xp.concatenate([previous[:, :3] + action[:, :3], q / xp.linalg.norm(q, axis=1, keepdims=True)], axis=1)
 
-    def solve_ik(self, target: Pose) -> tuple[torch.Tensor, torch.Tensor]:
-        """Joint targets for ``target`` (base frame) and a success mask; failures keep the current qpos.
+    def limit_agent(self, agent, tcp):
+        """Clamp the agent (N, 7) to the workspace box and to ``max_decoupling`` metres from the tool point ``tcp``."""
+        xp = namespace(agent)
+        p = agent[:, :3].clip(like(self.config.agent_low, agent), like(self.config.agent_high, agent))
+        offset = p - tcp[:, :3]
+        dist = xp.linalg.norm(offset, axis=1, keepdims=True)
+        scale = (self.config.max_decoupling / dist.clip(1e-9, None)).clip(None, 1.0)
+        return xp.concatenate([tcp[:, :3] + offset * scale, agent[:, 3:]], axis=1)
+
+    def solve_ik(self, target, qpos_all):
+        """Joint targets for ``target`` (N, 7, base frame) from the articulation's ``qpos_all``, and a success
+        mask; failures keep the current qpos. numpy or torch, as ``target``.
 
         A solution is a failure too when it leaves the joint limits or lies more than
         ``max_joint_step`` from the current configuration."""
-        q0 = self.articulation.get_qpos()
-        if self.kinematics.use_gpu_ik:
-            q0 = q0[:, self.kinematics.active_ancestor_joint_idxs]
-            q, ok = dls_ik(self.kinematics.pk_chain, target, q0, self._qlow, self._qhigh)
-            return q, ok & ((q - q0).abs().amax(dim=1) <= self.config.max_joint_step)
         kin = self.kinematics
-        q0 = q0[:, kin.pmodel_active_joint_indices].cpu().numpy()
-        qpos = self.qpos.clone()
-        success = torch.zeros(len(q0), dtype=torch.bool, device=self.device)
+        if kin.use_gpu_ik:
+            q0 = qpos_all[:, kin.active_ancestor_joint_idxs]
+            q, ok = dls_ik(kin.pk_chain, Pose.create(target), q0, self._qlow, self._qhigh)
+            return q, ok & ((q - q0).abs().amax(dim=1) <= self.config.max_joint_step)
+        if isinstance(target, torch.Tensor):  # the torch path on a CPU backend: pinocchio takes numpy
+            return to_torch(self.solve_ik(*to_numpy((target, qpos_all))), self.device)
+        q0 = qpos_all[:, kin.pmodel_active_joint_indices.cpu().numpy()]
+        qpos = qpos_all[:, self.active_joint_indices.cpu().numpy()].copy()
+        success = np.zeros(len(q0), dtype=bool)
         low, high = self._qlow.cpu().numpy(), self._qhigh.cpu().numpy()
+        controlled = kin.pmodel_controlled_joint_indices.cpu().numpy()
         for i in range(len(q0)):
             result, ok, _ = kin.pmodel.compute_inverse_kinematics(
                 kin.end_link_idx,
-                target[i].sp,
+                sapien.Pose(target[i, :3], target[i, 3:]),
                 initial_qpos=q0[i],
-                active_qmask=kin.qmask,
+                active_qmask=kin.qmask.cpu().numpy(),
                 eps=self.config.ik_eps,
                 max_iterations=self.config.ik_iterations,
                 dt=self.config.ik_step,
             )
-            q = result[kin.pmodel_controlled_joint_indices.cpu().numpy()]
-            near = np.abs(q - qpos[i].cpu().numpy()).max() <= self.config.max_joint_step
+            q = result[controlled]
+            near = np.abs(q - qpos[i]).max() <= self.config.max_joint_step
             if ok and near and np.all(q >= low) and np.all(q <= high):
-                qpos[i] = common.to_tensor(q, device=self.device)
+                qpos[i] = q
                 success[i] = True
         return qpos, success
 
     def set_action(self, action):
-        action = self._preprocess_action(action)
-        self._step = 0
-        self._start_qpos = self.qpos
-        previous = self._target_pose if self.config.use_target else self.ee_pose_at_base
-        agent = self.compute_target_pose(previous, action)
+        numpy = self.numpy_path and self.moves_in_base_frame
+        action = self._preprocess_action(action.cpu().numpy() if numpy else action)
+        if numpy:
+            qpos_all, tcp = self.articulation._objs[0].qpos[None], self.ee_raw_pose_at_base()
+            previous_agent = self._target_pose.raw_pose.numpy() if self.config.use_target else tcp
+            previous_qpos = self._target_qpos.numpy()
+        else:
+            qpos_all, tcp = self.articulation.get_qpos(), self.ee_pose_at_base.raw_pose
+            previous_agent = self._target_pose.raw_pose if self.config.use_target else tcp
+            previous_qpos = self._target_qpos
+        agent = self.move_agent(previous_agent, action)
         if self.config.use_target:
-            agent = self.limit_agent(agent)
-        self._target_pose = agent
-        qpos, self.ik_success = self.solve_ik(agent)
+            agent = self.limit_agent(agent, tcp)
+        qpos, ik_success = self.solve_ik(agent, qpos_all)
         # Decoupling: where the IK fails the arm holds its last valid joint target.
-        self._target_qpos = torch.where(self.ik_success[:, None], qpos, self._target_qpos)
-        self.set_drive_targets(self._target_qpos)
+        target_qpos = namespace(agent).where(ik_success[:, None], qpos, previous_qpos)
+        self._target_pose = Pose.create(to_torch(agent, self.device))
+        self.ik_success, self._target_qpos = to_torch((ik_success, target_qpos), self.device)
+        self.set_drive_targets(target_qpos)
+
+    def set_drive_targets(self, targets):
+        if isinstance(targets, np.ndarray):  # one CPU scene: SAPIEN's joints directly, no tensor per joint
+            for joint, target in zip(self.joints, targets[0], strict=True):
+                joint._objs[0].set_drive_target(float(target))
+        else:
+            super().set_drive_targets(targets)
 
 
 @dataclass

@@ -3,7 +3,8 @@
 The reference (``tests/data/reference_rollout.npz``, made by ``scripts/record_reference_rollout.py``)
 holds successes, every kind of collision, a timeout, decoupling and resets, in the state, scalar and
 visual (64x64 segmentation camera) configurations. Speed work must leave all of it equal, to float
-tolerance; the images exactly.
+tolerance; the images exactly. The CPU backend's numpy path and the batched torch path (the GPU's,
+run on CPU) are both checked.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from ms_visavoid.task import Gen3ReachAvoidEnv
 from scripts.record_reference_rollout import CONFIGS, EPISODES, REFERENCE_PATH, is_trajectory_key, make_env, replay
 
 FLOAT_TOLERANCE = dict(rtol=1e-5, atol=1e-5)
@@ -47,10 +49,14 @@ def test_reference_covers_every_outcome(reference):
     assert len(reference["reset_info/target_pos"]) == len(EPISODES) > 1
 
 
-@pytest.mark.parametrize("config", list(CONFIGS))
-def test_rollout_equals_reference(config, reference):
+@pytest.mark.parametrize("config,numpy_on_cpu", [(config, True) for config in CONFIGS] + [("scalar", False)])
+def test_rollout_equals_reference(config, numpy_on_cpu, reference, monkeypatch):
+    """The numpy path of the CPU backend in every configuration, and the batched torch path (the GPU's) on CPU."""
+    monkeypatch.setattr(Gen3ReachAvoidEnv, "numpy_on_cpu", numpy_on_cpu)
     env = make_env(config)
     try:
+        assert env.unwrapped.numpy_path == numpy_on_cpu
+        assert env.unwrapped.agent.controller.numpy_path == numpy_on_cpu
         played = replay(env, reference_actions(reference))
     finally:
         env.close()
