@@ -5,7 +5,7 @@ once against ``xp``, the array module of its inputs: torch for the batched GPU p
 CPU backend's single scene, where a torch operation on a (1, 3) tensor costs several microseconds
 and the same numpy operation a fraction of that. Only what both modules spell the same way is used:
 operators, ``abs``, ``x.sum(axis)``, ``x.clip(low, high)``, ``x[..., None]`` and ``xp.where``,
-``xp.stack``, ``xp.concatenate``, ``xp.linalg.norm`` with ``axis=`` / ``keepdims=``.
+``xp.stack``, ``xp.concatenate``, ``xp.sqrt`` with ``axis=`` / ``keepdims=``; ``norm`` below.
 """
 
 from __future__ import annotations
@@ -17,6 +17,11 @@ import torch
 def namespace(*arrays):
     """The array module of ``arrays``: ``torch`` if any is a tensor, else ``numpy``."""
     return torch if any(isinstance(a, torch.Tensor) for a in arrays) else np
+
+
+def norm(x, axis: int = -1, keepdims: bool = False):
+    """Euclidean norm along ``axis``; numpy or torch (``np.linalg.norm`` costs ~10 us a call on a (1, 3) array)."""
+    return namespace(x).sqrt((x * x).sum(axis, keepdims=keepdims))
 
 
 def like(data, array):

@@ -17,7 +17,7 @@ from transforms3d.euler import euler2mat
 
 from mani_skill.utils.geometry.rotation_conversions import quaternion_to_matrix
 from mani_skill.utils.structs import Articulation
-from ms_visavoid.arrays import namespace
+from ms_visavoid.arrays import namespace, norm
 
 
 def read_capsules(urdf_path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
@@ -39,11 +39,10 @@ def read_capsules(urdf_path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarr
 
 def point_segment_distance(p, a, b):
     """Distance from points ``p`` to segments ``ab``; all (..., 3), broadcast; numpy or torch."""
-    xp = namespace(p, a, b)
     ab = b - a
     t = ((p - a) * ab).sum(-1) / (ab * ab).sum(-1).clip(1e-12, None)
     closest = a + t.clip(0, 1)[..., None] * ab
-    return xp.linalg.norm(p - closest, axis=-1)
+    return norm(p - closest)
 
 
 def segment_segment_distance(a1, b1, a2, b2):
@@ -63,7 +62,7 @@ def segment_segment_distance(a1, b1, a2, b2):
     s = xp.where(t != t_clamped, ((b * t_clamped - c) / a).clip(0, 1), s)
     p1 = a1 + s[..., None] * d1
     p2 = a2 + t_clamped[..., None] * d2
-    return xp.linalg.norm(p1 - p2, axis=-1)
+    return norm(p1 - p2)
 
 
 class ArmCapsules:

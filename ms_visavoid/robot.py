@@ -36,7 +36,7 @@ from mani_skill.utils.geometry.rotation_conversions import (
     quaternion_to_matrix,
 )
 from mani_skill.utils.structs import Pose
-from ms_visavoid.arrays import like, namespace, to_numpy, to_torch
+from ms_visavoid.arrays import like, namespace, norm, to_numpy, to_torch
 
 ASSET_DIR = Path(__file__).resolve().parent / "assets" / "kinova_gen3"
 if not ASSET_DIR.exists():  # a source checkout used without installing
@@ -132,11 +132,10 @@ def quat_from_euler_xyz(e):
     """wxyz quaternion of R = Rx(e0) Ry(e1) Rz(e2), as ManiSkill's ``euler_angles_to_matrix(e, "XYZ")``; numpy or torch."""
     xp = namespace(e)
     c, s = xp.cos(e / 2), xp.sin(e / 2)
-    zero = xp.zeros_like(c[:, 0])
-    qx = xp.stack([c[:, 0], s[:, 0], zero, zero], axis=-1)
-    qy = xp.stack([c[:, 1], zero, s[:, 1], zero], axis=-1)
-    qz = xp.stack([c[:, 2], zero, zero, s[:, 2]], axis=-1)
-    return quat_mul(quat_mul(qx, qy), qz)
+    # qx * qy * qz expanded: the zero terms of the three axis quaternions drop out exactly.
+    w, x, y, z = c[:, 0] * c[:, 1], s[:, 0] * c[:, 1], c[:, 0] * s[:, 1], s[:, 0] * s[:, 1]  # qx * qy
+    return xp.stack([w * c[:, 2] - z * s[:, 2], x * c[:, 2] + y * s[:, 2], y * c[:, 2] - x * s[:, 2],
+                     w * s[:, 2] + z * c[:, 2]], axis=-1)
 
 
 class AgentPoseController(PDEEPoseController):
@@ -160,6 +159,12 @@ class AgentPoseController(PDEEPoseController):
         limits = self.articulation.get_qlimits()[0, self.active_joint_indices].to(self.device)
         self._qlow, self._qhigh = limits[:, 0], limits[:, 1]
         self.ik_success = torch.ones(self.scene.num_envs, dtype=torch.bool, device=self.device)
+        if not self.kinematics.use_gpu_ik:  # pinocchio's index arrays and limits, converted once
+            kin = self.kinematics
+            self._pinocchio = {name: index.cpu().numpy() for name, index in dict(
+                model_joints=kin.pmodel_active_joint_indices, arm_joints=self.active_joint_indices,
+                controlled=kin.pmodel_controlled_joint_indices, qmask=kin.qmask, low=self._qlow, high=self._qhigh,
+            ).items()}
 
     def reset(self):
         super().reset()
@@ -193,14 +198,14 @@ class AgentPoseController(PDEEPoseController):
             return super().compute_target_pose(Pose.create(previous), action).raw_pose
         xp = namespace(previous)
         q = quat_mul(quat_from_euler_xyz(action[:, 3:6]), previous[:, 3:])
-        return xp.concatenate([previous[:, :3] + action[:, :3], q / xp.linalg.norm(q, axis=1, keepdims=True)], axis=1)
+        return xp.concatenate([previous[:, :3] + action[:, :3], q / norm(q, axis=1, keepdims=True)], axis=1)
 
     def limit_agent(self, agent, tcp):
         """Clamp the agent (N, 7) to the workspace box and to ``max_decoupling`` metres from the tool point ``tcp``."""
         xp = namespace(agent)
         p = agent[:, :3].clip(like(self.config.agent_low, agent), like(self.config.agent_high, agent))
         offset = p - tcp[:, :3]
-        dist = xp.linalg.norm(offset, axis=1, keepdims=True)
+        dist = norm(offset, axis=1, keepdims=True)
         scale = (self.config.max_decoupling / dist.clip(1e-9, None)).clip(None, 1.0)
         return xp.concatenate([tcp[:, :3] + offset * scale, agent[:, 3:]], axis=1)
 
@@ -217,24 +222,23 @@ class AgentPoseController(PDEEPoseController):
             return q, ok & ((q - q0).abs().amax(dim=1) <= self.config.max_joint_step)
         if isinstance(target, torch.Tensor):  # the torch path on a CPU backend: pinocchio takes numpy
             return to_torch(self.solve_ik(*to_numpy((target, qpos_all))), self.device)
-        q0 = qpos_all[:, kin.pmodel_active_joint_indices.cpu().numpy()]
-        qpos = qpos_all[:, self.active_joint_indices.cpu().numpy()].copy()
+        pin = self._pinocchio
+        q0 = qpos_all[:, pin["model_joints"]]
+        qpos = qpos_all[:, pin["arm_joints"]].copy()
         success = np.zeros(len(q0), dtype=bool)
-        low, high = self._qlow.cpu().numpy(), self._qhigh.cpu().numpy()
-        controlled = kin.pmodel_controlled_joint_indices.cpu().numpy()
         for i in range(len(q0)):
             result, ok, _ = kin.pmodel.compute_inverse_kinematics(
                 kin.end_link_idx,
                 sapien.Pose(target[i, :3], target[i, 3:]),
                 initial_qpos=q0[i],
-                active_qmask=kin.qmask.cpu().numpy(),
+                active_qmask=pin["qmask"],
                 eps=self.config.ik_eps,
                 max_iterations=self.config.ik_iterations,
                 dt=self.config.ik_step,
             )
-            q = result[controlled]
+            q = result[pin["controlled"]]
             near = np.abs(q - qpos[i]).max() <= self.config.max_joint_step
-            if ok and near and np.all(q >= low) and np.all(q <= high):
+            if ok and near and np.all(q >= pin["low"]) and np.all(q <= pin["high"]):
                 qpos[i] = q
                 success[i] = True
         return qpos, success

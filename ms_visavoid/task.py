@@ -24,7 +24,7 @@ from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs import Pose
 from mani_skill.utils.structs.types import SimConfig
 
-from ms_visavoid.arrays import namespace, to_torch
+from ms_visavoid.arrays import namespace, norm, to_torch
 from ms_visavoid.collision import ArmCapsules, point_segment_distance, segment_segment_distance
 from ms_visavoid.render_check import CAMERA_OBS_MODES, renderer_available, require_renderer
 from ms_visavoid.robot import ARM_LINKS, KINEMATICS_URDF_PATH, START_QPOS, URDF_PATH, KinovaGen3
@@ -482,7 +482,7 @@ class Gen3ReachAvoidEnv(BaseEnv):
             obs = state["obstacle_pos"]
             dist = point_segment_distance(obs[:, :, None], a[:, None], b[:, None]) - radii  # (N, K, L)
             obstacle = (dist <= self.obstacle_radius).any(-1).any(-1)
-            obstacle |= (xp.linalg.norm(obs - state["agent_pos"][:, None], axis=-1) <= self.obstacle_radius).any(-1)
+            obstacle |= (norm(obs - state["agent_pos"][:, None]) <= self.obstacle_radius).any(-1)
         else:
             obstacle = xp.zeros_like(a[:, 0, 0], dtype=bool)
         ends = xp.concatenate([a[:, 1:], b[:, 1:]], axis=1)  # every link but the fixed base
@@ -502,12 +502,12 @@ class Gen3ReachAvoidEnv(BaseEnv):
         """The step info (``INFO_SCHEMA``) of a ``task_state``, in its array type."""
         tcp_pos, agent_pos, obstacle_pos = state["tcp_pos"], state["agent_pos"], state["obstacle_pos"]
         xp = namespace(tcp_pos)
-        d_target = xp.linalg.norm(tcp_pos - state["target_pos"], axis=1)
+        d_target = norm(tcp_pos - state["target_pos"])
         if self.num_obstacles:
-            d_obstacle = xp.amin(xp.linalg.norm(obstacle_pos - tcp_pos[:, None], axis=-1), axis=1)
+            d_obstacle = xp.amin(norm(obstacle_pos - tcp_pos[:, None]), axis=1)
         else:
             d_obstacle = xp.full_like(d_target, float("inf"))
-        d_decoupling = xp.linalg.norm(agent_pos - tcp_pos, axis=1)
+        d_decoupling = norm(agent_pos - tcp_pos)
         collisions = self.collisions(state)
         arm_segments = collisions.pop("arm_segments")
         fail = collisions["collision_obstacle"] | collisions["collision_workspace"] | collisions["collision_self"]
