@@ -1,26 +1,29 @@
-"""Environment throughput on this machine: steps/s with random actions, and where a step's time goes.
+"""Environment throughput on this machine: steps/s with random actions, where a step's time goes, the render floor.
 
-    python eval/bench_env.py [--steps 1000] [--json eval/results/bench_env.json]
+    python eval/bench_env.py [--steps 1000] [--json eval/results/bench_env.json] [--parts-only]
 
 Measures, in one run (so the ratios are comparable on a shared, noisy machine):
 - Gen3ReachAvoid-v1 in one process, obs_mode "state" and the 64x64 "segmentation" camera;
-- the same through ``VisAvoidVecEnv`` with 2 worker processes (1 and 2 environments per worker);
+- the same through ``VisAvoidVecEnv`` with 2 worker processes (1, 2 and 4 environments per worker, the
+  visual and the scalar model), and the resident memory of one worker;
 - ManiSkill's PushCube-v1 at the same settings (pd_ee_delta_pose, 64x64 camera) as a reference;
-- a profile of the one-process camera step split into render / physics / controller / task.
-Episode resets are inside the timed loop: they are part of what a training run pays.
+- where the one-process step's time goes, in ms (render, physics, controller, task evaluation,
+  observation, resets, other), timed around ManiSkill's and the task's methods (no profiler overhead);
+- the render floor: a bare SAPIEN scene of the same primitives with one 64x64 camera, frames/s.
+Episode resets are inside the timed loops: they are part of what a training run pays.
+``--parts-only`` runs only the breakdown and the floor (to compare two versions of the code in one sitting).
 """
 
 from __future__ import annotations
 
 import argparse
-import cProfile
 import json
 import multiprocessing as mp
 import os
 import platform
-import pstats
 import sys
 import time
+from collections import defaultdict
 from pathlib import Path
 
 import gymnasium as gym
@@ -99,52 +102,154 @@ class _PushCubeNumpy(gym.Wrapper):
         super().__init__(CPUGymWrapper(_push_cube_worker(seed)))
 
 
-def profile_step(steps: int) -> dict[str, float]:
-    """Milliseconds per step of the one-process camera step, by component (cProfile cumulative times)."""
+class PartTimer:
+    """Wall time spent in named methods of one environment, each part's own time: a timed call nested in
+    another is subtracted from it, and everything inside a reset counts as the reset."""
+
+    def __init__(self):
+        self.seconds: dict[str, float] = defaultdict(float)
+        self._open: list[list] = []  # [part, seconds of timed calls nested in it]
+
+    def wrap(self, owner, method: str, part: str) -> None:
+        """Time ``owner.method`` (an instance attribute shadowing the class's) as ``part``."""
+        original = getattr(owner, method)
+
+        def timed(*args, **kwargs):
+            if any(p == "resets" for p, _ in self._open):
+                return original(*args, **kwargs)
+            self._open.append([part, 0.0])
+            start = time.perf_counter()
+            try:
+                return original(*args, **kwargs)
+            finally:
+                elapsed = time.perf_counter() - start
+                _, nested = self._open.pop()
+                self.seconds[part] += elapsed - nested
+                if self._open:
+                    self._open[-1][1] += elapsed
+
+        setattr(owner, method, timed)
+
+
+def step_parts(steps: int) -> dict[str, float]:
+    """Milliseconds per one-process camera step, by part, and the steps/s of that same (timed) loop."""
     env = VisAvoidObservation(gym.make("Gen3ReachAvoid-v1", obs_mode="segmentation"), "visual")
-    profiler = cProfile.Profile()
-    profiler.enable()
-    run_single(env, steps)
-    profiler.disable()
-    stats = pstats.Stats(profiler).stats
+    base, timer = env.unwrapped, PartTimer()
+    parts = [
+        (env, "reset", "resets"),
+        (base, "_get_obs_sensor_data", "render (update_render, take_picture, get_picture)"),
+        (base.scene, "step", "physics (5 PhysX sub-steps)"),
+        (base.agent, "set_action", "controller (agent pose, IK, drive targets)"),
+        (base, "evaluate", "task evaluation (collisions, reward terms)"),
+        (base, "get_obs", "observation (state, sensor params, the wrapper)"),
+        (env, "observation", "observation (state, sensor params, the wrapper)"),
+    ]
+    for owner, method, part in parts:
+        timer.wrap(owner, method, part)
+    start = time.perf_counter()
+    rate = run_single(env, steps)
+    total = time.perf_counter() - start
     env.close()
+    # run_single's 20 warm-up steps are timed too: the shares are over everything the timer saw.
+    ms = {part: 1000 * timer.seconds[part] / (steps + 20) for _, _, part in parts}
+    ms["other (wrappers, ManiSkill's step, the loop)"] = 1000 * total / (steps + 20) - sum(ms.values())
+    ms["total"] = 1000 * total / (steps + 20)
+    return ms | {"steps/s (this loop, timers on)": rate}
 
-    def cum(suffix: str, name: str) -> float:
-        return sum(v[3] for (file, _, func), v in stats.items() if file.endswith(suffix) and func == name)
 
-    total = cum("ms_visavoid/task.py", "step")
-    parts = {
-        "render (take_picture + get_picture)": cum("render_camera.py", "take_picture")
-        + cum("render_camera.py", "get_picture"),
-        "physics (scene.step)": cum("mani_skill/envs/scene.py", "step"),
-        "controller (agent pose + IK)": cum("ms_visavoid/robot.py", "set_action"),
-        "task (evaluate: collisions, reward terms)": cum("ms_visavoid/task.py", "evaluate"),
-    }
-    parts["other (observation assembly, wrappers, resets)"] = total - sum(parts.values())
-    return {k: 1000 * v / steps for k, v in parts.items()} | {"total (profiled)": 1000 * total / steps}
+def render_floor(frames: int, size: int = 64) -> float:
+    """Frames/s of SAPIEN alone: the task's primitives (floor, four walls, a sphere, eight cylinders for the arm,
+    one moved a frame) and one ``size`` x ``size`` camera with ManiSkill's minimal shader, update_render +
+    take_picture + get_picture of the segmentation texture, as a camera step does."""
+    import sapien
+    from mani_skill.render.shaders import PREBUILT_SHADER_CONFIGS, set_shader_pack
+    from mani_skill.utils import sapien_utils
+
+    set_shader_pack(PREBUILT_SHADER_CONFIGS["minimal"])
+    scene = sapien.Scene([sapien.physx.PhysxCpuSystem(), sapien.render.RenderSystem(sapien.Device("cpu"))])
+
+    def body(pose, add_visual):
+        builder = scene.create_actor_builder()
+        add_visual(builder, sapien.render.RenderMaterial(base_color=[0.6, 0.6, 0.6, 1]))
+        builder.initial_pose = pose
+        return builder.build_kinematic()
+
+    body(sapien.Pose([0, 0, -0.05]), lambda b, m: b.add_box_visual(half_size=[1, 1, 0.05], material=m))
+    for half, p in [([0.025, 1, 1], [1.025, 0, 1]), ([0.025, 1, 1], [-1.025, 0, 1]),
+                    ([1, 0.025, 1], [0, 1.025, 1]), ([1, 0.025, 1], [0, -1.025, 1])]:
+        body(sapien.Pose(p), lambda b, m, half=half: b.add_box_visual(half_size=half, material=m))
+    body(sapien.Pose([0.3, 0, 0.5]), lambda b, m: b.add_sphere_visual(radius=0.075, material=m))
+    links = [body(sapien.Pose([0, 0, 0.1 * i]), lambda b, m: b.add_cylinder_visual(radius=0.04, half_length=0.08,
+                                                                                    material=m)) for i in range(8)]
+    camera = scene.add_camera("floor_camera", size, size, np.deg2rad(60), 0.01, 2.5)
+    camera.entity.set_pose(sapien_utils.look_at(eye=[0, 0, 2.0], target=[0, 0, 0], up=[1, 0, 0]).sp)
+
+    def frame(i):
+        links[i % 8].set_pose(sapien.Pose([0.001 * (i % 100), 0, 0.1 * (i % 8)]))
+        scene.update_render()
+        camera.take_picture()
+        camera.get_picture("PositionSegmentation")
+
+    for i in range(20):
+        frame(i)
+    start = time.perf_counter()
+    for i in range(frames):
+        frame(i)
+    return frames / (time.perf_counter() - start)
+
+
+def rss_mb(pid: int) -> float | None:
+    """Resident memory of process ``pid`` (MB), from /proc (Linux); None elsewhere."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        return None
+    return None
+
+
+def print_parts(parts: dict[str, float], floor: float) -> None:
+    print("\nOne-process camera step, ms per step (timed around each part; resets included):")
+    for k, v in parts.items():
+        print(f"  {k:<55s} {v:7.2f}" if not k.startswith("steps/s") else f"  {k:<55s} {v:7.1f}")
+    render = parts["render (update_render, take_picture, get_picture)"]
+    print(f"Render floor (SAPIEN alone, primitives, one 64x64 camera): {floor:.1f} frames/s = {1000 / floor:.2f} ms; "
+          f"the step's render {render:.2f} ms, its whole {parts['total']:.2f} ms = {parts['total'] * floor / 1000:.2f}x "
+          "the floor", flush=True)
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=1000, help="timed steps per configuration")
     parser.add_argument("--json", type=Path, default=Path("eval/results/bench_env.json"))
+    parser.add_argument("--parts-only", action="store_true", help="only the step's breakdown and the render floor")
     args = parser.parse_args()
     torch.set_num_threads(1)
+    parts = step_parts(min(args.steps, 1000))
+    floor = render_floor(args.steps)
+    print_parts(parts, floor)
+    if args.parts_only:
+        return
 
     results: dict[str, float] = {}
+    memory: dict[str, float | None] = {"this process (after the one-process runs)": None}
 
     def record(name, value):
         results[name] = round(value, 1)
-        print(f"{name:<60s} {value:8.1f} steps/s", flush=True)
+        print(f"{name:<66s} {value:8.1f} steps/s", flush=True)
 
     for obs_mode in ("state", "segmentation"):
         env = gym.make("Gen3ReachAvoid-v1", obs_mode=obs_mode)
         record(f"Gen3ReachAvoid-v1, 1 process, {obs_mode}", run_single(env, args.steps))
         env.close()
-    for per_worker in (1, 2, 4):
-        envs = make_vec_env(2 * per_worker, "visual", seed=0, num_workers=2)
-        record(f"Gen3ReachAvoid-v1, 2 workers x {per_worker} envs, segmentation", run_vec(envs, args.steps))
-        envs.close()
+    memory["this process (after the one-process runs)"] = rss_mb(os.getpid())
+    for model, obs_mode in (("scalar", "state_dict"), ("visual", "segmentation")):
+        for per_worker in (1, 2, 4):
+            envs = make_vec_env(2 * per_worker, model, seed=0, num_workers=2)
+            record(f"Gen3ReachAvoid-v1, 2 workers x {per_worker} envs, {obs_mode}", run_vec(envs, args.steps))
+            memory[f"one worker, {per_worker} {obs_mode} env(s)"] = rss_mb(envs.workers[0][1].pid)
+            envs.close()
     for obs_mode in ("state", "segmentation"):
         kwargs = dict(sensor_configs=dict(width=64, height=64)) if obs_mode != "state" else {}
         env = gym.make("PushCube-v1", obs_mode=obs_mode, control_mode="pd_ee_delta_pose", render_backend="cpu", **kwargs)
@@ -152,16 +257,19 @@ def main():
         env.close()
     record("PushCube-v1, 2 workers x 1 env (AsyncVectorEnv), segmentation", run_push_cube_async(args.steps))
 
-    profile = profile_step(min(args.steps, 500))
-    print("\nOne-process camera step, ms per step (under cProfile, which adds overhead):")
-    for k, v in profile.items():
-        print(f"  {k:<50s} {v:6.2f}")
+    print("\nResident memory (MB):")
+    for k, v in memory.items():
+        print(f"  {k:<55s} {v:7.0f}" if v is not None else f"  {k:<55s}     n/a")
+    print_parts(parts, floor)
     out = dict(
         steps_per_s=results,
-        profile_ms_per_step={k: round(v, 3) for k, v in profile.items()},
+        step_ms=dict({k: round(v, 3) for k, v in parts.items()}),
+        render_floor=dict(frames_per_s=round(floor, 1), ms=round(1000 / floor, 3),
+                          step_over_floor=round(parts["total"] * floor / 1000, 2)),
+        rss_mb={k: None if v is None else round(v) for k, v in memory.items()},
         machine=dict(cpus=os.cpu_count(), processor=platform.processor() or platform.machine(),
-                     python=platform.python_version(),
-                     torch=torch.__version__),
+                     python=platform.python_version(), torch=torch.__version__,
+                     lp_num_threads=os.environ.get("LP_NUM_THREADS")),
         command=" ".join(sys.argv),
     )
     args.json.parent.mkdir(parents=True, exist_ok=True)
