@@ -330,7 +330,11 @@ class KinovaGen3(BaseAgent):
 
     @property
     def tcp_pose(self) -> Pose:
-        return self.tcp.pose
+        if self.scene.gpu_sim_enabled:
+            return self.tcp.pose
+        # CPU: one scene; ManiSkill's Link.pose builds the batch from a list of SAPIEN poses (~35 us here).
+        pose = self.tcp._objs[0].entity_pose
+        return Pose.create(torch.from_numpy(np.concatenate([pose.p, pose.q])[None]).to(self.device))
 
     @property
     def _controller_configs(self):

@@ -73,6 +73,8 @@ def _set_rows(obs, idx, new):
 
 
 def _cat(parts):
+    if len(parts) == 1:  # one environment (or worker): its fresh tensors as they are, no copy
+        return parts[0]
     if isinstance(parts[0], dict):
         return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
     return torch.cat(parts)
@@ -116,7 +118,7 @@ class EnvGroup:
         return {k: info[k] for k in INFO_KEYS}
 
     def _info_cat(self, infos: list[dict]) -> dict:
-        return {k: torch.cat([i[k] for i in infos]) for k in INFO_KEYS}
+        return {k: _cat([i[k] for i in infos]) for k in INFO_KEYS}
 
     def step(self, action: torch.Tensor):
         action = torch.as_tensor(action, dtype=torch.float32, device=self.device)
