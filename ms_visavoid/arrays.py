@@ -20,7 +20,7 @@ def namespace(*arrays):
 
 
 def norm(x, axis: int = -1, keepdims: bool = False):
-    """Euclidean norm along ``axis``; numpy or torch (``np.linalg.norm`` costs ~10 us a call on a (1, 3) array)."""
+    """Euclidean norm along ``axis``; numpy or torch (``np.linalg.norm`` costs several times more on a (1, 3) array)."""
     return namespace(x).sqrt((x * x).sum(axis, keepdims=keepdims))
 
 
