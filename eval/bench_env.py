@@ -1,6 +1,6 @@
 """Environment throughput on this machine: steps/s with random actions, where a step's time goes, the render floor.
 
-    python eval/bench_env.py [--steps 1000] [--json eval/results/bench_env.json] [--parts-only]
+    python eval/bench_env.py [--steps 1000] [--json eval/results/bench_env.json] [--parts-only] [--baseline DIR]
 
 Measures, in one run (so the ratios are comparable on a shared, noisy machine):
 - Gen3ReachAvoid-v1 in one process, obs_mode "state" and the 64x64 "segmentation" camera;
@@ -11,7 +11,8 @@ Measures, in one run (so the ratios are comparable on a shared, noisy machine):
   observation, resets, other), timed around ManiSkill's and the task's methods (no profiler overhead);
 - the render floor: a bare SAPIEN scene of the same primitives with one 64x64 camera, frames/s.
 Episode resets are inside the timed loops: they are part of what a training run pays.
-``--parts-only`` runs only the breakdown and the floor (to compare two versions of the code in one sitting).
+``--parts-only`` runs only the breakdown and the floor; ``--baseline DIR`` (a source tree of an earlier
+version) also measures that version's breakdown in the same run, printed and saved beside this one's.
 """
 
 from __future__ import annotations
@@ -21,7 +22,9 @@ import json
 import multiprocessing as mp
 import os
 import platform
+import subprocess
 import sys
+import tempfile
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -209,10 +212,24 @@ def rss_mb(pid: int) -> float | None:
     return None
 
 
-def print_parts(parts: dict[str, float], floor: float) -> None:
-    print("\nOne-process camera step, ms per step (timed around each part; resets included):")
+def baseline_parts(source: Path, steps: int) -> dict[str, float]:
+    """``step_parts`` of another version of the package (a source tree, e.g. ``git archive <commit>`` unpacked),
+    measured by this script in a subprocess with that tree first on the path."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "parts.json"
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(source.resolve()), os.environ.get("PYTHONPATH", "")]))
+        subprocess.run([sys.executable, __file__, "--parts-only", "--steps", str(steps), "--json", str(out)],
+                       env=env, check=True, stdout=subprocess.DEVNULL)
+        return json.loads(out.read_text())["step_ms"]
+
+
+def print_parts(parts: dict[str, float], floor: float, baseline: dict[str, float] | None = None) -> None:
+    print("\nOne-process camera step, ms per step (timed around each part; resets included)"
+          + (f", {'before':>8s} {'now':>7s}:" if baseline else ":"))
     for k, v in parts.items():
-        print(f"  {k:<55s} {v:7.2f}" if not k.startswith("steps/s") else f"  {k:<55s} {v:7.1f}")
+        digits = 1 if k.startswith("steps/s") else 2
+        before = f"{baseline[k]:8.{digits}f} " if baseline else ""
+        print(f"  {k:<55s} {before}{v:7.{digits}f}")
     render = parts["render (update_render, take_picture, get_picture)"]
     print(f"Render floor (SAPIEN alone, primitives, one 64x64 camera): {floor:.1f} frames/s = {1000 / floor:.2f} ms; "
           f"the step's render {render:.2f} ms, its whole {parts['total']:.2f} ms = {parts['total'] * floor / 1000:.2f}x "
@@ -224,12 +241,21 @@ def main():
     parser.add_argument("--steps", type=int, default=1000, help="timed steps per configuration")
     parser.add_argument("--json", type=Path, default=Path("eval/results/bench_env.json"))
     parser.add_argument("--parts-only", action="store_true", help="only the step's breakdown and the render floor")
+    parser.add_argument("--baseline", type=Path, default=None,
+                        help="a source tree of an earlier version (git archive <commit> | tar -x -C DIR): its step "
+                             "breakdown, measured in the same run, is printed and saved beside this one's")
     args = parser.parse_args()
     torch.set_num_threads(1)
+    before = baseline_parts(args.baseline, min(args.steps, 1000)) if args.baseline else None
     parts = step_parts(min(args.steps, 1000))
     floor = render_floor(args.steps)
-    print_parts(parts, floor)
+    print_parts(parts, floor, before)
+    render_floor_json = dict(frames_per_s=round(floor, 1), ms=round(1000 / floor, 3),
+                             step_over_floor=round(parts["total"] * floor / 1000, 2))
     if args.parts_only:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        step_ms = {k: round(v, 3) for k, v in parts.items()}
+        args.json.write_text(json.dumps(dict(step_ms=step_ms, render_floor=render_floor_json), indent=2) + "\n")
         return
 
     results: dict[str, float] = {}
@@ -260,12 +286,13 @@ def main():
     print("\nResident memory (MB):")
     for k, v in memory.items():
         print(f"  {k:<55s} {v:7.0f}" if v is not None else f"  {k:<55s}     n/a")
-    print_parts(parts, floor)
+    print_parts(parts, floor, before)
     out = dict(
         steps_per_s=results,
-        step_ms=dict({k: round(v, 3) for k, v in parts.items()}),
-        render_floor=dict(frames_per_s=round(floor, 1), ms=round(1000 / floor, 3),
-                          step_over_floor=round(parts["total"] * floor / 1000, 2)),
+        step_ms={k: round(v, 3) for k, v in parts.items()},
+        step_ms_baseline=before and {k: round(v, 3) for k, v in before.items()},
+        baseline=str(args.baseline) if args.baseline else None,
+        render_floor=render_floor_json,
         rss_mb={k: None if v is None else round(v) for k, v in memory.items()},
         machine=dict(cpus=os.cpu_count(), processor=platform.processor() or platform.machine(),
                      python=platform.python_version(), torch=torch.__version__,
