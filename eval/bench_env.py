@@ -252,9 +252,9 @@ def main():
     print_parts(parts, floor, before)
     render_floor_json = dict(frames_per_s=round(floor, 1), ms=round(1000 / floor, 3),
                              step_over_floor=round(parts["total"] * floor / 1000, 2))
+    step_ms = {k: round(v, 3) for k, v in parts.items()}
     if args.parts_only:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        step_ms = {k: round(v, 3) for k, v in parts.items()}
         args.json.write_text(json.dumps(dict(step_ms=step_ms, render_floor=render_floor_json), indent=2) + "\n")
         return
 
@@ -289,8 +289,8 @@ def main():
     print_parts(parts, floor, before)
     out = dict(
         steps_per_s=results,
-        step_ms={k: round(v, 3) for k, v in parts.items()},
-        step_ms_baseline=before and {k: round(v, 3) for k, v in before.items()},
+        step_ms=step_ms,
+        step_ms_baseline=before,
         baseline=str(args.baseline) if args.baseline else None,
         render_floor=render_floor_json,
         rss_mb={k: None if v is None else round(v) for k, v in memory.items()},
