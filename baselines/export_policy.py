@@ -1,4 +1,5 @@
-"""Ship a trained TD3 policy: the actor of a run's checkpoint as a small .pt, and its model card (.md).
+"""Ship a trained policy (baselines/td3.py or baselines/dagger.py): the actor of a run's checkpoint as a small .pt, and
+its model card (.md).
 
     python baselines/export_policy.py runs/visual_s0/best.pt baselines/policies/visual_s0
     python eval/evaluate.py --policy 'baselines/policies/visual_s{seed}.pt' --seeds 0 1 2 --episodes 100 \
@@ -23,7 +24,7 @@ from typing import Any
 
 import tyro
 
-from baselines import td3
+from baselines import dagger, td3
 from baselines.run_dir import args_to_dict
 from ms_visavoid.checkpoint import export_policy
 
@@ -31,7 +32,7 @@ from ms_visavoid.checkpoint import export_policy
 @dataclass
 class Args:
     checkpoint: tyro.conf.Positional[Path]
-    """best.pt or latest.pt of a baselines/td3.py run"""
+    """best.pt or latest.pt of a baselines/td3.py or baselines/dagger.py run"""
     out: tyro.conf.Positional[Path]
     """output path without suffix: writes OUT.pt and OUT.md"""
     eval: Path | None = None
@@ -44,10 +45,20 @@ class Args:
     """a remark for the card's training section (e.g. what else ran on the machine and inflated the wall time)"""
 
 
+TRAINERS = {"TD3": (td3.Args, "baselines/td3.py"), "DAgger": (dagger.Args, "baselines/dagger.py")}
+"""The training scripts a checkpoint can come from: name -> (their arguments, their path)."""
+
+
+def trainer(saved_args: dict[str, Any]) -> str:
+    """Which script wrote a checkpoint, from its arguments (only DAgger's have ``expert_steps``)."""
+    return "DAgger" if "expert_steps" in saved_args else "TD3"
+
+
 def training_command(saved_args: dict[str, Any]) -> str:
-    """``python baselines/td3.py`` with every argument that differs from td3.Args' defaults."""
-    defaults = args_to_dict(td3.Args())
-    words = ["python", "baselines/td3.py"]
+    """``python baselines/td3.py`` (or dagger.py) with every argument that differs from that script's defaults."""
+    args_cls, script = TRAINERS[trainer(saved_args)]
+    defaults = args_to_dict(args_cls())
+    words = ["python", script]
     for key, value in saved_args.items():
         if key == "resume" or defaults.get(key) == value:
             continue
@@ -87,7 +98,16 @@ def model_card(policy: dict[str, Any], out: Path, args: Args) -> str:
     segments = policy.get("segments") or given_provenance(args)
     evals = policy["eval_history"]
     name = out.name
-    lines = [f"# {name}: TD3 {saved['model']} policy for Gen3ReachAvoid-v1", "",
+    algo = trainer(saved)
+    if algo == "DAgger":
+        settings = (f"| rounds | {saved['expert_steps']:,} expert steps, then {saved['round_steps']:,} per round with the "
+                    f"expert's share beta^round, beta {saved['beta']}; {saved['updates']:,} Adam steps per round, batch "
+                    f"{saved['batch_size']}, lr {saved['lr']:g}, auxiliary weight {saved['aux_weight']:g} |")
+    else:
+        settings = (f"| replay ratio, batch, learning rates | {saved['replay_ratio']}, {saved['batch_size']}, actor "
+                    f"{saved['actor_lr']:g}, critic {saved['critic_lr']:g} |")
+    episodes = evals[0].get("episodes", saved.get("eval_episodes")) if evals else saved.get("eval_episodes")
+    lines = [f"# {name}: {algo} {saved['model']} policy for Gen3ReachAvoid-v1", "",
              f"Actor of `{policy['source']}` (training seed {saved['seed']}), exported by `baselines/export_policy.py`. "
              f"Load with `ms_visavoid.policies.load_policy('{out.with_suffix('.pt')}')` or pass the path to "
              "`eval/evaluate.py --policy`.", "",
@@ -97,14 +117,13 @@ def model_card(policy: dict[str, Any], out: Path, args: Args) -> str:
              f"| checkpoint step | {policy['global_step']:,} environment steps ({policy['num_updates']:,} updates) |",
              f"| planned steps | {saved['total_timesteps']:,} |",
              f"| wall time to this checkpoint | {hms(policy['wall_time'])} (training loop, environments included) |",
-             f"| replay ratio, batch, learning rates | {saved['replay_ratio']}, {saved['batch_size']}, actor "
-             f"{saved['actor_lr']:g}, critic {saved['critic_lr']:g} |"]
+             settings]
     for i, seg in enumerate(segments):
         what = "start" if i == 0 else "resume"
         lines.append(f"| {what} at step {seg['step']:,} | commit `{seg['commit']}`; {seg['machine']} |")
     if args.note:
         lines += ["", args.note]
-    lines += ["", "In-training evaluations (100 fixed episodes, seeds 1.5e9 + training seed + ..., "
+    lines += ["", f"In-training evaluations ({episodes} fixed episodes, seeds 1.5e9 + training seed + ..., "
               "disjoint from the final evaluation; best.pt is the best mean return):", "",
               "| step | success (%) | return | length |", "|---|---|---|---|"]
     lines += [f"| {r['step']:,} | {100 * r['success_rate']:.0f} | {r['episodic_reward']:.2f} | {r['episode_length']:.1f} |"

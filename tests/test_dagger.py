@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from baselines import dagger
+from baselines import export_policy as export_cli
 from baselines.replay import LabelledStates
-from ms_visavoid.checkpoint import export_policy
 from ms_visavoid.expert import ExpertPolicy
 from ms_visavoid.policies import load_policy
 from tests.fakes import spaces
@@ -81,9 +81,10 @@ def test_the_supervised_step_fits_the_experts_actions_and_the_obstacle():
     assert student.num_updates == 301
 
 
-def test_visual_dagger_run_checkpoints_resumes_and_ships(tmp_path):
-    run = tmp_path / "visual"
-    common = dict(model="visual", seed=0, num_envs=2, num_workers=0, expert_steps=32, round_steps=16, updates=5,
+@pytest.mark.parametrize("model", ["scalar", pytest.param("visual", marks=pytest.mark.slow)])
+def test_a_dagger_run_checkpoints_resumes_and_ships(model, tmp_path):
+    run = tmp_path / model
+    common = dict(model=model, seed=0, num_envs=2, num_workers=0, expert_steps=32, round_steps=16, updates=5,
                   batch_size=16, eval_episodes=1, buffer_size=1000, run_dir=run, torch_threads=1)
     first = dagger.main(dagger.Args(total_timesteps=48, **common))
     assert first["global_step"] == 48 and first["dataset_size"] == 48 and first["num_updates"] == 10
@@ -96,13 +97,19 @@ def test_visual_dagger_run_checkpoints_resumes_and_ships(tmp_path):
     log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
     assert [(r["kind"], r["round"], r["step"]) for r in log] == [
         ("train", 0, 32), ("eval", 0, 32), ("train", 1, 48), ("eval", 1, 48), ("train", 2, 64), ("eval", 2, 64)]
-    assert log[0]["beta"] == 1.0 and log[2]["beta"] == 0.5 and log[2]["action_loss"] > 0 and log[2]["obstacle_loss"] > 0
-    assert all(r["obstacle_error"] > 0 for r in log if r["kind"] == "eval")
-    shipped = export_policy(run / "best.pt", tmp_path / "student.pt")
-    assert len(shipped["segments"]) >= 1
+    assert log[0]["beta"] == 1.0 and log[2]["beta"] == 0.5 and log[2]["action_loss"] > 0
+    if model == "visual":
+        assert log[2]["obstacle_loss"] > 0 and all(r["obstacle_error"] > 0 for r in log if r["kind"] == "eval")
+    out = export_cli.main([str(run / "latest.pt"), str(tmp_path / "student")])
+    card = out.with_suffix(".md").read_text()
+    assert f"DAgger {model} policy" in card and "python baselines/dagger.py " in card
+    assert "--total-timesteps 64" in card and "resume at step 48" in card  # the start and the resume
     policy = load_policy(tmp_path / "student.pt")
-    obs = {"image": torch.zeros(3, 1, 64, 64, dtype=torch.uint8), "state": torch.zeros(3, 23)}
-    assert policy.model == "visual" and policy(obs).shape == (3, 6) and policy.predict_obstacle(obs).shape == (3, 3)
+    if model == "visual":
+        obs = {"image": torch.zeros(3, 1, 64, 64, dtype=torch.uint8), "state": torch.zeros(3, 23)}
+    else:
+        obs = torch.zeros(3, 26)
+    assert policy.model == model and policy(obs).shape == (3, 6) and policy.predict_obstacle(obs).shape == (3, 3)
 
 
 def test_bad_arguments_are_refused_with_what_to_change():
