@@ -34,6 +34,7 @@ import numpy as np
 import torch
 
 from ms_visavoid.arrays import to_numpy, to_torch
+from ms_visavoid.shared_batch import SharedBatch
 from ms_visavoid.task import INFO_KEYS
 from ms_visavoid.wrappers import single_observation_space
 
@@ -178,6 +179,7 @@ def _worker(conn, model: str, n: int, task_kwargs: dict | None, threads: int):
     except Exception as e:  # report construction errors to the parent, whole
         conn.send(("error", f"{type(e).__name__}: {e}"))
         return
+    shared: dict[str, tuple[SharedBatch, int]] = {}  # command -> where its replies go, and this worker's first row
     while True:
         try:
             cmd, arg = conn.recv()
@@ -189,12 +191,20 @@ def _worker(conn, model: str, n: int, task_kwargs: dict | None, threads: int):
                 out = group.step(torch.from_numpy(arg))
             elif cmd == "reset":
                 out = group.reset(*arg)
+            elif cmd == "share":
+                command, spec, buffer, start = arg
+                shared[command] = (SharedBatch(spec, buffer), start)
+                out = None
             elif cmd == "close":
                 group.close()
                 conn.send(("ok", None))
                 return
+            if cmd in shared:
+                batch, start = shared[cmd]
+                batch.write(out, start)
+                out = None
             # Tensors must not cross the pipe as tensors: torch pickles them as shared-memory handles, which
-            # costs milliseconds per message on this path.
+            # costs milliseconds per message on this path. The first reply of a kind goes as numpy arrays.
             conn.send(("ok", to_numpy(out)))
         except Exception as e:
             conn.send(("error", f"{type(e).__name__}: {e}"))
@@ -219,6 +229,8 @@ class VisAvoidVecEnv(gym.vector.VectorEnv):
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
         self.gpu = use_gpu(sim_backend)
         self.workers: list[tuple[Any, Any, int]] = []
+        self.shared: dict[str, SharedBatch] = {}
+        """Where the workers put their replies, by command (``_gather``)."""
         self.local: EnvGroup | None = None
         if self.gpu or num_workers == 0:
             self.local = EnvGroup(model, num_envs, task_kwargs, sim_backend)
@@ -250,20 +262,32 @@ class VisAvoidVecEnv(gym.vector.VectorEnv):
             raise ValueError("a render hook needs the environments in this process: make them with num_workers=0")
         self.local.render_hook = hook
 
+    def _send(self, conn, cmd: str, arg) -> None:
+        try:
+            conn.send((cmd, arg))
+        except (BrokenPipeError, ConnectionError):
+            self._worker_exited()
+
     def _receive(self, conn):
         try:
             status, payload = conn.recv()
-        except EOFError:
-            self.close()
-            raise RuntimeError(
-                "an environment worker process exited. Workers use the 'spawn' start method, so the script that "
-                "makes them must guard its entry point with `if __name__ == \"__main__\":`; the worker's own "
-                "traceback is printed above."
-            ) from None
+        except (EOFError, ConnectionError):
+            self._worker_exited()
         if status != "ok":
             self.close()
             raise RuntimeError(f"environment worker failed: {payload}")
         return payload
+
+    def _worker_exited(self):
+        procs = [proc for _, proc, _ in self.workers]
+        self.close()  # joins every worker: their exit codes are final
+        raise RuntimeError(
+            f"an environment worker process exited (the workers' exit codes: {[p.exitcode for p in procs]}; a "
+            "negative code is the signal that ended one, e.g. -9 from the out-of-memory killer). Its own traceback, "
+            "if any, is printed above. Workers use "
+            "the 'spawn' start method, so the script that makes them must guard its entry point with "
+            "`if __name__ == \"__main__\":`."
+        ) from None
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         if options:
@@ -275,11 +299,25 @@ class VisAvoidVecEnv(gym.vector.VectorEnv):
             return self.local.reset(seeds, self.num_envs)
         start = 0
         for conn, _, count in self.workers:
-            conn.send(("reset", (seeds[start : start + count], self.num_envs)))
+            self._send(conn, "reset", (seeds[start : start + count], self.num_envs))
             start += count
-        parts = [to_torch(self._receive(conn), self.device) for conn, _, _ in self.workers]
-        obs = _cat([p[0] for p in parts])
-        return obs, {k: torch.cat([p[1][k] for p in parts]) for k in parts[0][1]}
+        return self._gather("reset")
+
+    def _gather(self, cmd: str):
+        """The workers' replies to ``cmd`` (already sent to every worker) as one batch of tensors. The first reply of
+        each kind crosses the pipe pickled and lays out a ``SharedBatch`` for it; the workers write the later ones
+        there and send only a short message."""
+        replies = [self._receive(conn) for conn, _, _ in self.workers]
+        batch = self.shared.get(cmd)
+        if batch is None:
+            batch = self.shared[cmd] = SharedBatch.like([to_torch(reply) for reply in replies])
+            start = 0
+            for conn, _, count in self.workers:
+                self._send(conn, "share", (cmd, batch.spec, batch.buffer, start))
+                start += count
+            for conn, _, _ in self.workers:
+                self._receive(conn)
+        return batch.read()
 
     def step(self, action):
         if self.local:
@@ -291,17 +329,9 @@ class VisAvoidVecEnv(gym.vector.VectorEnv):
             raise ValueError("the action has NaN or infinite values; nothing was applied")
         start = 0
         for conn, _, count in self.workers:
-            conn.send(("step", action[start : start + count]))
+            self._send(conn, "step", action[start : start + count])
             start += count
-        parts = [to_torch(self._receive(conn), self.device) for conn, _, _ in self.workers]
-        obs = _cat([p[0] for p in parts])
-        reward, terminated, truncated = (torch.cat([p[k] for p in parts]) for k in (1, 2, 3))
-        info = {
-            "final_observation": _cat([p[4]["final_observation"] for p in parts]),
-            "final_info": {k: torch.cat([p[4]["final_info"][k] for p in parts]) for k in parts[0][4]["final_info"]},
-            "obstacle_pos": torch.cat([p[4]["obstacle_pos"] for p in parts]),
-        }
-        return obs, reward, terminated, truncated, info
+        return self._gather("step")
 
     def close_extras(self, **kwargs):
         if self.local:

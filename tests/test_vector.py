@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from ms_visavoid.policies import NaivePolicy
+from ms_visavoid.shared_batch import leaves
 from ms_visavoid.task import INFO_KEYS
 from ms_visavoid.vector import make_vec_env
 from ms_visavoid.wrappers import single_observation_space
@@ -40,6 +41,11 @@ def test_workers_match_in_process(model):
     workers.close()
     torch.testing.assert_close(trace_a, trace_b)
     assert ends_a == ends_b and len(ends_a) > 0
+    # the last step's whole info (read from the workers' shared batch) as in-process, dtypes included
+    assert info_a.keys() == info_b.keys() and info_a["final_info"].keys() == info_b["final_info"].keys()
+    for a, b in zip(leaves(info_a), leaves(info_b), strict=True):
+        assert a.dtype == b.dtype
+        torch.testing.assert_close(a, b)
     if model == "visual":
         assert obs_b["image"].shape == (3, 1, 64, 64) and obs_b["image"].dtype == torch.uint8
         assert obs_b["state"].shape == (3, 23) and obs_b["state"].dtype == torch.float32
@@ -89,6 +95,28 @@ def test_worker_errors_are_reported():
     with pytest.raises(ValueError, match="NaN"):
         envs.step(torch.full((2, 6), float("nan")))
     envs.close()
+
+
+def test_workers_close_cleanly():
+    envs = make_vec_env(2, "scalar", num_workers=2)
+    envs.reset(seed=0)
+    envs.step(torch.zeros(2, 6))
+    procs = [proc for _, proc, _ in envs.workers]
+    envs.close()
+    assert [proc.exitcode for proc in procs] == [0, 0] and envs.workers == []
+
+
+def test_a_worker_that_dies_gives_a_clear_error_and_the_others_are_closed():
+    envs = make_vec_env(2, "scalar", num_workers=2)
+    envs.reset(seed=0)
+    envs.step(torch.zeros(2, 6))  # the step's replies now go through shared memory
+    dead, alive = (proc for _, proc, _ in envs.workers)
+    os.kill(dead.pid, signal.SIGKILL)
+    dead.join(timeout=30)
+    with pytest.raises(RuntimeError, match=r"worker process exited \(the workers' exit codes: \[-9, 0\]"):
+        envs.step(torch.zeros(2, 6))
+    alive.join(timeout=30)
+    assert not alive.is_alive() and envs.workers == []
 
 
 def test_workers_exit_quietly_when_the_parent_is_killed():
