@@ -8,6 +8,7 @@ episode end, arguments) is the docstring of ``Gen3ReachAvoidEnv``: ``help(ms_vis
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 import math
 from typing import Any
@@ -18,6 +19,7 @@ import sapien
 import torch
 
 from mani_skill.envs.sapien_env import BaseEnv
+from mani_skill.render.shaders import PREBUILT_SHADER_CONFIGS, ShaderConfig
 from mani_skill.sensors.camera import CameraConfig
 from mani_skill.utils import sapien_utils
 from mani_skill.utils.registration import register_env
@@ -126,8 +128,9 @@ class Gen3ReachAvoidEnv(BaseEnv):
 
     Camera modes (``segmentation``, ``rgb``, ``rgb+segmentation``, ...) leave out ``obstacle_pos`` and
     add ``sensor_data/policy_camera`` (``segmentation``: int16 (N, 64, 64, 1); ``rgb``: uint8
-    (N, 64, 64, 3)) and ``sensor_param/policy_camera``. The camera is 2 m above the base looking
-    straight down, 60 degree field of view, near 0.01 m, far 2.5 m; image up is +x.
+    (N, 64, 64, 3)) and ``sensor_param/policy_camera`` (left out once ``VisAvoidObservation`` wraps the
+    task, which reads none of it). The camera is 2 m above the base looking straight down, 60 degree
+    field of view, near 0.01 m, far 2.5 m; image up is +x.
 
     ``ms_visavoid.wrappers.VisAvoidObservation(env, model="visual")`` (needs ``obs_mode="segmentation"``)
     gives the dissertation's visual state, a dict:
@@ -241,6 +244,10 @@ class Gen3ReachAvoidEnv(BaseEnv):
     terms) runs in numpy, several times faster than torch on arrays this small, from the same code as the
     batched torch path (``ms_visavoid.arrays``). False runs the torch path on CPU, as the GPU does (the tests
     compare the two)."""
+    sensor_params_in_obs = True
+    """Whether camera observations carry ``sensor_param`` (the camera's matrices, ManiSkill's default).
+    ``VisAvoidObservation`` reads none of them and sets it False: the camera is fixed, and ManiSkill would compute
+    its matrices again at every step."""
 
     def __init__(
         self,
@@ -307,7 +314,19 @@ class Gen3ReachAvoidEnv(BaseEnv):
     def _default_sensor_configs(self):
         # 2 m above the base, looking straight down; image up is +x (the robot's forward).
         pose = sapien_utils.look_at(eye=[0, 0, 2.0], target=[0, 0, 0], up=[1, 0, 0])
-        return [CameraConfig("policy_camera", pose, self.camera_size, self.camera_size, math.radians(60), 0.01, 2.5)]
+        return [CameraConfig("policy_camera", pose, self.camera_size, self.camera_size, math.radians(60), 0.01, 2.5,
+                             shader_config=self._policy_shader())]
+
+    def _policy_shader(self) -> ShaderConfig:
+        """ManiSkill's minimal shader; where the observation has neither position nor depth, its combined texture
+        gives the segmentation alone. ManiSkill's transform also builds the depth and position images of every
+        frame (copies) that ``Camera.get_obs`` then drops: a tenth of the frame's fetch on this 64x64 camera."""
+        minimal = PREBUILT_SHADER_CONFIGS["minimal"]
+        visual = self.obs_mode_struct.visual
+        if visual.position or visual.depth:
+            return minimal
+        transforms = dict(minimal.texture_transforms, PositionSegmentation=lambda data: {"segmentation": data[..., [3]]})
+        return dataclasses.replace(minimal, texture_transforms=transforms)
 
     @property
     def _default_human_render_camera_configs(self):
@@ -552,6 +571,14 @@ class Gen3ReachAvoidEnv(BaseEnv):
             reward_decoupling=xp.where(success, zero, r_decoupling),
             reward_outcome=outcome,
         )
+
+    def _get_obs_with_sensor_data(self, info: dict, apply_texture_transforms: bool = True) -> dict:
+        """ManiSkill's, with ``sensor_param`` only where ``sensor_params_in_obs``."""
+        obs = dict(agent=self._get_obs_agent(), extra=self._get_obs_extra(info))
+        if self.sensor_params_in_obs:
+            obs["sensor_param"] = self.get_sensor_params()
+        obs["sensor_data"] = self._get_obs_sensor_data(apply_texture_transforms)
+        return obs
 
     def _get_obs_extra(self, info: dict):
         agent = self.agent_pose

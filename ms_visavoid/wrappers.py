@@ -79,6 +79,7 @@ class VisAvoidObservation(gym.ObservationWrapper):
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, base.num_envs)
         if model == "visual":
             self.grey = self._grey_lookup(base)
+            base.sensor_params_in_obs = False  # not read here (see Gen3ReachAvoidEnv.sensor_params_in_obs)
 
     @staticmethod
     def _grey_lookup(base) -> torch.Tensor:

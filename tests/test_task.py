@@ -11,6 +11,7 @@ from ms_visavoid.policies import NaivePolicy
 from ms_visavoid.robot import KINEMATICS_URDF_PATH, START_QPOS, TCP_LINK, dls_ik
 from ms_visavoid.task import START_TCP, TASK_ID, Gen3ReachAvoidEnv
 from ms_visavoid.wrappers import GREY, VisAvoidObservation
+from mani_skill.render.shaders import PREBUILT_SHADER_CONFIGS
 from mani_skill.utils.structs import Pose
 
 # A scene where the straight path is clear, and one with the obstacle on it.
@@ -107,6 +108,24 @@ def test_scalar_wrapper_puts_obstacle_first():
     with pytest.raises(ValueError, match="obs_mode='segmentation'"):
         VisAvoidObservation(make("state_dict"), "visual")
     env.close()
+
+
+def test_the_camera_fetches_only_what_the_observation_holds():
+    """Segmentation modes cut ManiSkill's combined texture to the segmentation (the same image as its own transform
+    gives), and the camera's matrices leave the observation once VisAvoidObservation, which reads none, wraps it."""
+    env = make("segmentation")
+    obs, _ = env.reset(seed=0)
+    assert set(obs) == {"agent", "extra", "sensor_param", "sensor_data"}
+    picture = env.unwrapped.scene.sensors["policy_camera"].camera.get_picture("PositionSegmentation")[0]
+    full = PREBUILT_SHADER_CONFIGS["minimal"].texture_transforms["PositionSegmentation"](picture)
+    assert set(full) > set(obs["sensor_data"]["policy_camera"]) == {"segmentation"}
+    torch.testing.assert_close(obs["sensor_data"]["policy_camera"]["segmentation"], full["segmentation"])
+    VisAvoidObservation(env, "visual")
+    assert set(env.unwrapped.get_obs(unflattened=True)) == {"agent", "extra", "sensor_data"}
+    env.close()
+    depth = make("rgb+depth+segmentation", sensor_configs=dict(width=16, height=16))
+    assert set(depth.reset(seed=0)[0]["sensor_data"]["policy_camera"]) == {"rgb", "depth", "segmentation"}
+    depth.close()
 
 
 def test_obstacle_visible_and_target_hidden_in_policy_camera(segmentation_env):
