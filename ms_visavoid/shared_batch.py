@@ -92,7 +92,7 @@ class SharedBatch:
         values = leaves(tree)
         if len(values) != len(self.arrays):
             raise ValueError(f"a tree of {len(values)} tensors for a shared batch of {len(self.arrays)}")
-        for array, value in zip(self.arrays, values):
+        for array, value in zip(self.arrays, values, strict=True):
             value = value.numpy()
             np.copyto(array[start : start + len(value)], value, casting="no")  # a dtype that drifted raises
 

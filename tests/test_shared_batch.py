@@ -17,7 +17,7 @@ def part(rows: int, base: float):
 def test_read_gives_the_concatenated_parts_and_later_writes_replace_them():
     parts = [part(2, 1.0), part(3, 2.0)]
     batch = SharedBatch.like(parts)
-    expected = [torch.cat(column) for column in zip(*(leaves(p) for p in parts))]
+    expected = [torch.cat(column) for column in zip(*(leaves(p) for p in parts), strict=True)]
     first = batch.read()
     assert isinstance(first, tuple) and set(first[0]) == {"image", "state"} and list(first[2]) == ["done", "seed", "pos"]
     for got, want in zip(leaves(first), expected, strict=True):
