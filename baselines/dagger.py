@@ -32,7 +32,6 @@ Resume: ``--resume`` continues after the last completed round with the saved arg
 from __future__ import annotations
 
 import dataclasses
-import random
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -43,13 +42,11 @@ import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn.functional as F
-import tyro
 
 from baselines.replay import LabelledStates
-from baselines.run_dir import (Means, TrainState, args_from_dict, log_line, new_segment, read_log, restore, save_best,
-                               save_latest, truncate_log)
+from baselines.run_dir import (Means, TrainState, begin_run, log_line, parse_resumable, read_log, save_best,
+                               save_latest, start_state)
 from baselines.td3 import evaluate_policy
-from ms_visavoid.checkpoint import load_checkpoint
 from ms_visavoid.expert import ExpertPolicy
 from ms_visavoid.networks import Actor, Obs, count_parameters, net_kwargs, obs_to
 from ms_visavoid.policies import Policy
@@ -260,18 +257,8 @@ def train_loop(args: Args, student: DAgger, dataset: LabelledStates, rng: np.ran
 def main(args: Args | None = None, env_fn=make_envs) -> dict[str, Any]:
     """Train (or resume) one run; returns a summary. ``env_fn(args, num_envs, seed)`` makes a vector env."""
     args = resolve_args(parse_args() if args is None else args)
-    run_dir, latest, log_path = args.run_dir, args.run_dir / "latest.pt", args.run_dir / "log.jsonl"
-    run_dir.mkdir(parents=True, exist_ok=True)
-    resuming = args.resume and latest.is_file()
-    if latest.exists() and not resuming:
-        raise ValueError(f"{latest} exists: pass --resume to continue that run, or choose another --run-dir")
-    device = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device)
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    rng = np.random.default_rng(args.seed)
-    # On resume, seeds past any the earlier segments can have used (row i's k-th episode: seed + i + k * num_envs).
-    train_seed = args.seed + (load_checkpoint(latest)["global_step"] + args.num_envs if resuming else 0)
+    run_dir, log_path = args.run_dir, args.run_dir / "log.jsonl"
+    resuming, device, rng, train_seed = begin_run(args)
     envs = env_fn(args, args.num_envs, train_seed)
     try:
         eval_envs = env_fn(args, min(args.eval_episodes, args.num_envs), args.seed + args.eval_seed_offset)
@@ -282,15 +269,7 @@ def main(args: Args | None = None, env_fn=make_envs) -> dict[str, Any]:
             gb = sum(v.nbytes for v in dataset.data.values()) / 1e9
             print(f"dagger {args.model}: actor {count_parameters(student.actor):,} params, dataset up to "
                   f"{args.buffer_size:,} states ({gb:.2f} GB); device {device}; run dir {run_dir}")
-            if resuming:
-                state = restore(run_dir, args, student, dataset, rng)
-                truncate_log(log_path, state.global_step)
-            else:
-                if args.resume:
-                    print(f"resume: no {latest}; starting a fresh run")
-                log_path.unlink(missing_ok=True)
-                state = TrainState()
-            state.segments.append(new_segment(state.global_step, device))
+            state = start_state(args, student, dataset, rng, resuming, device)
             train_loop(args, student, dataset, rng, state, envs, eval_envs, train_seed)
         finally:
             eval_envs.close()
@@ -303,12 +282,7 @@ def main(args: Args | None = None, env_fn=make_envs) -> dict[str, Any]:
 
 def parse_args(argv: Sequence[str] | None = None) -> Args:
     """tyro's CLI; with ``--resume`` and an existing latest.pt, the saved arguments become the defaults."""
-    args = tyro.cli(Args, args=argv)
-    latest = resolve_args(args).run_dir / "latest.pt"
-    if args.resume and latest.is_file():
-        saved = dataclasses.replace(args_from_dict(Args, load_checkpoint(latest)["args"]), resume=True)
-        args = tyro.cli(Args, args=argv, default=saved)
-    return args
+    return parse_resumable(Args, resolve_args, argv)
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""A training run's directory: checkpoints, resume, provenance and the log, for baselines/td3.py.
+"""A training run's directory: checkpoints, resume, provenance and the log, for baselines/td3.py and dagger.py.
 
     run_dir/latest.pt    every checkpoint_freq steps and at the end: networks, optimisers, counters, RNG states
     run_dir/replay.npz   the replay buffer, saved just before latest.pt
@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 import torch
+import tyro
 
 from ms_visavoid.checkpoint import CHECKPOINT_FORMAT, atomic_save, load_checkpoint
 from ms_visavoid.evaluation import git_commit
@@ -139,6 +140,52 @@ def restore(run_dir: Path, args: Any, agent: Any, buffer: Any, rng: np.random.Ge
         print(f"resume: no {replay}; continuing with an empty replay buffer")
     print(f"resume: step {state.global_step:,}, {agent.num_updates:,} updates, {buffer.size:,} transitions")
     return state
+
+
+def begin_run(args: Any) -> tuple[bool, torch.device, np.random.Generator, int]:
+    """Check ``args.run_dir``, pick the device and seed torch, numpy and python's random. Returns whether the run
+    resumes, the device, the generator that samples batches, and the seed of the training environments."""
+    run_dir, latest = args.run_dir, args.run_dir / "latest.pt"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    resuming = args.resume and latest.is_file()
+    if latest.exists() and not resuming:
+        raise ValueError(f"{latest} exists: pass --resume to continue that run, or choose another --run-dir")
+    device = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device)
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    # On resume, seeds past any the earlier segments can have used (row i's k-th episode: seed + i + k * num_envs).
+    train_seed = args.seed + (load_checkpoint(latest)["global_step"] + args.num_envs if resuming else 0)
+    return resuming, device, rng, train_seed
+
+
+def start_state(args: Any, agent: Any, buffer: Any, rng: np.random.Generator, resuming: bool,
+                device: torch.device) -> TrainState:
+    """The loop's counters: restored from latest.pt (with ``agent``, ``buffer`` and ``rng``, the log cut back to the
+    checkpoint) or fresh (the log emptied); either way with this segment's provenance appended."""
+    run_dir, log_path = args.run_dir, args.run_dir / "log.jsonl"
+    if resuming:
+        state = restore(run_dir, args, agent, buffer, rng)
+        truncate_log(log_path, state.global_step)
+    else:
+        if args.resume:
+            print(f"resume: no {run_dir / 'latest.pt'}; starting a fresh run")
+        log_path.unlink(missing_ok=True)
+        state = TrainState()
+    state.segments.append(new_segment(state.global_step, device))
+    return state
+
+
+def parse_resumable(cls: type, resolve: Any, argv: Any = None) -> Any:
+    """tyro's CLI for the dataclass ``cls``; with ``--resume`` and an existing latest.pt (in the run directory
+    ``resolve(args)`` fills in), the saved arguments become the defaults."""
+    args = tyro.cli(cls, args=argv)
+    latest = resolve(args).run_dir / "latest.pt"
+    if args.resume and latest.is_file():
+        saved = dataclasses.replace(args_from_dict(cls, load_checkpoint(latest)["args"]), resume=True)
+        args = tyro.cli(cls, args=argv, default=saved)
+    return args
 
 
 # ------------------------------------------------------------------------------------------------ log
