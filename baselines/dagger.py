@@ -1,20 +1,27 @@
-"""DAgger from the privileged expert into the dissertation's actor: the fast recipe for Gen3ReachAvoid-v1.
+"""DAgger from a privileged teacher into the dissertation's actor: the fast recipe for Gen3ReachAvoid-v1.
 
 Read top to bottom: arguments, the learner (one supervised step), collecting a round, the training loop.
 
 The student is the dissertation's actor (``ms_visavoid.networks.Actor``; visual: 315,961 parameters, the 64x64
 segmentation image and the 23 values; scalar: 74,246 on the 26 values), the same class and checkpoint format as
 ``baselines/td3.py``, so it loads, evaluates and ships like every policy. At test time it sees only its observation.
-While training, every state it visits is labelled by the expert (``ms_visavoid.expert.ExpertPolicy``), which reads the
-true obstacle position (``info["obstacle_pos"]``): DAgger (Ross, Gordon and Bagnell, AISTATS 2011).
+While training, every state it visits is labelled by a teacher that reads the true obstacle position
+(``info["obstacle_pos"]``): DAgger (Ross, Gordon and Bagnell, AISTATS 2011). Two teachers (``--teacher``):
 
-- Round 0: the expert drives for ``expert_steps`` transitions (all environments together).
-- Round r >= 1: at every step each environment executes the expert's action with probability ``beta ** r``, else the
+- ``detour`` (default): ``ms_visavoid.policies.DetourPolicy``, a closed-loop rule whose action is a function of the
+  observed state alone (one detour waypoint beside the obstacle), so equal states get equal labels.
+- ``expert``: ``ms_visavoid.expert.ExpertPolicy``, the whole-arm planner, in tracking mode (``track_tolerance``): an
+  agent that left the plan cached for its episode by at most that much is steered back onto it, a larger departure is
+  replanned. Its labels depend on that plan, not only on the state.
+
+The rounds:
+
+- Before round 0 (``reset_scenes`` > 0): the first observation of that many scenes (environment resets, no steps),
+  labelled by the teacher: many obstacle placements for the auxiliary head at the cost of a reset each.
+- Round 0: the teacher drives for ``expert_steps`` transitions (all environments together).
+- Round r >= 1: at every step each environment executes the teacher's action with probability ``beta ** r``, else the
   student's (deterministic, plus N(0, ``noise``)), for ``round_steps`` transitions. Every visited observation is
-  stored with the expert's action for it and the obstacle position, in one aggregate dataset (``LabelledStates``).
-  Labels come from the expert in tracking mode (``track_tolerance``): an agent that left the expert's plan by at most
-  that much is steered back onto it, a larger departure is replanned (about ten times cheaper per label than
-  replanning every step; the expert with N(0, 0.8) noise on every action still solved 48 of 48 episodes).
+  stored with the teacher's action for it and the obstacle position, in one aggregate dataset (``LabelledStates``).
 - After each round: ``updates`` Adam steps on batches of ``batch_size`` drawn uniformly from everything gathered;
   loss = MSE(actor(obs), expert action) + ``aux_weight`` * MSE(Fc2(Fc1(image)), obstacle position) (visual model:
   the auxiliary head of the dissertation, trained on the true position as in TD3's feature augmentation).
@@ -25,7 +32,7 @@ Resume: ``--resume`` continues after the last completed round with the saved arg
 ``--total-timesteps`` may be given); the round in flight at a kill is collected again.
 
     python baselines/dagger.py --model visual --seed 0
-    python baselines/dagger.py --model scalar --seed 0 --total-timesteps 64000
+    python baselines/dagger.py --model scalar --seed 0 --num-workers 0 --reset-scenes 0
     python eval/evaluate.py --policy runs/dagger_visual_s0/best.pt --episodes 200 --seeds 0
 """
 
@@ -49,7 +56,7 @@ from baselines.run_dir import (Means, TrainState, begin_run, log_line, parse_res
 from baselines.td3 import evaluate_policy
 from ms_visavoid.expert import ExpertPolicy
 from ms_visavoid.networks import Actor, Obs, count_parameters, net_kwargs, obs_to
-from ms_visavoid.policies import Policy
+from ms_visavoid.policies import DetourPolicy, Policy
 
 
 @dataclass
@@ -58,19 +65,23 @@ class Args:
     """visual: segmented 64x64 image + 23-value state (the dissertation's CNN actor); scalar: the 26 values"""
     seed: int = 0
     """seed of torch, numpy, python random and the training environments"""
-    total_timesteps: int = 200_000
+    total_timesteps: int = 160_000
     """labelled transitions to collect, all rounds and environments together"""
+    teacher: Literal["detour", "expert"] = "detour"
+    """who labels every state: the detour rule (a function of the state) or the whole-arm planner (tracking its plan)"""
+    reset_scenes: int = 20_000
+    """scenes whose first observation is labelled before round 0 (a reset each, no steps; 0: none)"""
     expert_steps: int = 16_000
-    """transitions of round 0, driven by the expert alone"""
+    """transitions of round 0, driven by the teacher alone"""
     round_steps: int = 8_000
     """transitions per later round, driven by the mixture"""
     beta: float = 0.5
-    """round r executes the expert's action with probability beta ** r (round 0: 1)"""
+    """round r executes the teacher's action with probability beta ** r (round 0: 1)"""
     noise: float = 0.1
-    """std of the Gaussian noise on the student's actions while collecting (not on the expert's)"""
+    """std of the Gaussian noise on the student's actions while collecting (not on the teacher's)"""
     track_tolerance: float = 0.05
-    """the labelling expert steers an agent back onto its plan within this distance (m), else replans"""
-    updates: int = 3_000
+    """teacher expert: it steers an agent back onto its plan within this distance (m), else replans"""
+    updates: int = 2_000
     """Adam steps after each round, on the whole aggregate dataset"""
     batch_size: int = 256
     """states per Adam step"""
@@ -90,6 +101,8 @@ class Args:
     """episodes per in-training evaluation (after every round)"""
     eval_seed_offset: int = 1_500_000_000
     """evaluations reset with seed + eval_seed_offset: the same episodes each time, not eval/evaluate.py's"""
+    scene_seed_offset: int = 500_000_000
+    """the reset scenes are seeded seed + scene_seed_offset + k: apart from training's and both evaluations' seeds"""
     buffer_size: int = 200_000
     """capacity of the aggregate dataset in states (the oldest are dropped beyond it)"""
     num_obstacles: int = 1
@@ -108,6 +121,8 @@ def resolve_args(args: Args) -> Args:
                  "eval_episodes", "buffer_size"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.reset_scenes < 0:
+        raise ValueError(f"--reset-scenes must be >= 0, got {args.reset_scenes}")
     for name in ("expert_steps", "round_steps"):
         if getattr(args, name) % args.num_envs:
             raise ValueError(f"--{name.replace('_', '-')} ({getattr(args, name)}) must be a multiple of --num-envs "
@@ -144,10 +159,11 @@ class DAgger:
         return action
 
     def update(self, obs: Obs, expert_action: torch.Tensor, obstacle_pos: torch.Tensor) -> dict[str, float]:
-        action_loss = F.mse_loss(self.actor(obs), expert_action)
+        action, obstacle = self.actor.act_and_predict(obs)
+        action_loss = F.mse_loss(action, expert_action)
         loss, out = action_loss, {"action_loss": action_loss.item()}
         if self.model == "visual":
-            obstacle_loss = F.mse_loss(self.actor.predict_obstacle(obs), obstacle_pos)
+            obstacle_loss = F.mse_loss(obstacle, obstacle_pos)
             loss = loss + self.aux_weight * obstacle_loss
             out["obstacle_loss"] = obstacle_loss.item()
         self.optimizer.zero_grad()
@@ -172,14 +188,27 @@ def expert_input(obs: Obs, obstacle_pos: torch.Tensor) -> torch.Tensor:
     return torch.cat([obstacle_pos, obs["state"]], dim=1) if isinstance(obs, dict) else obs
 
 
-def collect_round(envs, obs: Obs, obstacle_pos: torch.Tensor, student: DAgger, expert: ExpertPolicy,
+def make_teacher(args: Args):
+    """The labelling policy on the scalar observation: ``DetourPolicy`` or ``ExpertPolicy`` in tracking mode."""
+    return DetourPolicy() if args.teacher == "detour" else ExpertPolicy(track_tolerance=args.track_tolerance)
+
+
+def label_reset_scenes(envs, teacher, dataset: LabelledStates, scenes: int, seed: int) -> None:
+    """The first observation of ``scenes`` scenes seeded ``seed ..``, each stored with the teacher's action for it."""
+    n = envs.num_envs
+    for start in range(0, scenes - scenes % n, n):
+        obs, info = envs.reset(seed=seed + start)
+        dataset.add(obs, teacher(expert_input(obs, info["obstacle_pos"])), info["obstacle_pos"])
+
+
+def collect_round(envs, obs: Obs, obstacle_pos: torch.Tensor, student: DAgger, teacher,
                   dataset: LabelledStates, steps: int, beta: float, noise: float, generator: torch.Generator,
                   stats: Means) -> tuple[Obs, torch.Tensor]:
-    """``steps`` transitions under the mixture (expert with probability ``beta``), every observation stored with the
-    expert's action; returns the observation (and obstacle position) to continue from."""
+    """``steps`` transitions under the mixture (teacher with probability ``beta``), every observation stored with the
+    teacher's action; returns the observation (and obstacle position) to continue from."""
     n = envs.num_envs
     for _ in range(steps // n):
-        label = expert(expert_input(obs, obstacle_pos))
+        label = teacher(expert_input(obs, obstacle_pos))
         action = label
         if beta < 1.0:
             student_action = student.act(obs, noise).cpu()
@@ -207,9 +236,13 @@ def make_envs(args: Args, num_envs: int, seed: int):
 def train_loop(args: Args, student: DAgger, dataset: LabelledStates, rng: np.random.Generator, state: TrainState,
                envs, eval_envs, train_seed: int) -> None:
     run_dir, log_path = args.run_dir, args.run_dir / "log.jsonl"
-    expert = ExpertPolicy(track_tolerance=args.track_tolerance)
+    teacher = make_teacher(args)
     generator = torch.Generator().manual_seed(train_seed)
     start, wall0 = time.time(), state.wall_time
+    torch.set_num_threads(1)
+    if state.global_step == 0 and args.reset_scenes:
+        label_reset_scenes(envs, teacher, dataset, args.reset_scenes, args.seed + args.scene_seed_offset)
+        print(f"labelled {dataset.size:,} reset scenes in {time.time() - start:.0f} s", flush=True)
     obs, info = envs.reset(seed=train_seed)
     obstacle_pos = info["obstacle_pos"]
     while state.global_step < args.total_timesteps:
@@ -221,7 +254,7 @@ def train_loop(args: Args, student: DAgger, dataset: LabelledStates, rng: np.ran
         beta = args.beta**r
         stats, round_start = Means(), time.time()
         torch.set_num_threads(1)
-        obs, obstacle_pos = collect_round(envs, obs, obstacle_pos, student, expert, dataset, steps, beta, args.noise,
+        obs, obstacle_pos = collect_round(envs, obs, obstacle_pos, student, teacher, dataset, steps, beta, args.noise,
                                           generator, stats)
         collect_time = time.time() - round_start
         state.global_step += steps

@@ -62,9 +62,19 @@ class ObstacleEncoder(nn.Module):
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         x = image.float() / 255.0
-        x = F.leaky_relu(self.conv1(x))
+        x = F.leaky_relu(self._conv1(x))
         x = F.leaky_relu(self.conv2(x))
         return self.fc1(x.flatten(1))
+
+    def _conv1(self, x: torch.Tensor) -> torch.Tensor:
+        """Conv1: its 4x4 stride-4 windows do not overlap, so on the CPU it is one matrix product over the image's
+        4x4 patches (the same weights and result; the convolution's backward pass is about 6x slower there)."""
+        n, c, h, w = x.shape
+        if x.is_cuda or h % 4 or w % 4:
+            return self.conv1(x)
+        patches = x.view(n, c, h // 4, 4, w // 4, 4).permute(0, 2, 4, 1, 3, 5).reshape(n, h // 4, w // 4, c * 16)
+        out = F.linear(patches, self.conv1.weight.flatten(1), self.conv1.bias)
+        return out.permute(0, 3, 1, 2).contiguous(memory_format=torch.channels_last)
 
 
 class _ObsNet(nn.Module):
@@ -115,9 +125,19 @@ class Actor(_ObsNet):
         self.fc5 = nn.Linear(hidden_dim, action_dim)
 
     def forward(self, obs: Obs) -> torch.Tensor:
-        x = F.leaky_relu(self.fc3(self.embed(obs)))
+        return self._head(self.embed(obs))
+
+    def _head(self, x: torch.Tensor) -> torch.Tensor:
+        x = F.leaky_relu(self.fc3(x))
         x = F.leaky_relu(self.fc4(x))
         return torch.tanh(self.fc5(x))
+
+    def act_and_predict(self, obs: Obs) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(self(obs), self.predict_obstacle(obs))`` with one pass of the encoder (what a supervised step needs)."""
+        if self.encoder is None:
+            return self(obs), obs[:, :OBSTACLE_DIM]
+        features = self.encoder(obs["image"])
+        return self._head(torch.cat([features, obs["state"]], dim=1)), self.aux_head(features)
 
 
 class Critic(_ObsNet):

@@ -20,7 +20,7 @@ from ms_visavoid.networks import Actor, obs_to
 from ms_visavoid.robot import KinovaGen3
 from ms_visavoid.wrappers import STATE_DIM
 
-POLICY_NAMES = ("random", "naive", "naive-align", "expert")
+POLICY_NAMES = ("random", "naive", "naive-align", "detour", "expert")
 """Policies ``load_policy`` knows by name; ``expert:FILE.pt`` is the modular baseline; anything else is a checkpoint or
 shipped policy (.pt)."""
 
@@ -44,6 +44,24 @@ class RandomPolicy:
         return torch.rand(n, 6, generator=self.generator) * 2 - 1
 
 
+def _step_towards(goal: torch.Tensor, agent_pos: torch.Tensor, agent_quat: torch.Tensor, align: bool) -> torch.Tensor:
+    """The action moving the agent at most one step (1 cm) straight to ``goal``; with ``align``, also turning the tool
+    axis (the agent frame's z) towards the goal, at most one rotation step (2 degrees) per axis."""
+    offset = goal - agent_pos
+    dist = torch.linalg.norm(offset, dim=1, keepdim=True).clamp_min(1e-9)
+    translation = offset / dist * torch.clamp(dist / KinovaGen3.pos_step, max=1.0)
+    rotation = torch.zeros_like(translation)
+    if align:
+        w, x, y, z = agent_quat.unbind(1)
+        tool_axis = torch.stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], 1)
+        direction = offset / dist
+        axis = torch.linalg.cross(tool_axis, direction)
+        angle = torch.atan2(torch.linalg.norm(axis, dim=1, keepdim=True), (tool_axis * direction).sum(1, keepdim=True))
+        rotvec = axis / torch.linalg.norm(axis, dim=1, keepdim=True).clamp_min(1e-9) * angle
+        rotation = torch.clamp(rotvec / KinovaGen3.rot_step, -1.0, 1.0)
+    return torch.cat([translation, rotation], dim=1).float()
+
+
 class NaivePolicy:
     """Straight-line steps of the agent towards the target, ignoring the obstacle.
 
@@ -57,20 +75,40 @@ class NaivePolicy:
 
     def __call__(self, obs) -> torch.Tensor:
         s = _state(obs, self.model)
-        target, agent_pos, agent_quat = s[:, 0:3], s[:, 3:6], s[:, 6:10]
-        offset = target - agent_pos
-        dist = torch.linalg.norm(offset, dim=1, keepdim=True).clamp_min(1e-9)
-        translation = offset / dist * torch.clamp(dist / KinovaGen3.pos_step, max=1.0)
-        rotation = torch.zeros_like(translation)
-        if self.align:
-            w, x, y, z = agent_quat.unbind(1)
-            tool_axis = torch.stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], 1)
-            direction = offset / dist
-            axis = torch.linalg.cross(tool_axis, direction)
-            angle = torch.atan2(torch.linalg.norm(axis, dim=1, keepdim=True), (tool_axis * direction).sum(1, keepdim=True))
-            rotvec = axis / torch.linalg.norm(axis, dim=1, keepdim=True).clamp_min(1e-9) * angle
-            rotation = torch.clamp(rotvec / KinovaGen3.rot_step, -1.0, 1.0)
-        return torch.cat([translation, rotation], dim=1).float()
+        return _step_towards(s[:, 0:3], s[:, 3:6], s[:, 6:10], self.align)
+
+
+class DetourPolicy:
+    """A privileged closed-loop rule (scalar observation: it reads the true obstacle position): one detour waypoint.
+
+    Every step, from the current state alone: when the straight segment from the agent to the target passes within
+    ``trigger`` (the obstacle radius + 10 cm) of the obstacle centre, the goal is the point ``clearance`` from the
+    centre in the direction from the centre to the segment's closest point, tilted upwards (+``lift`` z) and made
+    perpendicular to the segment; otherwise the goal is the target. The action is naive-align's towards that goal (1 cm,
+    the tool axis turned towards the goal). Its action is a function of the observation (no plan, no memory), which
+    makes it a consistent DAgger teacher; ``ExpertPolicy`` (the whole-arm planner) solves more scenes.
+    """
+
+    def __init__(self, trigger: float = 0.175, clearance: float = 0.25, lift: float = 0.7):
+        self.model, self.trigger, self.clearance, self.lift = "scalar", trigger, clearance, lift
+
+    def __call__(self, obs) -> torch.Tensor:
+        obs = torch.as_tensor(obs["state"] if isinstance(obs, dict) else obs, dtype=torch.float64)
+        obstacle, target, agent_pos, agent_quat = obs[:, 0:3], obs[:, 3:6], obs[:, 6:9], obs[:, 9:13]
+        segment = target - agent_pos
+        length = torch.linalg.norm(segment, dim=1, keepdim=True).clamp_min(1e-9)
+        along = segment / length
+        t = ((obstacle - agent_pos) * along).sum(1, keepdim=True).clamp(min=0.0).minimum(length)
+        closest = agent_pos + t * along
+        away = closest - obstacle
+        blocked = torch.linalg.norm(away, dim=1, keepdim=True) < self.trigger
+        up = torch.zeros_like(away)
+        up[:, 2] = self.lift
+        side = away / torch.linalg.norm(away, dim=1, keepdim=True).clamp_min(1e-9) + up
+        side = side - (side * along).sum(1, keepdim=True) * along
+        side = side / torch.linalg.norm(side, dim=1, keepdim=True).clamp_min(1e-9)
+        goal = torch.where(blocked, obstacle + self.clearance * side, target)
+        return _step_towards(goal, agent_pos, agent_quat, align=True)
 
 
 class Policy:
@@ -110,8 +148,8 @@ class ModularPolicy:
 
 
 def load_policy(spec: str | Path, model: str = "visual", seed: int = 0, device: torch.device | str = "cpu"):
-    """A policy by name or file: "random" (seeded with ``seed``), "naive", "naive-align", "expert" (privileged: the
-    scalar observation), "expert:FILE.pt" (the expert on FILE's obstacle estimate: ``ModularPolicy``), or a .pt
+    """A policy by name or file: "random" (seeded with ``seed``), "naive", "naive-align", "detour" and "expert" (privileged:
+    the scalar observation), "expert:FILE.pt" (the expert on FILE's obstacle estimate: ``ModularPolicy``), or a .pt
     written by baselines/td3.py (a shipped policy, best.pt or latest.pt; it brings its own model).
 
     ``model`` is the observation random and naive read ("visual" or "scalar"; their actions do not depend on it).
@@ -120,6 +158,8 @@ def load_policy(spec: str | Path, model: str = "visual", seed: int = 0, device: 
         return RandomPolicy(model, seed)
     if spec in ("naive", "naive-align"):
         return NaivePolicy(model, align=spec == "naive-align")
+    if spec == "detour":
+        return DetourPolicy()
     if spec == "expert":
         return ExpertPolicy()
     if str(spec).startswith("expert:"):

@@ -85,15 +85,16 @@ def test_the_supervised_step_fits_the_experts_actions_and_the_obstacle():
 def test_a_dagger_run_checkpoints_resumes_and_ships(model, tmp_path):
     run = tmp_path / model
     common = dict(model=model, seed=0, num_envs=2, num_workers=0, expert_steps=32, round_steps=16, updates=5,
-                  batch_size=16, eval_episodes=1, buffer_size=1000, run_dir=run, torch_threads=1)
+                  batch_size=16, eval_episodes=1, buffer_size=1000, run_dir=run, torch_threads=1, reset_scenes=6)
     first = dagger.main(dagger.Args(total_timesteps=48, **common))
-    assert first["global_step"] == 48 and first["dataset_size"] == 48 and first["num_updates"] == 10
+    # 6 reset scenes (labelled once, before round 0), then 48 transitions
+    assert first["global_step"] == 48 and first["dataset_size"] == 54 and first["num_updates"] == 10
     for name in ("latest.pt", "best.pt", "replay.npz", "log.jsonl"):
         assert (run / name).is_file(), name
     with pytest.raises(ValueError, match="--resume"):
         dagger.main(dagger.Args(total_timesteps=64, **common))
     second = dagger.main(dagger.Args(total_timesteps=64, resume=True, **common))
-    assert second["global_step"] == 64 and second["dataset_size"] == 64 and second["num_updates"] == 15
+    assert second["global_step"] == 64 and second["dataset_size"] == 70 and second["num_updates"] == 15
     log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
     assert [(r["kind"], r["round"], r["step"]) for r in log] == [
         ("train", 0, 32), ("eval", 0, 32), ("train", 1, 48), ("eval", 1, 48), ("train", 2, 64), ("eval", 2, 64)]
