@@ -100,8 +100,10 @@ def model_card(policy: dict[str, Any], out: Path, args: Args) -> str:
     name = out.name
     algo = trainer(saved)
     if algo == "DAgger":
-        settings = (f"| rounds | {saved['expert_steps']:,} expert steps, then {saved['round_steps']:,} per round with the "
-                    f"expert's share beta^round, beta {saved['beta']}; {saved['updates']:,} Adam steps per round, batch "
+        teacher = saved.get("teacher", "expert")  # runs before --teacher existed were labelled by the planner
+        settings = (f"| teacher, rounds | {teacher}; {saved.get('reset_scenes', 0):,} labelled reset scenes, "
+                    f"{saved['expert_steps']:,} teacher steps, then {saved['round_steps']:,} per round with the "
+                    f"teacher's share beta^round, beta {saved['beta']}; {saved['updates']:,} Adam steps per round, batch "
                     f"{saved['batch_size']}, lr {saved['lr']:g}, auxiliary weight {saved['aux_weight']:g} |")
     else:
         settings = (f"| replay ratio, batch, learning rates | {saved['replay_ratio']}, {saved['batch_size']}, actor "

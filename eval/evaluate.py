@@ -49,9 +49,9 @@ DISSERTATION = {
 @dataclass
 class Args:
     policy: str = "naive"
-    """random, naive, naive-align, expert (privileged), expert:VISUAL.pt (the expert on that visual model's obstacle
-    estimate), or a TD3 checkpoint (.pt) written by baselines/td3.py; a path with {seed} in it names one model per
-    seed (seed s evaluates the model trained with seed s, as Table 3)"""
+    """random, naive, naive-align, detour and expert (both privileged), expert:VISUAL.pt (the expert on that visual
+    model's obstacle estimate), or a checkpoint (.pt) written by baselines/td3.py or dagger.py; a path with {seed} in it
+    names one model per seed (seed s evaluates the model trained with seed s, as Table 3)"""
     episodes: int = 100
     """episodes per seed"""
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2, 3, 4])

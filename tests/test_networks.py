@@ -51,3 +51,19 @@ def test_networks_are_sized_from_the_spaces_and_old_checkpoints_keep_their_sizes
     two_views = make_actor("visual")
     wide = Actor(**{**visual, "image_shape": [2, 64, 64]})
     assert count_parameters(wide) - count_parameters(two_views) == 16 * 4 * 4
+
+
+def test_conv1_as_a_patch_product_equals_the_convolution_forward_and_backward():
+    import torch.nn.functional as F
+
+    from ms_visavoid.networks import ObstacleEncoder
+
+    torch.manual_seed(0)
+    encoder = ObstacleEncoder()
+    image = torch.randint(0, 256, (5, 1, 64, 64), dtype=torch.uint8)
+    x = image.float() / 255.0
+    reference = encoder.fc1(F.leaky_relu(encoder.conv2(F.leaky_relu(encoder.conv1(x)))).flatten(1))
+    grad_ref = torch.autograd.grad(reference.square().sum(), encoder.conv1.weight)[0]
+    out = encoder(image)
+    grad = torch.autograd.grad(out.square().sum(), encoder.conv1.weight)[0]
+    assert torch.allclose(out, reference, atol=1e-5) and torch.allclose(grad, grad_ref, rtol=1e-4, atol=1e-4)

@@ -11,7 +11,7 @@ import torch
 from baselines import td3
 from baselines.run_dir import TrainState, checkpoint_payload
 from ms_visavoid.checkpoint import atomic_save
-from ms_visavoid.policies import NaivePolicy, RandomPolicy, load_policy
+from ms_visavoid.policies import DetourPolicy, NaivePolicy, RandomPolicy, load_policy
 from tests.fakes import spaces
 
 REPO = Path(__file__).resolve().parents[1]
@@ -32,6 +32,7 @@ def test_load_policy_names_checkpoints_and_errors(tmp_path):
     obs = {"image": torch.zeros(2, 1, 64, 64, dtype=torch.uint8), "state": torch.zeros(2, 23)}
     assert policy.model == "visual" and policy(obs).shape == (2, 6) and policy.predict_obstacle(obs).shape == (2, 3)
 
+    assert isinstance(load_policy("detour"), DetourPolicy) and load_policy("detour").model == "scalar"
     with pytest.raises(ValueError, match="unknown policy 'nave'"):
         load_policy("nave")
     with pytest.raises(FileNotFoundError, match="missing.pt"):
@@ -47,3 +48,30 @@ def test_every_shipped_policy_loads_with_the_dissertation_actor():
     for path in sorted((REPO / "baselines" / "policies").glob("*.pt")):
         policy = load_policy(path)
         assert count_parameters(policy.actor) == expected[policy.model], path.name
+
+
+def _scalar_obs(obstacle, target, agent) -> torch.Tensor:
+    """Scalar observations (N, 26) with the agent's tool axis pointing down (quaternion of a half-turn about x)."""
+    n = len(obstacle)
+    quat = torch.tensor([[0.0, 1.0, 0.0, 0.0]]).expand(n, 4)
+    rest = torch.zeros(n, 13)
+    return torch.cat([torch.as_tensor(obstacle), torch.as_tensor(target), torch.as_tensor(agent), quat, rest], 1).float()
+
+
+def test_detour_goes_straight_when_clear_and_beside_the_obstacle_when_blocked():
+    agent, target = [0.0, -0.3, 0.6], [0.0, 0.3, 0.6]
+    obs = _scalar_obs([[0.5, 0.0, 0.6],  # far from the line: straight, as naive-align
+                       [0.05, 0.0, 0.6],  # 5 cm beside the line: around it, away from the obstacle and upwards
+                       [0.0, 0.0, 0.6]], [target] * 3, [agent] * 3)  # on the line: over it
+    action = DetourPolicy()(obs)
+    naive = NaivePolicy(model="scalar", align=True)(obs)
+    assert action.shape == (3, 6) and action.dtype == torch.float32 and action.abs().max() <= 1.0
+    assert torch.allclose(action[0], naive[0])
+    for row in (1, 2):
+        step = action[row, :3]
+        assert torch.linalg.norm(step) == pytest.approx(1.0, abs=1e-5)  # one whole 1 cm step
+        assert step[2] > 0.3 and step[1] > 0  # up, and still towards the target
+    assert action[1, 0] < -0.1 and action[2, 0].abs() < 1e-6  # away from the obstacle's side; on the line, just up
+    # a function of the state alone: the same rows in another order and batch give the same actions
+    again = DetourPolicy()(obs[[2, 0, 1]])
+    assert torch.equal(again, action[[2, 0, 1]])
