@@ -4,6 +4,13 @@ Each arm link's collision geometry in ``gen3.urdf`` is one capsule; reading them
 the physics, the rendering and this analytic check on the same numbers. Everything is batched and
 written once for torch (thousands of GPU sub-scenes) and numpy (the CPU backend's one scene, where
 numpy is several times faster on arrays this small); see ``ms_visavoid.arrays``.
+
+Obstacles (``OBSTACLE_SHAPES``) are all one kind of solid: an axis-aligned box *core*, possibly flat or a point,
+swept by a ball of radius ``r`` (the Minkowski sum of the two, a "rounded box"). A sphere is a point core, a vertical
+capsule a vertical segment core, a box a box core with ``r = 0``. ``obstacle_core`` turns a shape and its half extents
+(the half sizes of its axis-aligned bounding box, the task's size parameter) into that core and radius, and
+``segment_box_distance`` (exact) gives the distance from an arm capsule's axis to a core, so one function serves every
+shape: the distance between an arm capsule and an obstacle is ``segment_box_distance - r_link - r_obstacle``.
 """
 
 from __future__ import annotations
@@ -63,6 +70,84 @@ def segment_segment_distance(a1, b1, a2, b2):
     p1 = a1 + s[..., None] * d1
     p2 = a2 + t_clamped[..., None] * d2
     return norm(p1 - p2)
+
+
+OBSTACLE_SHAPES = ("sphere", "box", "capsule")
+"""Obstacle shapes; a shape's id (``info["obstacle_shape"]``) is its index here, in every task."""
+
+
+def sort_last(x):
+    """``x`` sorted along its last axis; numpy or torch."""
+    return torch.sort(x, dim=-1).values if isinstance(x, torch.Tensor) else np.sort(x, axis=-1)
+
+
+def point_box_distance(p, centre, half):
+    """Distance from points ``p`` to axis-aligned boxes (``centre``, half extents ``half``; all (..., 3), broadcast),
+    0 inside; numpy or torch."""
+    return norm((abs(p - centre) - half).clip(0, None))
+
+
+def segment_box_distance(a, b, centre, half):
+    """Exact distance from segments ``ab`` to axis-aligned boxes (``centre``, half extents ``half`` >= 0, which may be 0
+    along any axis: a point or a segment is a box too); all (..., 3), broadcast; 0 where they meet; numpy or torch.
+
+    The squared distance from ``a + t (b - a)`` to the box, ``f(t) = sum_i max(|a_i + t d_i - c_i| - h_i, 0)^2``, is
+    convex in t and quadratic between the (at most six) values of t where a coordinate crosses a face plane
+    ``c_i +- h_i``. With those knots and 0 and 1 sorted, each of the seven intervals has one quadratic, whose minimum on
+    the interval is found in closed form; f is evaluated there exactly and the least of the seven is the minimum over
+    [0, 1] (that of a convex piecewise quadratic is the least of its pieces' minima). No iteration, no tolerance: exact
+    up to floating point.
+    """
+    xp = namespace(a, b, centre, half)
+    p = a - centre
+    d = b - a
+    p, d, half = p + 0 * d + 0 * half, d + 0 * p, half + 0 * p  # one broadcast shape (..., 3)
+    moving = abs(d) > 1e-12
+    safe_d = xp.where(moving, d, xp.ones_like(d))
+    knots = [xp.where(moving, (sign * half - p) / safe_d, xp.zeros_like(d)) for sign in (1.0, -1.0)]
+    ends = xp.stack([xp.zeros_like(d[..., 0]), xp.ones_like(d[..., 0])], axis=-1)
+    t = sort_last(xp.concatenate([ends, *knots], axis=-1).clip(0, 1))  # (..., 8)
+    lo, hi = t[..., :-1], t[..., 1:]  # (..., 7) intervals
+    mid = 0.5 * (lo + hi)
+    q = p[..., None, :] + mid[..., None] * d[..., None, :]  # (..., 7, 3): a point inside each interval
+    h = half[..., None, :]
+    outside = abs(q) > h  # the axes whose face term is active on the interval, and on which side
+    face = xp.where(q > 0, h, -h)
+    dd = xp.where(outside, d[..., None, :] * d[..., None, :], xp.zeros_like(q)).sum(-1)
+    num = xp.where(outside, d[..., None, :] * (p[..., None, :] - face), xp.zeros_like(q)).sum(-1)
+    flat = dd <= 1e-24
+    best = xp.where(flat, mid, -num / xp.where(flat, xp.ones_like(dd), dd))
+    best = xp.minimum(xp.maximum(best, lo), hi)
+    closest = p[..., None, :] + best[..., None] * d[..., None, :]
+    gap = (abs(closest) - h).clip(0, None)
+    return xp.sqrt(xp.amin((gap * gap).sum(-1), axis=-1))
+
+
+def obstacle_core(shape, half_extents):
+    """The core half extents (..., 3) and radius (...) of obstacles of ``shape`` (ids of ``OBSTACLE_SHAPES``, (...))
+    and ``half_extents`` (their bounding boxes' half sizes, (..., 3)): a sphere of radius r has half extents
+    (r, r, r); an axis-aligned box its own; a vertical capsule of radius r and axis half-length l has (r, r, r + l)."""
+    xp = namespace(half_extents)
+    round_ = shape != OBSTACLE_SHAPES.index("box")
+    radius = xp.where(round_, half_extents[..., 0], xp.zeros_like(half_extents[..., 0]))
+    core = half_extents - radius[..., None]
+    core = xp.where((shape == OBSTACLE_SHAPES.index("sphere"))[..., None], xp.zeros_like(core), core)
+    return core, radius
+
+
+def point_obstacle_distance(p, centre, shape, half_extents):
+    """Distance from points ``p`` to the surfaces of obstacles (``centre`` (..., 3), ``shape`` (...),
+    ``half_extents`` (..., 3)), broadcast; negative inside a sphere or capsule, 0 inside a box's core."""
+    core, radius = obstacle_core(shape, half_extents)
+    return point_box_distance(p, centre, core) - radius
+
+
+def segment_obstacle_distance(a, b, centre, shape, half_extents):
+    """Distance from segments ``ab`` to the surfaces of obstacles, as ``point_obstacle_distance``; exact for every
+    shape (``segment_box_distance`` to the obstacle's core, minus its radius). A capsule of radius r collides with an
+    obstacle where this is <= r."""
+    core, radius = obstacle_core(shape, half_extents)
+    return segment_box_distance(a, b, centre, core) - radius
 
 
 class ArmCapsules:

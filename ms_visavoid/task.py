@@ -1,9 +1,13 @@
-"""Gen3ReachAvoid-v1: reach a random target with a Kinova Gen3 while avoiding a random sphere.
+"""Gen3ReachAvoid-v1: reach a random target with a Kinova Gen3 while avoiding a random sphere; and its variants.
 
 A ManiSkill3 rebuild of the task of Sanches & Romero (2021), "End-to-End Visual Obstacle Avoidance
 for a Robotic Manipulator using Deep Reinforcement Learning"; numbers are the dissertation's unless
 marked *project choice*. The specification (action and observation spaces, rewards, starting state,
 episode end, arguments) is the docstring of ``Gen3ReachAvoidEnv``: ``help(ms_visavoid.Gen3ReachAvoidEnv)``.
+
+Registered ids (``VARIANTS``): ``Gen3ReachAvoid-v1`` (the dissertation's task, unchanged), ``Gen3ReachAvoidClutter-v1``
+(three obstacles of mixed shapes and sizes) and ``Gen3ReachAvoidTwoCam-v1`` (the dissertation's task seen by a top and a
+side camera); the variants are the same class with other defaults, ManiSkill's ``register_env`` keyword arguments.
 """
 
 from __future__ import annotations
@@ -23,15 +27,30 @@ from mani_skill.render.shaders import PREBUILT_SHADER_CONFIGS, ShaderConfig
 from mani_skill.sensors.camera import CameraConfig
 from mani_skill.utils import sapien_utils
 from mani_skill.utils.registration import register_env
-from mani_skill.utils.structs import Pose
+from mani_skill.utils.structs import Actor, Pose
 from mani_skill.utils.structs.types import SimConfig
 
-from ms_visavoid.arrays import namespace, norm, to_torch
-from ms_visavoid.collision import ArmCapsules, point_segment_distance, segment_segment_distance
+from ms_visavoid.arrays import like, namespace, norm, to_torch
+from ms_visavoid.collision import (
+    OBSTACLE_SHAPES,
+    ArmCapsules,
+    obstacle_core,
+    point_box_distance,
+    point_obstacle_distance,
+    point_segment_distance,
+    segment_box_distance,
+    segment_segment_distance,
+)
 from ms_visavoid.render_check import CAMERA_OBS_MODES, renderer_available, require_renderer
 from ms_visavoid.robot import ARM_LINKS, KINEMATICS_URDF_PATH, START_QPOS, URDF_PATH, KinovaGen3
 
 TASK_ID = "Gen3ReachAvoid-v1"
+CLUTTER_TASK_ID = "Gen3ReachAvoidClutter-v1"
+TWO_CAMERA_TASK_ID = "Gen3ReachAvoidTwoCam-v1"
+CAMERAS = {"top": "policy_camera", "side": "side_camera"}
+"""``camera_views`` entry -> ManiSkill sensor name (``obs["sensor_data"][name]``)."""
+PARKED_Z = -10.0
+"""Height (m) where an obstacle actor of a shape not drawn this episode waits: below the floor, beyond every camera."""
 START_TCP = (-0.029, -0.015, 0.473)
 """The tool point at the start configuration, in the base frame (m)."""
 
@@ -47,11 +66,16 @@ INFO_SCHEMA = {
     "collision_workspace": "bool (N,): a link touches the floor or a wall",
     "collision_self": "bool (N,): two links at least three apart in the chain touch",
     "target_pos": "float (N, 3): the target (m, sub-scene frame)",
-    "obstacle_pos": "float (N, 3): the first obstacle's centre (m); the auxiliary head's label",
+    "obstacle_pos": "float (N, 3) with one obstacle (zeros without), (N, K, 3) with K > 1: every obstacle's centre (m)",
+    "obstacle_shape": "int64 (N, K): each obstacle's shape, an index of collision.OBSTACLE_SHAPES (0 sphere, 1 box, 2 capsule)",
+    "obstacle_half_extents": "float (N, K, 3): each obstacle's size, the half sizes of its axis-aligned bounding box (m)",
+    "obstacle_label": "float (N, K * F): the auxiliary head's label (Gen3ReachAvoidEnv.obstacle_label); obstacle_pos by default",
     "tcp_pos": "float (N, 3): the tool point (m)",
     "agent_pos": "float (N, 3): the agent, the controller's target pose (m)",
     "d_target": "float (N,): tool point to target (m)",
-    "d_obstacle": "float (N,): tool point to the nearest obstacle centre (m)",
+    "d_obstacle": "float (N,): the obstacle term's distance, d_obstacle_surface + obstacle_radius: for spheres of "
+                  "radius obstacle_radius (the default) the distance to the nearest centre (m)",
+    "d_obstacle_surface": "float (N,): tool point to the nearest obstacle surface, 0 inside one, inf without (m)",
     "d_decoupling": "float (N,): agent to tool point (m)",
     "ik_success": "bool (N,): the IK followed the agent this step (False: the arm held its last valid configuration)",
     "arm_segments": "float (N, 8, 2, 3): each link's capsule axis, both ends (m)",
@@ -61,8 +85,7 @@ INFO_SCHEMA = {
     "reward_outcome": "float (N,): +success_reward on success, collision_reward on a collision, else 0",
 }
 """The task's step info (``evaluate``), declared once: the batch (``ms_visavoid.vector``), evaluation and Rerun review
-read these keys. The four ``reward_*`` terms sum to the reward. With ``num_obstacles > 1`` there is also
-``obstacles_pos`` (N, K, 3)."""
+read these keys. The four ``reward_*`` terms sum to the reward. K is ``num_obstacles``."""
 INFO_KEYS = tuple(INFO_SCHEMA)
 
 
@@ -86,6 +109,33 @@ class Gen3ReachAvoidEnv(BaseEnv):
     its last valid configuration and the agent moves on alone: it is *decoupled*, and the arm tries
     again at every step. A fixed top-down 64x64 camera sees the floor, the walls, the obstacle and the
     arm, never the target or the agent. Control runs at 20 Hz over 100 Hz physics (5 sub-steps).
+
+    The arguments (below) extend the dissertation's scene, whose limits it names itself (one sphere of one
+    size, one fixed camera): ``num_obstacles`` obstacles, each a sphere, an axis-aligned box or a vertical
+    capsule (``obstacle_shapes``) of sizes drawn from ``obstacle_size_range``, seen by one or two fixed
+    cameras (``camera_views``). The defaults are the dissertation's task, unchanged. Registered variants:
+
+    | id | differs from ``Gen3ReachAvoid-v1`` in |
+    |---|---|
+    | ``Gen3ReachAvoidClutter-v1`` | ``num_obstacles=3``, ``obstacle_shapes=("sphere", "box", "capsule")``, ``obstacle_size_range=(0.05, 0.1)`` |
+    | ``Gen3ReachAvoidTwoCam-v1`` | ``camera_views=("top", "side")`` |
+
+    *Shapes, sizes and how they are drawn.* Every obstacle is axis-aligned: a box does not turn, a
+    capsule stands upright (its axis along z). Its size is ``half_extents``, the half sizes of its
+    axis-aligned bounding box: (r, r, r) for a sphere of radius r, the box's own, (r, r, r + l) for a
+    capsule of radius r and axis half-length l. SAPIEN fixes a primitive's size when it is built, so each
+    obstacle *slot* holds one kinematic actor per shape of ``obstacle_shapes``, built per sub-scene with
+    its own size (ManiSkill's ``set_scene_idxs`` / ``Actor.merge``); at every reset each slot draws its
+    shape and the unused actors wait at z = -10 m, below the floor and out of every camera. Sizes are
+    therefore drawn at each *reconfiguration* (ManiSkill's convention for object variety), per
+    sub-scene, from ManiSkill's per-sub-scene episode RNG, so a seed gives the same sizes on CPU and GPU:
+    with ``obstacle_size_range=(lo, hi)`` a sphere's radius, each half extent of a box, and a capsule's
+    radius and axis half-length are uniform in [lo, hi]; without one (the default) each of them is
+    ``obstacle_radius``. ``reconfiguration_freq=1`` redraws the sizes at every reset on the CPU backend
+    (``ms_visavoid.vector`` reconfigures at every full reset of a task with a size range, so row i's
+    sizes follow from its first seed on either backend); ManiSkill cannot reconfigure on a partial reset, so
+    GPU batches keep their sizes between full resets. The sizes in use are ``info["obstacle_half_extents"]``
+    and the collision check reads them, per sub-scene.
 
     This is the task of Sanches & Romero (2021), "End-to-End Visual Obstacle Avoidance for a Robotic
     Manipulator using Deep Reinforcement Learning" (ICMC-USP), rebuilt on ManiSkill3; numbers are the
@@ -113,8 +163,9 @@ class Gen3ReachAvoidEnv(BaseEnv):
     ## Observation Space
 
     ManiSkill's own observation, ``obs_mode="state_dict"`` (``"state"`` is the same flattened in this
-    order: (N, 38 + 3K) for K obstacles, (N, 41) by default). Poses are position (3) then quaternion
-    wxyz (4), in the sub-scene frame, whose origin is the robot base:
+    order: (N, 38 + 3K) for K obstacles, (N, 41) by default, plus K * F where ``obstacle_label`` is
+    there). Poses are position (3) then quaternion wxyz (4), in the sub-scene frame, whose origin is the
+    robot base:
 
     | key | shape | meaning | unit |
     |---|---|---|---|
@@ -124,20 +175,33 @@ class Gen3ReachAvoidEnv(BaseEnv):
     | ``extra/tcp_pose`` | (N, 7) | tool point, 6.46 cm beyond the flange along its axis | m, - |
     | ``extra/agent_pose`` | (N, 7) | the agent | m, - |
     | ``extra/target_pos`` | (N, 3) | the target | m |
-    | ``extra/obstacle_pos`` | (N, 3K) | obstacle centres (state modes only) | m |
+    | ``extra/obstacle_pos`` | (N, 3K) | obstacle centres, slot order (state modes only) | m |
+    | ``extra/obstacle_label`` | (N, K * F) | ``obstacle_label`` (state modes, only where K > 1 or F > 3) | m, - |
+
+    ``obstacle_label`` describes every obstacle, F values each, nearest to the start tool point
+    (``START_TCP``) first: its centre (3); its half extents (3) where sizes can differ (a size range
+    or more than one shape); a one-hot of its shape over ``obstacle_shapes`` (one value per entry, in
+    that order) where there is more than one shape. So F = 3 and the label is the obstacle's centre for
+    the dissertation's task (and for any one-shape, one-size task); F = 9 for the clutter variant. The
+    order is a function of the scene alone (not of the slots, whose order is arbitrary), so that a
+    network that sees the scene can tell which obstacle each part of the label describes.
 
     Camera modes (``segmentation``, ``rgb``, ``rgb+segmentation``, ...) leave out ``obstacle_pos`` and
-    add ``sensor_data/policy_camera`` (``segmentation``: int16 (N, 64, 64, 1); ``rgb``: uint8
-    (N, 64, 64, 3)) and ``sensor_param/policy_camera`` (left out once ``VisAvoidObservation`` wraps the
-    task, which reads none of it). The camera is 2 m above the base looking straight down, 60 degree
-    field of view, near 0.01 m, far 2.5 m; image up is +x.
+    ``obstacle_label`` and add ``sensor_data/<camera>`` per camera (``segmentation``: int16
+    (N, 64, 64, 1); ``rgb``: uint8 (N, 64, 64, 3)) and ``sensor_param/<camera>`` (left out once
+    ``VisAvoidObservation`` wraps the task, which reads none of it). ``camera_views`` names them
+    (``CAMERAS``): ``"top"`` is ``policy_camera``, 2 m above the base looking straight down, 60 degree
+    field of view, near 0.01 m, far 2.5 m, image up +x (the dissertation's); ``"side"`` is
+    ``side_camera``, at (0.25, -0.98, 0.55) m just inside the -y wall looking along +y at
+    (0.25, 0, 0.55) m, 90 degree field of view, near 0.01 m, far 2.5 m, image up +z, image right +x:
+    it sees height, which the top view does not.
 
     ``ms_visavoid.wrappers.VisAvoidObservation(env, model="visual")`` (needs ``obs_mode="segmentation"``)
     gives the dissertation's visual state, a dict:
 
     | key / index | meaning | unit |
     |---|---|---|
-    | ``image`` | uint8 (N, 1, 64, 64): floor/walls 0, obstacle 85, arm 255 (target and agent never drawn) | - |
+    | ``image`` | uint8 (N, V, 64, 64), one channel per entry of ``camera_views`` in its order (V = 1 by default): floor/walls 0, obstacles 85, arm 255 (target and agent never drawn) | - |
     | ``state[0:3]`` | target position | m |
     | ``state[3:6]`` | agent position | m |
     | ``state[6:10]`` | agent orientation, quaternion wxyz with w >= 0 | - |
@@ -146,9 +210,10 @@ class Gen3ReachAvoidEnv(BaseEnv):
     | ``state[19:23]`` | tool orientation, quaternion wxyz with w >= 0 | - |
 
     ``VisAvoidObservation(env, model="scalar")`` (needs ``obs_mode="state_dict"``) gives a float32
-    (N, 26) vector: ``[0:3]`` the obstacle position (m), ``[3:26]`` the 23 state values above. The
-    obstacle position is also ``info["obstacle_pos"]``, the auxiliary head's training label; the
-    visual observation never contains it.
+    (N, K * F + 23) vector: ``obstacle_label`` (above; the obstacle position, 3 values, by default) then
+    the 23 state values above: (N, 26) for the dissertation's task, (N, 50) for the clutter variant. The
+    label is also ``info["obstacle_label"]``, the auxiliary head's training label (``info["obstacle_pos"]``
+    by default); the visual observation never contains it.
 
     ## Rewards
 
@@ -163,8 +228,13 @@ class Gen3ReachAvoidEnv(BaseEnv):
                             collision_reward on a collision (added to them), else 0
         huber(d, delta)   = d ** 2 / 2 if |d| <= delta, else delta * (|d| - delta / 2)
 
-    with d_target the tool point's distance to the target, d_obstacle its distance to the nearest
-    obstacle centre and d_decoupling the agent's distance to the tool point (m). Weights by default:
+    with d_target the tool point's distance to the target, d_obstacle = d_obstacle_surface + obstacle_radius
+    (d_obstacle_surface: the tool point's distance to the nearest obstacle surface, 0 inside) and
+    d_decoupling the agent's distance to the tool point (m). For spheres of radius ``obstacle_radius``,
+    the dissertation's one sphere included, d_obstacle is the distance to the nearest sphere centre, the
+    dissertation's term unchanged (computed as that distance there); for every other obstacle the term
+    reads the distance to its surface, offset so that it has the value of the dissertation's sphere at
+    the same clearance. Weights by default:
     c_target 10, c_obstacle 1, c_decoupling 1, huber_delta 0.5, d_ref 0.2, obstacle_power 8,
     decoupling_deadband 0.02, success_reward +20, collision_reward -15.
 
@@ -180,12 +250,17 @@ class Gen3ReachAvoidEnv(BaseEnv):
     - the target, in spherical coordinates around the start tool point with polar axis +x: r in
       [0.45, 0.625] m, inclination in [0, 100] deg, azimuth in [0, 180] deg from -y over the top to +y,
       so never below the start height;
+    - each obstacle's shape, one of ``obstacle_shapes`` (drawn only where there are several);
     - each obstacle's pivot on the start-target segment, from 0.30 m after the start to 0.15 m before
       the target; its centre offset from the pivot by a radius in [0, 0.30] m (uniform in radius, not
-      area) at an angle in [0, 360) deg in the plane perpendicular to the segment. An obstacle that
-      would touch the arm or the agent at the start is resampled.
+      area) at an angle in [0, 360) deg in the plane perpendicular to the segment. Every obstacle is
+      placed so, independently (they may overlap one another). An obstacle that would touch the arm or
+      the agent at the start, or hold the target, is resampled (the dissertation's sphere can never hold
+      the target: its centre is at least 0.15 m from it).
 
-    ``env.reset(options=dict(target_pos=..., obstacle_pos=...))`` fixes either instead.
+    ``env.reset(options=dict(target_pos=..., obstacle_pos=..., obstacle_shapes=...))`` fixes any of them
+    instead: ``obstacle_pos`` one (3,) centre for every obstacle or (K, 3), ``obstacle_shapes`` one name
+    or K names of ``obstacle_shapes`` (with the sizes built for that shape).
 
     ## Episode End
 
@@ -202,7 +277,10 @@ class Gen3ReachAvoidEnv(BaseEnv):
 
     Collisions are decided analytically on the arm's capsule envelope, the capsules of ``gen3.urdf``
     (*project choice*; the original checked Unity colliders): exact, batched, the same on CPU and GPU.
-    The obstacle has no physics shape. Every ``info`` key is described in this module's ``INFO_SCHEMA``.
+    The obstacles have no physics shape. Every obstacle is a rounded axis-aligned box (a box core, possibly
+    a point or a vertical segment, swept by a ball), so one exact segment-to-box distance
+    (``ms_visavoid.collision.segment_box_distance``) serves every shape; spheres keep the point-to-segment
+    distance. Every ``info`` key is described in this module's ``INFO_SCHEMA``.
 
     ## Arguments
 
@@ -210,7 +288,10 @@ class Gen3ReachAvoidEnv(BaseEnv):
     |---|---|---|
     | ``robot_uids`` | ``"kinova_gen3"`` | the robot (the only one supported) |
     | ``num_obstacles`` | ``1`` | obstacles per scene; 0 gives the easy variant without obstacle |
-    | ``obstacle_radius`` | ``0.075`` | obstacle sphere radius (m; the dissertation's 15 cm sphere) |
+    | ``obstacle_radius`` | ``0.075`` | obstacle sphere radius (m; the dissertation's 15 cm sphere); every size without a size range, and the obstacle term's offset |
+    | ``obstacle_shapes`` | ``("sphere",)`` | the shapes each obstacle's is drawn from, uniformly: ``"sphere"``, ``"box"``, ``"capsule"`` |
+    | ``obstacle_size_range`` | ``None`` | (lo, hi): sizes drawn uniformly from it at each reconfiguration (m; above); None: ``obstacle_radius`` |
+    | ``camera_views`` | ``("top",)`` | the cameras, in image channel order: ``"top"`` (the dissertation's), ``"side"`` |
     | ``success_distance`` | ``0.10`` | tool point to target distance that counts as success (m) |
     | ``max_decoupling`` | ``0.3`` | largest agent to tool point distance (m; *project choice*) |
     | ``decoupling_deadband`` | ``0.02`` | d_decoupling counts as 0 below it (m) |
@@ -232,7 +313,8 @@ class Gen3ReachAvoidEnv(BaseEnv):
 
     ## Version History
 
-    - v1: the dissertation's task on ManiSkill3 (``ms_visavoid`` 0.1.0).
+    - v1: the dissertation's task on ManiSkill3 (``ms_visavoid`` 0.1.0); obstacle shapes, sizes and cameras
+      added as arguments with defaults that leave it unchanged, and the Clutter and TwoCam variants.
     """
 
     SUPPORTED_ROBOTS = ["kinova_gen3"]
@@ -255,6 +337,9 @@ class Gen3ReachAvoidEnv(BaseEnv):
         robot_uids: str = "kinova_gen3",
         num_obstacles: int = 1,
         obstacle_radius: float = 0.075,
+        obstacle_shapes: tuple[str, ...] = ("sphere",),
+        obstacle_size_range: tuple[float, float] | None = None,
+        camera_views: tuple[str, ...] = ("top",),
         success_distance: float = 0.10,
         max_decoupling: float = 0.3,
         decoupling_deadband: float = 0.02,
@@ -284,6 +369,20 @@ class Gen3ReachAvoidEnv(BaseEnv):
             )
         self.num_obstacles = int(num_obstacles)
         self.obstacle_radius = float(obstacle_radius)
+        shapes = (obstacle_shapes,) if isinstance(obstacle_shapes, str) else tuple(obstacle_shapes)
+        if not shapes or len(set(shapes)) != len(shapes) or not set(shapes) <= set(OBSTACLE_SHAPES):
+            raise ValueError(f"{TASK_ID}: obstacle_shapes must be distinct names of {OBSTACLE_SHAPES}, got {obstacle_shapes!r}.")
+        self.obstacle_shapes = shapes
+        if obstacle_size_range is not None:
+            lo, hi = (float(v) for v in obstacle_size_range)
+            if not 0 < lo <= hi:
+                raise ValueError(f"{TASK_ID}: obstacle_size_range must be (lo, hi) with 0 < lo <= hi, got {obstacle_size_range!r}.")
+            obstacle_size_range = (lo, hi)
+        self.obstacle_size_range = obstacle_size_range
+        views = (camera_views,) if isinstance(camera_views, str) else tuple(camera_views)
+        if not views or len(set(views)) != len(views) or not set(views) <= set(CAMERAS):
+            raise ValueError(f"{TASK_ID}: camera_views must be distinct names of {tuple(CAMERAS)}, got {camera_views!r}.")
+        self.camera_views = views
         self.success_distance = float(success_distance)
         self.max_decoupling = float(max_decoupling)
         self.decoupling_deadband = float(decoupling_deadband)
@@ -312,10 +411,14 @@ class Gen3ReachAvoidEnv(BaseEnv):
 
     @property
     def _default_sensor_configs(self):
-        # 2 m above the base, looking straight down; image up is +x (the robot's forward).
-        pose = sapien_utils.look_at(eye=[0, 0, 2.0], target=[0, 0, 0], up=[1, 0, 0])
-        return [CameraConfig("policy_camera", pose, self.camera_size, self.camera_size, math.radians(60), 0.01, 2.5,
-                             shader_config=self._policy_shader())]
+        # top: 2 m above the base, looking straight down; image up is +x (the robot's forward).
+        # side: just inside the -y wall at mid height, looking along +y; image up is +z, right is +x.
+        views = {
+            "top": (sapien_utils.look_at(eye=[0, 0, 2.0], target=[0, 0, 0], up=[1, 0, 0]), 60),
+            "side": (sapien_utils.look_at(eye=[0.25, -0.98, 0.55], target=[0.25, 0, 0.55], up=[0, 0, 1]), 90),
+        }
+        return [CameraConfig(CAMERAS[view], views[view][0], self.camera_size, self.camera_size, math.radians(views[view][1]),
+                             0.01, 2.5, shader_config=self._policy_shader()) for view in self.camera_views]
 
     def _policy_shader(self) -> ShaderConfig:
         """ManiSkill's minimal shader; where the observation has neither position nor depth, its combined texture
@@ -334,6 +437,37 @@ class Gen3ReachAvoidEnv(BaseEnv):
         return CameraConfig("render_camera", pose, 512, 512, math.radians(70), 0.01, 10)
 
     @property
+    def camera_names(self) -> list[str]:
+        """The ManiSkill sensor names of ``camera_views``, in image channel order."""
+        return [CAMERAS[view] for view in self.camera_views]
+
+    @property
+    def spheres_only(self) -> bool:
+        """Every obstacle is a sphere (the dissertation's shape)."""
+        return self.obstacle_shapes == ("sphere",)
+
+    @property
+    def dissertation_obstacles(self) -> bool:
+        """Every obstacle is a sphere of ``obstacle_radius``: d_obstacle is then computed as the centre distance."""
+        return self.spheres_only and self.obstacle_size_range is None
+
+    @property
+    def obstacle_feature_names(self) -> list[str]:
+        """The F values of one obstacle in ``obstacle_label``: centre, then half extents where sizes can differ, then a
+        one-hot of the shape over ``obstacle_shapes`` where there are several."""
+        names = ["x", "y", "z"]
+        if self.obstacle_size_range is not None or len(self.obstacle_shapes) > 1:
+            names += ["half_x", "half_y", "half_z"]
+        if len(self.obstacle_shapes) > 1:
+            names += [f"is_{shape}" for shape in self.obstacle_shapes]
+        return names
+
+    @property
+    def obstacle_label_dim(self) -> int:
+        """Width of ``obstacle_label``: K * F (3 zeros without obstacles)."""
+        return self.num_obstacles * len(self.obstacle_feature_names) if self.num_obstacles else 3
+
+    @property
     def numpy_path(self) -> bool:
         """Whether this step's arithmetic runs in numpy (``numpy_on_cpu`` on a CPU backend)."""
         return self.numpy_on_cpu and not self.gpu_sim_enabled
@@ -345,19 +479,74 @@ class Gen3ReachAvoidEnv(BaseEnv):
                 controller.config.max_decoupling = self.max_decoupling
                 controller.numpy_path = self.numpy_path
 
-    def _build(self, name: str, color, body_type: str, pose, *, half_size=None, radius=None, collision: bool = True):
-        """A box (``half_size``) or sphere (``radius``) actor; visuals only where a renderer exists."""
+    def _build(self, name: str, color, body_type: str, pose, *, half_size=None, radius=None, capsule=None,
+               collision: bool = True, scene_idxs=None):
+        """A box (``half_size``), sphere (``radius``) or vertical capsule (``capsule``: radius, axis half-length; visual
+        only) actor, in every sub-scene or in ``scene_idxs``; visuals only where a renderer exists."""
         builder = self.scene.create_actor_builder()
         if collision:
             builder.add_box_collision(half_size=half_size) if radius is None else builder.add_sphere_collision(radius=radius)
         if self.scene.can_render():
             material = sapien.render.RenderMaterial(base_color=color)
-            if radius is None:
+            if capsule is not None:  # SAPIEN's capsule lies along x: turned -90 deg about y to stand along z
+                builder.add_capsule_visual(sapien.Pose(q=[math.sqrt(0.5), 0, -math.sqrt(0.5), 0]), radius=capsule[0],
+                                           half_length=capsule[1], material=material)
+            elif radius is None:
                 builder.add_box_visual(half_size=half_size, material=material)
             else:
                 builder.add_sphere_visual(radius=radius, material=material)
+        if scene_idxs is not None:
+            builder.set_scene_idxs(scene_idxs)
         builder.initial_pose = pose
         return builder.build_kinematic(name) if body_type == "kinematic" else builder.build_static(name)
+
+    def _draw_sizes(self) -> np.ndarray:
+        """The half extents (num_envs, K, S, 3) of every obstacle actor (slot, shape of ``obstacle_shapes``) in each
+        sub-scene: uniform in ``obstacle_size_range`` from ManiSkill's per-sub-scene episode RNG, else
+        ``obstacle_radius``. A sphere uses the first draw as its radius, a capsule the first as its radius and the
+        third as its axis half-length."""
+        shape = (self.num_obstacles, len(self.obstacle_shapes), 3)
+        if self.obstacle_size_range is None:
+            draw = np.full((self.num_envs, *shape), self.obstacle_radius)
+        else:
+            draw = self._batched_episode_rng.uniform(*self.obstacle_size_range, size=shape).reshape(self.num_envs, *shape)
+        half = draw.copy()
+        for s, name in enumerate(self.obstacle_shapes):
+            r = draw[:, :, s, 0]
+            if name == "sphere":
+                half[:, :, s] = r[..., None]
+            elif name == "capsule":
+                half[:, :, s] = np.stack([r, r, r + draw[:, :, s, 2]], axis=-1)
+        return half  # float64: the default's radius reaches SAPIEN as the very number obstacle_radius
+
+    def _build_obstacles(self) -> None:
+        """``obstacle_actors``: per slot, one kinematic visual-only actor per shape of ``obstacle_shapes``, each
+        sub-scene with its own size where sizes are drawn (built per sub-scene and merged)."""
+        half = self._draw_sizes()
+        self._built_half_extents = torch.as_tensor(half, dtype=torch.float32, device=self.device)
+        color = [0.85, 0.15, 0.1, 1]
+        self.obstacle_actors = []
+        for k in range(self.num_obstacles):
+            slot = {}
+            for s, shape in enumerate(self.obstacle_shapes):
+                name = f"obstacle_{k}" if self.spheres_only else f"obstacle_{k}_{shape}"
+                pose = sapien.Pose([0, 0, 3 + k] if self.spheres_only else [0, 0, PARKED_Z])
+
+                def build(actor_name, h, scene_idxs=None, shape=shape, pose=pose):
+                    size = dict(sphere=dict(radius=float(h[0])), box=dict(half_size=[float(v) for v in h]),
+                                capsule=dict(capsule=(float(h[0]), float(h[2] - h[0]))))[shape]
+                    return self._build(actor_name, color, "kinematic", pose, collision=False, scene_idxs=scene_idxs, **size)
+
+                if self.obstacle_size_range is None:  # one size in every sub-scene: one actor
+                    slot[shape] = build(name, half[0, k, s])
+                else:
+                    parts = [build(f"{name}-{i}", half[i, k, s], [i]) for i in range(self.num_envs)]
+                    for part in parts:
+                        self.remove_from_state_dict_registry(part)
+                    slot[shape] = Actor.merge(parts, name=name)
+                    self.add_to_state_dict_registry(slot[shape])
+            self.obstacle_actors.append(slot)
+        self.obstacles = [actor for slot in self.obstacle_actors for actor in slot.values()]
 
     def _load_scene(self, options: dict):
         half = 1.0
@@ -374,11 +563,7 @@ class Gen3ReachAvoidEnv(BaseEnv):
         self.workspace = [floor, *walls]
         # Obstacles carry no physics shape: contact is decided analytically on the same capsules
         # (project choice: the episode ends at the first touch, so no contact response is needed).
-        self.obstacles = [
-            self._build(f"obstacle_{i}", [0.85, 0.15, 0.1, 1], "kinematic", sapien.Pose([0, 0, 3 + i]),
-                        radius=self.obstacle_radius, collision=False)
-            for i in range(self.num_obstacles)
-        ]
+        self._build_obstacles()
         self.target = self._build("target", [0.1, 0.8, 0.2, 1], "kinematic", sapien.Pose([0, 0, 3]), radius=0.02,
                                   collision=False)
         self._hidden_objects.append(self.target)
@@ -400,18 +585,43 @@ class Gen3ReachAvoidEnv(BaseEnv):
             self.target.set_pose(Pose.create_from_pq(target))
             self._target_pos = getattr(self, "_target_pos", torch.zeros(self.num_envs, 3))
             self._target_pos[env_idx] = target
-            if self.num_obstacles:
-                centres = self.sample_obstacles(start, target, self._start_segments(n))
+            k = self.num_obstacles
+            if k:
+                local, shape, half = self._episode_shapes(env_idx, options)
+                centres = self.sample_obstacles(start, target, self._start_segments(n), shape, half)
                 if "obstacle_pos" in options:
-                    shape = (n, self.num_obstacles, 3)
-                    centres = torch.as_tensor(options["obstacle_pos"], dtype=torch.float32).reshape(-1, 3).expand(shape)
-                obstacle_pos = getattr(self, "_obstacle_pos", torch.zeros(self.num_envs, self.num_obstacles, 3))
-                obstacle_pos[env_idx] = centres
-                self._obstacle_pos = obstacle_pos
-                for k, obstacle in enumerate(self.obstacles):
-                    obstacle.set_pose(Pose.create_from_pq(centres[:, k]))
+                    centres = torch.as_tensor(options["obstacle_pos"], dtype=torch.float32).reshape(-1, 3).expand(n, k, 3)
+                for name, value in (("_obstacle_pos", centres), ("_obstacle_shape", shape), ("_obstacle_half_extents", half)):
+                    if getattr(self, name, None) is None or getattr(self, name).shape[1] != k:
+                        setattr(self, name, torch.zeros(self.num_envs, *value.shape[1:], dtype=value.dtype))
+                    getattr(self, name)[env_idx] = value
+                for j, slot in enumerate(self.obstacle_actors):
+                    for s, actor in enumerate(slot.values()):
+                        here = centres[:, j]
+                        if len(slot) > 1:  # the actors of the shapes not drawn wait below the floor
+                            here = torch.where((local[:, j] == s)[:, None], here, torch.tensor([0.0, 0.0, PARKED_Z]))
+                        actor.set_pose(Pose.create_from_pq(here))
             else:
                 self._obstacle_pos = torch.zeros(self.num_envs, 0, 3)
+                self._obstacle_shape = torch.zeros(self.num_envs, 0, dtype=torch.int64)
+                self._obstacle_half_extents = torch.zeros(self.num_envs, 0, 3)
+
+    def _episode_shapes(self, env_idx: torch.Tensor, options: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Each obstacle's shape this episode, as an index of ``obstacle_shapes`` and of ``OBSTACLE_SHAPES`` (both
+        (n, K)), and its half extents (n, K, 3): drawn where there are several shapes, or ``options["obstacle_shapes"]``
+        (one name, or K names)."""
+        n, k, shapes = len(env_idx), self.num_obstacles, self.obstacle_shapes
+        local = torch.randint(len(shapes), (n, k)) if len(shapes) > 1 else torch.zeros(n, k, dtype=torch.int64)
+        if "obstacle_shapes" in options:
+            names = options["obstacle_shapes"]
+            names = [names] * k if isinstance(names, str) else list(names)
+            if len(names) != k or not set(names) <= set(shapes):
+                raise ValueError(f"{TASK_ID}: options['obstacle_shapes'] must be one or {k} names of {shapes}, got {names!r}")
+            local = torch.tensor([shapes.index(name) for name in names]).expand(n, k)
+        shape = torch.tensor([OBSTACLE_SHAPES.index(name) for name in shapes])[local]
+        built = self._built_half_extents[env_idx]  # (n, K, S, 3)
+        half = torch.gather(built, 2, local[:, :, None, None].expand(n, k, 1, 3))[:, :, 0]
+        return local, shape, half
 
     def _start_segments(self, n: int) -> tuple[torch.Tensor, torch.Tensor]:
         """The arm's capsule segments at the start configuration, by forward kinematics of the URDF (the
@@ -435,9 +645,16 @@ class Gen3ReachAvoidEnv(BaseEnv):
         direction = torch.stack([torch.cos(theta), -torch.sin(theta) * torch.cos(phi), torch.sin(theta) * torch.sin(phi)], 1)
         return start + r[:, None] * direction
 
-    def sample_obstacles(self, start, target, arm_segments, max_tries: int = 100) -> torch.Tensor:
-        """Obstacle centres (N, K, 3) around the start-target segment; resampled where they touch the arm."""
+    def sample_obstacles(self, start, target, arm_segments, shape=None, half_extents=None, max_tries: int = 100) -> torch.Tensor:
+        """Obstacle centres (N, K, 3) around the start-target segment for obstacles of ``shape`` (N, K; ids of
+        ``OBSTACLE_SHAPES``) and ``half_extents`` (N, K, 3), by default the first of ``obstacle_shapes`` with sub-scene
+        0's sizes; resampled where one touches the arm or the agent at the start, or holds the target."""
         n, k = len(start), self.num_obstacles
+        if shape is None:
+            shape = torch.full((n, k), OBSTACLE_SHAPES.index(self.obstacle_shapes[0]))
+            half_extents = self._built_half_extents[:1, :, 0].expand(n, k, 3)
+        core, radius = obstacle_core(shape, half_extents)
+        spheres = bool((shape == OBSTACLE_SHAPES.index("sphere")).all())
         seg = target - start
         length = torch.linalg.norm(seg, dim=1, keepdim=True)
         axis = seg / length
@@ -449,7 +666,7 @@ class Gen3ReachAvoidEnv(BaseEnv):
         centres = torch.zeros(n, k, 3)
         todo = torch.ones(n, k, dtype=torch.bool)
         a, b = arm_segments
-        clearance = self.obstacle_radius + self.arm.radii
+        clearance = radius[..., None] + self.arm.radii  # (N, K, L)
         for _ in range(max_tries):
             d = 0.30 + (length - 0.45) * torch.rand(n, k)
             r_off = 0.30 * torch.rand(n, k)
@@ -457,14 +674,20 @@ class Gen3ReachAvoidEnv(BaseEnv):
             offset = r_off[..., None] * (torch.cos(angle)[..., None] * u[:, None] + torch.sin(angle)[..., None] * v[:, None])
             candidate = start[:, None] + d[..., None] * axis[:, None] + offset
             centres = torch.where(todo[..., None], candidate, centres)
-            dist_arm = point_segment_distance(centres[:, :, None], a[:, None], b[:, None])  # (N, K, L)
-            touching = (dist_arm <= clearance).any(-1)
-            touching |= torch.linalg.norm(centres - start[:, None], dim=-1) <= self.obstacle_radius
+            if spheres:  # the dissertation's check, as it was
+                dist_arm = point_segment_distance(centres[:, :, None], a[:, None], b[:, None])  # (N, K, L)
+                touching = (dist_arm <= clearance).any(-1)
+                touching |= torch.linalg.norm(centres - start[:, None], dim=-1) <= radius
+            else:
+                dist_arm = segment_box_distance(a[:, None], b[:, None], centres[:, :, None], core[:, :, None])
+                touching = (dist_arm <= clearance).any(-1)
+                touching |= point_box_distance(start[:, None], centres, core) <= radius
+            touching |= point_box_distance(target[:, None], centres, core) <= radius  # never for the dissertation's
             todo = touching
             if not todo.any():
                 break
         else:
-            raise RuntimeError(f"{TASK_ID}: could not place an obstacle clear of the arm in {max_tries} tries")
+            raise RuntimeError(f"{TASK_ID}: could not place an obstacle clear of the arm and the target in {max_tries} tries")
         return centres
 
     # ------------------------------------------------------------------ task state
@@ -483,12 +706,14 @@ class Gen3ReachAvoidEnv(BaseEnv):
         if not self.numpy_path:
             return dict(
                 tcp_pos=self.agent.tcp_pose.p, agent_pos=self.agent_pose.p.clone(), target_pos=self._target_pos.clone(),
-                obstacle_pos=self._obstacle_pos.clone(), segments=self.arm.segments(), radii=self.arm.radii,
-                ik_success=ik_success.clone(),
+                obstacle_pos=self._obstacle_pos.clone(), obstacle_shape=self._obstacle_shape.clone(),
+                obstacle_half_extents=self._obstacle_half_extents.clone(), segments=self.arm.segments(),
+                radii=self.arm.radii, ik_success=ik_success.clone(),
             )
         return dict(
             tcp_pos=self.agent.tcp._objs[0].entity_pose.p[None], agent_pos=self.agent_pose.p.numpy().copy(),
             target_pos=self._target_pos.numpy().copy(), obstacle_pos=self._obstacle_pos.numpy().copy(),
+            obstacle_shape=self._obstacle_shape.numpy().copy(), obstacle_half_extents=self._obstacle_half_extents.numpy().copy(),
             segments=self.arm.segments_numpy(), radii=self.arm.radii.numpy(), ik_success=ik_success.numpy().copy(),
         )
 
@@ -498,10 +723,15 @@ class Gen3ReachAvoidEnv(BaseEnv):
         radii = state["radii"]
         xp = namespace(a)
         if self.num_obstacles:
-            obs = state["obstacle_pos"]
-            dist = point_segment_distance(obs[:, :, None], a[:, None], b[:, None]) - radii  # (N, K, L)
-            obstacle = (dist <= self.obstacle_radius).any(-1).any(-1)
-            obstacle |= (norm(obs - state["agent_pos"][:, None]) <= self.obstacle_radius).any(-1)
+            obs, agent = state["obstacle_pos"], state["agent_pos"][:, None]
+            core, radius = obstacle_core(state["obstacle_shape"], state["obstacle_half_extents"])  # (N, K, 3), (N, K)
+            if self.spheres_only:  # the dissertation's distances, as they were
+                dist = point_segment_distance(obs[:, :, None], a[:, None], b[:, None]) - radii  # (N, K, L)
+                inside = norm(obs - agent) <= radius
+            else:  # exact for every shape: the capsule axis to the obstacle's core
+                dist = segment_box_distance(a[:, None], b[:, None], obs[:, :, None], core[:, :, None]) - radii
+                inside = point_box_distance(agent, obs, core) <= radius
+            obstacle = (dist <= radius[..., None]).any(-1).any(-1) | inside.any(-1)
         else:
             obstacle = xp.zeros_like(a[:, 0, 0], dtype=bool)
         ends = xp.concatenate([a[:, 1:], b[:, 1:]], axis=1)  # every link but the fixed base
@@ -522,10 +752,17 @@ class Gen3ReachAvoidEnv(BaseEnv):
         tcp_pos, agent_pos, obstacle_pos = state["tcp_pos"], state["agent_pos"], state["obstacle_pos"]
         xp = namespace(tcp_pos)
         d_target = norm(tcp_pos - state["target_pos"])
+        shape, half = state["obstacle_shape"], state["obstacle_half_extents"]
         if self.num_obstacles:
-            d_obstacle = xp.amin(norm(obstacle_pos - tcp_pos[:, None]), axis=1)
+            surface = point_obstacle_distance(tcp_pos[:, None], obstacle_pos, shape, half)  # (N, K)
+            d_surface = xp.amin(surface, axis=1).clip(0, None)
+            if self.dissertation_obstacles:  # the same number, as the dissertation computes it
+                d_obstacle = xp.amin(norm(obstacle_pos - tcp_pos[:, None]), axis=1)
+            else:
+                d_obstacle = d_surface + self.obstacle_radius
         else:
             d_obstacle = xp.full_like(d_target, float("inf"))
+            d_surface = xp.full_like(d_target, float("inf"))
         d_decoupling = norm(agent_pos - tcp_pos)
         collisions = self.collisions(state)
         arm_segments = collisions.pop("arm_segments")
@@ -536,19 +773,46 @@ class Gen3ReachAvoidEnv(BaseEnv):
             fail=fail,
             **collisions,
             target_pos=state["target_pos"],
-            obstacle_pos=obstacle_pos[:, 0] if self.num_obstacles else xp.zeros_like(tcp_pos),
+            obstacle_pos=(obstacle_pos[:, 0] if self.num_obstacles == 1 else obstacle_pos) if self.num_obstacles
+            else xp.zeros_like(tcp_pos),
+            obstacle_shape=shape,
+            obstacle_half_extents=half,
+            obstacle_label=self.obstacle_label(obstacle_pos, shape, half),
             tcp_pos=tcp_pos,
             agent_pos=agent_pos,
             d_target=d_target,
             d_obstacle=d_obstacle,
+            d_obstacle_surface=d_surface,
             d_decoupling=d_decoupling,
             arm_segments=arm_segments,
             ik_success=state["ik_success"],
         )
-        if self.num_obstacles > 1:
-            info["obstacles_pos"] = obstacle_pos
         info.update(self.reward_terms(info))
         return info
+
+    def obstacle_label(self, obstacle_pos, shape, half_extents):
+        """The auxiliary head's label (N, K * F) of obstacles (centres (N, K, 3), shapes (N, K), half extents
+        (N, K, 3); numpy or torch): per obstacle ``obstacle_feature_names``, nearest to ``START_TCP`` first (see the
+        class docstring). The centre (N, 3) for the dissertation's task; zeros (N, 3) without obstacles."""
+        xp = namespace(obstacle_pos)
+        n, k = obstacle_pos.shape[:2]
+        if not k:
+            return xp.zeros_like(obstacle_pos.sum(1)) if n else obstacle_pos.reshape(0, 3)
+        parts = [obstacle_pos]
+        if len(self.obstacle_feature_names) > 3:
+            parts.append(half_extents)
+        if len(self.obstacle_shapes) > 1:
+            ids = like([OBSTACLE_SHAPES.index(name) for name in self.obstacle_shapes], shape)
+            one_hot = shape[..., None] == ids
+            parts.append(one_hot.to(obstacle_pos.dtype) if xp is torch else one_hot.astype(obstacle_pos.dtype))
+        features = parts[0] if len(parts) == 1 else xp.concatenate(parts, axis=-1)
+        if k > 1:
+            order = norm(obstacle_pos - like(START_TCP, obstacle_pos)).argsort(-1)[..., None]  # (N, K, 1)
+            if xp is torch:
+                features = torch.take_along_dim(features, order, dim=1)
+            else:
+                features = np.take_along_axis(features, order, axis=1)
+        return features.reshape(n, -1)
 
     def reward_terms(self, info: dict) -> dict:
         """The reward's signed terms; their sum is the reward at every step.
@@ -589,6 +853,8 @@ class Gen3ReachAvoidEnv(BaseEnv):
         )
         if self.obs_mode_struct.use_state and self.num_obstacles:
             obs["obstacle_pos"] = self._obstacle_pos.reshape(self.num_envs, -1).clone()
+            if self.num_obstacles > 1 or len(self.obstacle_feature_names) > 3:
+                obs["obstacle_label"] = info["obstacle_label"].clone()
         return obs
 
     def compute_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):
@@ -607,3 +873,15 @@ class Gen3ReachAvoidEnv(BaseEnv):
                     "Check the policy's output (e.g. torch.nan_to_num or an assertion upstream)."
                 )
         return super().step(action)
+
+
+VARIANTS = {
+    TASK_ID: {},
+    CLUTTER_TASK_ID: dict(num_obstacles=3, obstacle_shapes=("sphere", "box", "capsule"), obstacle_size_range=(0.05, 0.1)),
+    TWO_CAMERA_TASK_ID: dict(camera_views=("top", "side")),
+}
+"""Registered task id -> its arguments beyond ``Gen3ReachAvoid-v1``'s defaults (ManiSkill's ``register_env`` keyword
+arguments: ``gym.make(id, ...)`` takes the same arguments, and these as its defaults)."""
+for _env_id, _defaults in VARIANTS.items():
+    if _env_id != TASK_ID:
+        register_env(_env_id, max_episode_steps=250, **_defaults)(Gen3ReachAvoidEnv)

@@ -2,16 +2,19 @@
 
 ``VisAvoidObservation(env, model="visual")`` needs ``obs_mode="segmentation"`` and gives a dict:
 
-- ``image``: uint8 (N, 1, 64, 64), one grey level per class (floor/walls 0, obstacle 85, arm 255);
+- ``image``: uint8 (N, V, 64, 64), one grey level per class (floor/walls 0, obstacles 85, arm 255), one channel per
+  camera of the task's ``camera_views`` in that order (V = 1, the top camera, by default);
 - ``state``: float32 (N, 23): target (3), agent position (3), agent quaternion wxyz with w >= 0 (4), joints
   1, 2, 4, 5, 6, 7 divided by pi (6; joint 3 is the IK's free parameter), tool point (3), tool
   quaternion wxyz (4). Positions are in the sub-scene frame.
 
 ``VisAvoidObservation(env, model="scalar")`` needs ``obs_mode="state_dict"`` and gives a float32
-(N, 26) vector: the obstacle position (3) followed by the same 23 values.
+(N, D + 23) vector: the task's ``obstacle_label`` (D = ``obstacle_label_dim`` values: every obstacle's position, and its
+size and shape where those vary, nearest to the start tool point first; the obstacle position, D = 3, by default)
+followed by the same 23 values: (N, 26) by default.
 
-The obstacle position stays in ``info["obstacle_pos"]`` (the auxiliary head's label); the visual
-observation never contains it.
+The label stays in ``info["obstacle_label"]`` (the auxiliary head's label; ``info["obstacle_pos"]`` by default); the
+visual observation never contains it.
 """
 
 from __future__ import annotations
@@ -31,15 +34,16 @@ REQUIRED_OBS_MODE = {"visual": "segmentation", "scalar": "state_dict"}
 STATE_DIM = {"visual": 23, "scalar": 26}
 
 
-def single_observation_space(model: str, camera_size: int = 64) -> gym.Space:
-    """One environment's observation space for ``model`` ("visual": image + state; "scalar": the 26-value vector)."""
+def single_observation_space(model: str, camera_size: int = 64, num_views: int = 1, obstacle_dim: int = 3) -> gym.Space:
+    """One environment's observation space for ``model`` ("visual": image of ``num_views`` channels + state; "scalar":
+    ``obstacle_dim`` label values + the 23 state values, 26 by default)."""
     if model == "visual":
         return gym.spaces.Dict(
-            image=gym.spaces.Box(0, 255, (1, camera_size, camera_size), np.uint8),
+            image=gym.spaces.Box(0, 255, (num_views, camera_size, camera_size), np.uint8),
             state=gym.spaces.Box(-np.inf, np.inf, (STATE_DIM["visual"],), np.float32),
         )
     if model == "scalar":
-        return gym.spaces.Box(-np.inf, np.inf, (STATE_DIM["scalar"],), np.float32)
+        return gym.spaces.Box(-np.inf, np.inf, (obstacle_dim + STATE_DIM["visual"],), np.float32)
     raise ValueError(f"model must be 'visual' or 'scalar', got {model!r}.")
 
 
@@ -61,7 +65,7 @@ def agent_state(obs: dict) -> torch.Tensor:
 
 
 class VisAvoidObservation(gym.ObservationWrapper):
-    """The visual (image + 23-state) or scalar (26-state) observation of the dissertation."""
+    """The visual (image + 23-state) or scalar (label + 23-state) observation of the dissertation."""
 
     def __init__(self, env: gym.Env, model: Literal["visual", "scalar"] = "visual"):
         super().__init__(env)
@@ -75,7 +79,10 @@ class VisAvoidObservation(gym.ObservationWrapper):
                 f"got obs_mode={base.obs_mode!r}."
             )
         self.model = model
-        self.single_observation_space = single_observation_space(model, base.camera_size)
+        self.cameras = base.camera_names
+        self.obstacle_dim = base.obstacle_label_dim
+        self.single_observation_space = single_observation_space(model, base.camera_size, len(self.cameras),
+                                                                 self.obstacle_dim)
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, base.num_envs)
         if model == "visual":
             self.grey = self._grey_lookup(base)
@@ -83,24 +90,28 @@ class VisAvoidObservation(gym.ObservationWrapper):
 
     @staticmethod
     def _grey_lookup(base) -> torch.Tensor:
-        """Segmentation id -> grey level: obstacles 85, arm links 255, everything else 0."""
+        """Segmentation id -> grey level: obstacles 85 (every shape's actor, every sub-scene's part: their ids), arm
+        links 255, everything else 0."""
         ids = base.segmentation_id_map
         lut = torch.zeros(max(ids) + 1, dtype=torch.uint8, device=base.device)
-        obstacle_names = {o.name for o in base.obstacles}
         for seg_id, obj in ids.items():
-            name = getattr(obj, "name", "")
-            if name in obstacle_names:
-                lut[seg_id] = GREY["obstacle"]
-            elif name in ARM_LINKS or name in ("end_effector_link", "tool_frame"):
+            if getattr(obj, "name", "") in (*ARM_LINKS, "end_effector_link", "tool_frame"):
                 lut[seg_id] = GREY["arm"]
+        for obstacle in base.obstacles:
+            lut[obstacle.per_scene_id.long()] = GREY["obstacle"]
         return lut
 
     def observation(self, obs: dict):
         state = agent_state(obs)
         if self.model == "scalar":
-            obstacle = obs["extra"].get("obstacle_pos")
+            extra = obs["extra"]
+            obstacle = extra.get("obstacle_label", extra.get("obstacle_pos"))
             if obstacle is None:
-                obstacle = torch.zeros(len(state), 3, device=state.device)
-            return torch.cat([obstacle[:, :3].float(), state], dim=1)
-        seg = obs["sensor_data"]["policy_camera"]["segmentation"][..., 0].long()
-        return dict(image=self.grey[seg].unsqueeze(1), state=state)
+                obstacle = torch.zeros(len(state), self.obstacle_dim, device=state.device)
+            return torch.cat([obstacle[:, : self.obstacle_dim].float(), state], dim=1)
+        data = obs["sensor_data"]
+        if len(self.cameras) == 1:
+            seg = data[self.cameras[0]]["segmentation"][..., 0].long()
+            return dict(image=self.grey[seg].unsqueeze(1), state=state)
+        seg = torch.stack([data[name]["segmentation"][..., 0] for name in self.cameras], dim=1).long()
+        return dict(image=self.grey[seg], state=state)

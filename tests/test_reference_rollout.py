@@ -16,6 +16,9 @@ from ms_visavoid.task import Gen3ReachAvoidEnv
 from scripts.record_reference_rollout import CONFIGS, EPISODES, REFERENCE_PATH, is_trajectory_key, make_env, replay
 
 FLOAT_TOLERANCE = dict(rtol=1e-5, atol=1e-5)
+ADDED_INFO_KEYS = ("obstacle_shape", "obstacle_half_extents", "obstacle_label", "d_obstacle_surface")
+"""Info keys added after the reference was recorded (issue 17): the default task's values follow from the recorded
+ones (``assert_added_keys``), so the reference needs no re-recording."""
 
 
 @pytest.fixture(scope="module")
@@ -28,8 +31,23 @@ def reference_actions(reference) -> list[np.ndarray]:
     return [reference[f"actions/{i}"] for i in range(len(EPISODES))]
 
 
+def assert_added_keys(played: dict[str, np.ndarray]) -> None:
+    """The keys of ``ADDED_INFO_KEYS`` for the dissertation's one sphere: a sphere (shape 0) of radius 0.075, the label
+    its centre, the surface distance the centre distance less the radius."""
+    for prefix in ("info/", "reset_info/"):
+        shape, half = played.pop(prefix + "obstacle_shape"), played.pop(prefix + "obstacle_half_extents")
+        assert shape.shape == (len(shape), 1) and (shape == 0).all()
+        np.testing.assert_array_equal(half, np.full((len(half), 1, 3), 0.075, dtype=np.float32))
+        np.testing.assert_array_equal(played.pop(prefix + "obstacle_label"), played[prefix + "obstacle_pos"])
+        np.testing.assert_allclose(played.pop(prefix + "d_obstacle_surface"),
+                                   np.maximum(played[prefix + "d_obstacle"] - 0.075, 0), atol=1e-6)
+
+
 def assert_matches(played: dict[str, np.ndarray], reference: dict[str, np.ndarray], config: str) -> None:
-    """Every key of ``played`` equals the reference's: booleans and integers exactly, floats to tolerance."""
+    """Every key of ``played`` equals the reference's: booleans and integers exactly, floats to tolerance; the keys
+    added since the recording follow from the recorded ones."""
+    played = dict(played)
+    assert_added_keys(played)
     for key, value in played.items():
         expected = reference[key if is_trajectory_key(key) else f"{config}/{key}"]
         assert value.shape == expected.shape, f"{config}: {key} has shape {value.shape}, reference {expected.shape}"
