@@ -8,6 +8,13 @@ parameters, a visual critic of 316,212; scalar 74,246 and 74,497.
 - ``ObstacleEncoder``: Conv1 (16, 4x4, stride 4) -> Conv2 (32, 4x4, stride 2) -> Fc1 (linear, 128); leaky ReLU between.
 - ``Actor``: [Fc1(image), state] -> Fc3 (256) -> Fc4 (256) -> Fc5 (actions, tanh). ``Critic``: the same on
   [Fc1(image), state, action] with one linear output. Fc2 (``aux_head``) maps Fc1's features to the obstacle position.
+
+Variants of the task (``ms_visavoid.task.VARIANTS``) size the same networks from their spaces: each camera view is one
+more image channel, which widens Conv1 only (16 x 4 x 4 = 256 weights a view), so the two-camera visual actor
+(``Gen3ReachAvoidTwoCam-v1``) has 316,217 parameters and its critic 316,468. ``obstacle_dim`` is the width of the
+auxiliary label (the task's ``obstacle_label_dim``; 3, the obstacle position, by default, 27 for the clutter variant),
+which is both Fc2's output and the scalar model's leading observation values; checkpoints written before it was stored
+load with 3.
 """
 
 from __future__ import annotations
@@ -24,11 +31,12 @@ Obs = torch.Tensor | dict[str, torch.Tensor]
 
 
 def net_kwargs(observation_space: gym.Space, action_space: gym.Space, hidden_dim: int = 256,
-               feature_dim: int = 128) -> dict[str, Any]:
+               feature_dim: int = 128, obstacle_dim: int = OBSTACLE_DIM) -> dict[str, Any]:
     """The sizes of ``Actor`` / ``Critic`` for one environment's observation and action spaces (single, unbatched).
 
     A ``Dict(image=Box(C, H, W), state=Box(S))`` space gives a visual network, a ``Box(S)`` a scalar one whose first
-    three values are the obstacle position. Plain Python values, so that they go into a checkpoint.
+    ``obstacle_dim`` values are the obstacle label (the task's ``obstacle_label_dim``, also the auxiliary head's output;
+    3, the obstacle position, by default). Plain Python values, so that they go into a checkpoint.
     """
     if isinstance(observation_space, gym.spaces.Dict):
         image_shape = [int(x) for x in observation_space["image"].shape]
@@ -36,16 +44,18 @@ def net_kwargs(observation_space: gym.Space, action_space: gym.Space, hidden_dim
     else:
         image_shape, state_dim = None, int(observation_space.shape[-1])
     return dict(state_dim=state_dim, action_dim=int(action_space.shape[-1]), image_shape=image_shape,
-                hidden_dim=hidden_dim, feature_dim=feature_dim)
+                hidden_dim=hidden_dim, feature_dim=feature_dim, obstacle_dim=int(obstacle_dim))
 
 
 def legacy_net_kwargs(saved: dict[str, Any]) -> dict[str, Any]:
-    """``net_kwargs`` of a checkpoint written before the sizes were stored (it holds ``model`` instead)."""
+    """``net_kwargs`` of a checkpoint written before the sizes were stored (it holds ``model`` instead), or before
+    ``obstacle_dim`` was (the dissertation's 3)."""
     if "model" not in saved:
-        return dict(saved)
+        return {"obstacle_dim": OBSTACLE_DIM, **saved}
     visual = saved["model"] == "visual"
     return dict(state_dim=23 if visual else 26, action_dim=6, image_shape=[1, 64, 64] if visual else None,
-                hidden_dim=saved.get("hidden_dim", 256), feature_dim=saved.get("feature_dim", 128))
+                hidden_dim=saved.get("hidden_dim", 256), feature_dim=saved.get("feature_dim", 128),
+                obstacle_dim=OBSTACLE_DIM)
 
 
 class ObstacleEncoder(nn.Module):
@@ -80,12 +90,13 @@ class ObstacleEncoder(nn.Module):
 class _ObsNet(nn.Module):
     """What actor and critic share in shape: the observation as Fc3's input, and the auxiliary head Fc2."""
 
-    def __init__(self, state_dim: int, image_shape: list[int] | None, feature_dim: int):
+    def __init__(self, state_dim: int, image_shape: list[int] | None, feature_dim: int, obstacle_dim: int = OBSTACLE_DIM):
         super().__init__()
         self.model = "visual" if image_shape is not None else "scalar"
+        self.obstacle_dim = obstacle_dim
         if image_shape is not None:
             self.encoder = ObstacleEncoder(image_shape, feature_dim)
-            self.aux_head = nn.Linear(feature_dim, OBSTACLE_DIM)  # Fc2
+            self.aux_head = nn.Linear(feature_dim, obstacle_dim)  # Fc2
             self.obs_dim = feature_dim + state_dim
         else:
             self.encoder = self.aux_head = None
@@ -97,9 +108,9 @@ class _ObsNet(nn.Module):
         return torch.cat([self.encoder(obs["image"]), obs["state"]], dim=1)
 
     def predict_obstacle(self, obs: Obs) -> torch.Tensor:
-        """Fc2's estimate of the obstacle position; the scalar model reads it from its input."""
+        """Fc2's estimate of the obstacle label (the position by default); the scalar model reads it from its input."""
         if self.encoder is None:
-            return obs[:, :OBSTACLE_DIM]
+            return obs[:, : self.obstacle_dim]
         return self.aux_head(self.encoder(obs["image"]))
 
     def aux_parameters(self) -> list[nn.Parameter]:
@@ -118,8 +129,8 @@ class Actor(_ObsNet):
     """[Fc1(image), state] -> Fc3 -> Fc4 -> Fc5 (tanh); the scalar model starts at Fc3 on its state vector."""
 
     def __init__(self, state_dim: int, action_dim: int, image_shape: list[int] | None = None, hidden_dim: int = 256,
-                 feature_dim: int = 128):
-        super().__init__(state_dim, image_shape, feature_dim)
+                 feature_dim: int = 128, obstacle_dim: int = OBSTACLE_DIM):
+        super().__init__(state_dim, image_shape, feature_dim, obstacle_dim)
         self.fc3 = nn.Linear(self.obs_dim, hidden_dim)
         self.fc4 = nn.Linear(hidden_dim, hidden_dim)
         self.fc5 = nn.Linear(hidden_dim, action_dim)
@@ -135,7 +146,7 @@ class Actor(_ObsNet):
     def act_and_predict(self, obs: Obs) -> tuple[torch.Tensor, torch.Tensor]:
         """``(self(obs), self.predict_obstacle(obs))`` with one pass of the encoder (what a supervised step needs)."""
         if self.encoder is None:
-            return self(obs), obs[:, :OBSTACLE_DIM]
+            return self(obs), obs[:, : self.obstacle_dim]
         features = self.encoder(obs["image"])
         return self._head(torch.cat([features, obs["state"]], dim=1)), self.aux_head(features)
 
@@ -144,8 +155,8 @@ class Critic(_ObsNet):
     """[Fc1(image), state, action] -> Fc3 -> Fc4 -> Fc5 (1, linear): Q(s, a) of shape (N,)."""
 
     def __init__(self, state_dim: int, action_dim: int, image_shape: list[int] | None = None, hidden_dim: int = 256,
-                 feature_dim: int = 128):
-        super().__init__(state_dim, image_shape, feature_dim)
+                 feature_dim: int = 128, obstacle_dim: int = OBSTACLE_DIM):
+        super().__init__(state_dim, image_shape, feature_dim, obstacle_dim)
         self.fc3 = nn.Linear(self.obs_dim + action_dim, hidden_dim)
         self.fc4 = nn.Linear(hidden_dim, hidden_dim)
         self.fc5 = nn.Linear(hidden_dim, 1)

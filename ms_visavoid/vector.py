@@ -8,8 +8,14 @@ return the same thing: torch tensors batched over all environments, in the obser
 
 Auto-reset: when row i ends, the returned observation is the first of its next episode, and
 ``info["final_observation"]`` / ``info["final_info"]`` hold that step's observation and task info
-for every row (meaningful where ``terminated | truncated``). ``info["obstacle_pos"]`` is always the
-obstacle of the returned observation (the auxiliary head's label).
+for every row (meaningful where ``terminated | truncated``). ``info["obstacle_pos"]`` and
+``info["obstacle_label"]`` are always those of the returned observation (the label: the auxiliary head's target;
+the obstacle's position for the dissertation's task).
+
+Any registered variant (``env_id``, ``ms_visavoid.task.VARIANTS``) batches the same way; the observation space is
+the task's own (``VisAvoidObservation.single_observation_space``: more camera views, a longer scalar label). For a
+task with an ``obstacle_size_range`` every full ``reset`` reconfigures the scenes, so that row i's obstacle sizes are
+drawn from its own first seed, the same on either backend (see the task's docstring).
 
 The info of every row is the task's step info, the keys of ``ms_visavoid.task.INFO_SCHEMA``, plus
 ``episode_return``, ``episode_length``, ``episode_seed`` and ``timeout`` in ``final_info``. In-process
@@ -35,18 +41,17 @@ import torch
 
 from ms_visavoid.arrays import to_numpy, to_torch
 from ms_visavoid.shared_batch import SharedBatch
-from ms_visavoid.task import INFO_KEYS
-from ms_visavoid.wrappers import single_observation_space
+from ms_visavoid.task import INFO_KEYS, TASK_ID
 
 
 def use_gpu(sim_backend: str) -> bool:
     return sim_backend in ("physx_cuda", "gpu", "cuda") or (sim_backend == "auto" and torch.cuda.is_available())
 
 
-def make_task(model: str, num_envs: int = 1, task_kwargs: dict | None = None, sim_backend: str = "auto") -> gym.Env:
-    """One ``Gen3ReachAvoid-v1`` wrapped in ``VisAvoidObservation(model)``."""
+def make_task(model: str, num_envs: int = 1, task_kwargs: dict | None = None, sim_backend: str = "auto",
+              env_id: str = TASK_ID) -> gym.Env:
+    """One ``env_id`` (``Gen3ReachAvoid-v1`` or a variant) wrapped in ``VisAvoidObservation(model)``."""
     import ms_visavoid  # noqa: F401  (registers the task)
-    from ms_visavoid.task import TASK_ID
     from ms_visavoid.wrappers import REQUIRED_OBS_MODE, VisAvoidObservation
 
     if model not in REQUIRED_OBS_MODE:
@@ -56,7 +61,7 @@ def make_task(model: str, num_envs: int = 1, task_kwargs: dict | None = None, si
         if fixed in kwargs:
             raise ValueError(f"task_kwargs may not set {fixed!r}: it follows from model / num_envs")
     backend = "physx_cuda" if use_gpu(sim_backend) else "physx_cpu"
-    env = gym.make(TASK_ID, num_envs=num_envs, obs_mode=REQUIRED_OBS_MODE[model], sim_backend=backend, **kwargs)
+    env = gym.make(env_id, num_envs=num_envs, obs_mode=REQUIRED_OBS_MODE[model], sim_backend=backend, **kwargs)
     return VisAvoidObservation(env, model)
 
 
@@ -88,13 +93,17 @@ def _clone(obs):
 class EnvGroup:
     """Environments stepped in this process with auto-reset: ``n`` CPU scenes, or one GPU env of ``n`` sub-scenes."""
 
-    def __init__(self, model: str, n: int, task_kwargs: dict | None = None, sim_backend: str = "auto"):
+    def __init__(self, model: str, n: int, task_kwargs: dict | None = None, sim_backend: str = "auto",
+                 env_id: str = TASK_ID):
         self.n = n
         self.gpu = use_gpu(sim_backend)
-        self.envs = [make_task(model, n, task_kwargs, sim_backend)] if self.gpu else [
-            make_task(model, 1, task_kwargs, sim_backend) for _ in range(n)
+        self.envs = [make_task(model, n, task_kwargs, sim_backend, env_id)] if self.gpu else [
+            make_task(model, 1, task_kwargs, sim_backend, env_id) for _ in range(n)
         ]
         self.device = self.envs[0].unwrapped.device
+        self.single_observation_space = self.envs[0].single_observation_space
+        self.reset_options = dict(reconfigure=True) if self.envs[0].unwrapped.obstacle_size_range is not None else None
+        """Options of a full reset: a reconfiguration where the obstacle sizes are drawn (from each row's seed)."""
         self.seeds = np.zeros(n, dtype=np.int64)
         self.stride = n
         self.returns = torch.zeros(n, device=self.device)
@@ -109,9 +118,9 @@ class EnvGroup:
         self.returns.zero_()
         self.lengths.zero_()
         if self.gpu:
-            obs, info = self.envs[0].reset(seed=[int(s) for s in self.seeds])
+            obs, info = self.envs[0].reset(seed=[int(s) for s in self.seeds], options=self.reset_options)
             return obs, self._info(info)
-        results = [env.reset(seed=int(s)) for env, s in zip(self.envs, self.seeds, strict=True)]
+        results = [env.reset(seed=int(s), options=self.reset_options) for env, s in zip(self.envs, self.seeds, strict=True)]
         return _cat([r[0] for r in results]), self._info_cat([r[1] for r in results])
 
     @staticmethod
@@ -145,22 +154,24 @@ class EnvGroup:
         final_info = dict(info, episode_return=self.returns.clone(), episode_length=self.lengths.clone(),
                           episode_seed=torch.as_tensor(self.seeds.copy()), timeout=truncated & ~terminated)
         final_obs = _clone(obs)
-        obstacle_pos = info["obstacle_pos"].clone()
+        labels = {k: info[k].clone() for k in LABEL_KEYS}
         if done.any():
             idx = done.nonzero().flatten()
             self.seeds[idx.cpu().numpy()] += self.stride
             if self.gpu:
                 new_obs, new_info = self.envs[0].reset(options=dict(env_idx=idx))
                 _set_rows(obs, idx, _rows(new_obs, idx))
-                obstacle_pos[idx] = new_info["obstacle_pos"][idx]
+                for k in LABEL_KEYS:
+                    labels[k][idx] = new_info[k][idx]
             else:
                 for i in idx.tolist():
                     new_obs, new_info = self.envs[i].reset(seed=int(self.seeds[i]))
                     _set_rows(obs, i, _rows(new_obs, 0))
-                    obstacle_pos[i] = new_info["obstacle_pos"][0]
+                    for k in LABEL_KEYS:
+                        labels[k][i] = new_info[k][0]
             self.returns[idx] = 0
             self.lengths[idx] = 0
-        info = dict(final_observation=final_obs, final_info=final_info, obstacle_pos=obstacle_pos)
+        info = dict(final_observation=final_obs, final_info=final_info, **labels)
         return obs, reward, terminated, truncated, info
 
     def close(self):
@@ -168,14 +179,18 @@ class EnvGroup:
             env.close()
 
 
-def _worker(conn, model: str, n: int, task_kwargs: dict | None, threads: int):
+LABEL_KEYS = ("obstacle_pos", "obstacle_label")
+"""The info keys that the batch's top-level info gives for the returned observation (after any auto-reset)."""
+
+
+def _worker(conn, model: str, n: int, task_kwargs: dict | None, threads: int, env_id: str = TASK_ID):
     # Ctrl-C reaches the whole process group; the parent handles it and closes the workers, so a worker ignores it
     # rather than print a KeyboardInterrupt traceback of its own.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     torch.set_num_threads(threads)
     try:
-        group = EnvGroup(model, n, task_kwargs, "physx_cpu")
-        conn.send(("ok", None))
+        group = EnvGroup(model, n, task_kwargs, "physx_cpu", env_id)
+        conn.send(("ok", group.single_observation_space))
     except Exception as e:  # report construction errors to the parent, whole
         conn.send(("error", f"{type(e).__name__}: {e}"))
         return
@@ -217,15 +232,14 @@ class VisAvoidVecEnv(gym.vector.VectorEnv):
     metadata = {"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}
 
     def __init__(self, num_envs: int, model: str, seed: int = 0, num_workers: int = 0,
-                 task_kwargs: dict | None = None, sim_backend: str = "auto", worker_threads: int = 1):
+                 task_kwargs: dict | None = None, sim_backend: str = "auto", worker_threads: int = 1,
+                 env_id: str = TASK_ID):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         if num_workers < 0:
             raise ValueError(f"num_workers must be >= 0, got {num_workers}")
-        self.num_envs, self.model, self.seed = num_envs, model, seed
-        self.single_observation_space = single_observation_space(model, (task_kwargs or {}).get("camera_size", 64))
+        self.num_envs, self.model, self.seed, self.env_id = num_envs, model, seed, env_id
         self.single_action_space = gym.spaces.Box(-1.0, 1.0, (6,), np.float32)
-        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, num_envs)
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
         self.gpu = use_gpu(sim_backend)
         self.workers: list[tuple[Any, Any, int]] = []
@@ -233,8 +247,9 @@ class VisAvoidVecEnv(gym.vector.VectorEnv):
         """Where the workers put their replies, by command (``_gather``)."""
         self.local: EnvGroup | None = None
         if self.gpu or num_workers == 0:
-            self.local = EnvGroup(model, num_envs, task_kwargs, sim_backend)
+            self.local = EnvGroup(model, num_envs, task_kwargs, sim_backend, env_id)
             self.device = self.local.device
+            self.single_observation_space = self.local.single_observation_space
         else:
             self.device = torch.device("cpu")
             ctx = mp.get_context("spawn")
@@ -245,7 +260,8 @@ class VisAvoidVecEnv(gym.vector.VectorEnv):
             counts = np.diff(np.linspace(0, num_envs, min(num_workers, num_envs) + 1).round().astype(int))
             for count in counts:
                 parent, child = ctx.Pipe()
-                proc = ctx.Process(target=_worker, args=(child, model, int(count), task_kwargs, worker_threads), daemon=True)
+                proc = ctx.Process(target=_worker, args=(child, model, int(count), task_kwargs, worker_threads, env_id),
+                                   daemon=True)
                 proc.start()
                 child.close()  # so that a dead worker reads as EOF here instead of a hang
                 self.workers.append((parent, proc, int(count)))
@@ -253,8 +269,9 @@ class VisAvoidVecEnv(gym.vector.VectorEnv):
                 del os.environ["LP_NUM_THREADS"]
             else:
                 os.environ["LP_NUM_THREADS"] = saved
-            for parent, _, _ in self.workers:
-                self._receive(parent)
+            spaces = [self._receive(parent) for parent, _, _ in self.workers]
+            self.single_observation_space = spaces[0]  # the task's own (every worker makes the same task)
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, num_envs)
 
     def set_render_hook(self, hook: Callable[[int, gym.Env], None] | None) -> None:
         """``EnvGroup.render_hook`` of in-process environments (``num_workers=0`` or a GPU); None removes it."""
@@ -356,6 +373,7 @@ class VisAvoidVecEnv(gym.vector.VectorEnv):
 
 
 def make_vec_env(num_envs: int, model: str, seed: int = 0, num_workers: int = 0,
-                 task_kwargs: dict | None = None, sim_backend: str = "auto") -> VisAvoidVecEnv:
-    """``num_envs`` auto-resetting environments: in ``num_workers`` CPU processes (0: this one), or one GPU scene."""
-    return VisAvoidVecEnv(num_envs, model, seed, num_workers, task_kwargs, sim_backend)
+                 task_kwargs: dict | None = None, sim_backend: str = "auto", env_id: str = TASK_ID) -> VisAvoidVecEnv:
+    """``num_envs`` auto-resetting environments of ``env_id`` (``Gen3ReachAvoid-v1`` or a variant): in ``num_workers``
+    CPU processes (0: this one), or one GPU scene."""
+    return VisAvoidVecEnv(num_envs, model, seed, num_workers, task_kwargs, sim_backend, env_id=env_id)

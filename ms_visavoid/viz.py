@@ -9,10 +9,14 @@ info). Timelines: ``step`` (recorded steps, episodes one after another), ``episo
 ``episode_step``. Entities:
 
 - ``/camera/segmentation``: the policy camera's 64x64 segmentation; class ids are the grey levels
-  (0 workspace, 85 obstacle, 255 arm), named and coloured by a static annotation context;
+  (0 workspace, 85 obstacle, 255 arm), named and coloured by a static annotation context; with several
+  camera views (the task's ``camera_views``, given to the recorder), the first is ``/camera/segmentation``
+  and each other one ``/camera/segmentation_<view>`` (e.g. ``/camera/segmentation_side``);
   ``/camera/rgb``: the human render camera (512x512 JPEG), only with ``rgb=True`` on in-process envs;
 - ``/world`` (z up): ``arm`` (one capsule axis per link, radii from the URDF capsules), ``tool_point``,
-  ``agent``, ``target``, ``obstacle`` (solid sphere), ``obstacle_predicted`` (wireframe, when the
+  ``agent``, ``target``, every obstacle with its shape and true size at the episode's first step: ``obstacle``
+  (the spheres, solid ellipsoids), ``obstacle_box`` (solid boxes), ``obstacle_capsule`` (solid upright capsules; the
+  last two once an episode has had one), ``obstacle_predicted`` (wireframe, one per obstacle of the label, when the
   policy has ``predict_obstacle``), ``trajectory/{tool_point,agent}`` (the episode's whole path,
   logged once at its first step), ``workspace`` (the 2 m cube);
 - ``/metrics/reward/{total,target,obstacle,decoupling,outcome}``, ``/metrics/distance/{target,obstacle,
@@ -37,7 +41,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 import torch
 
-from ms_visavoid.collision import read_capsules
+from ms_visavoid.collision import OBSTACLE_SHAPES, read_capsules
 from ms_visavoid.evaluation import COLLISION_KINDS, collision_kind, outcome
 from ms_visavoid.robot import ARM_LINKS, URDF_PATH
 from ms_visavoid.wrappers import GREY
@@ -55,8 +59,17 @@ DISTANCES = {"target": "d_target", "obstacle": "d_obstacle", "decoupling": "d_de
 SERIES_COLORS = {"total": (240, 240, 240), "target": (40, 200, 70), "obstacle": (230, 60, 40),
                  "decoupling": (200, 60, 220), "outcome": (250, 200, 40), "obstacle_prediction_error": (250, 150, 30)}
 ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw"]
-_STEP_KEYS = ("arm_segments", "tcp_pos", "agent_pos", "target_pos", "obstacle_pos", *DISTANCES.values(),
-              *(k for k in REWARD_TERMS.values() if k))
+_STEP_KEYS = ("arm_segments", "tcp_pos", "agent_pos", "target_pos", "obstacle_pos", "obstacle_shape",
+              "obstacle_half_extents", "obstacle_label", *DISTANCES.values(), *(k for k in REWARD_TERMS.values() if k))
+OBSTACLE_COLOR = (230, 60, 40)
+
+
+def camera_entity(view: int, names: Sequence[str]) -> str:
+    """The entity of camera view ``view`` (image channel): ``/camera/segmentation`` for the first, else
+    ``/camera/segmentation_<name>`` (``view<i>`` where ``names`` has none)."""
+    if view == 0:
+        return "/camera/segmentation"
+    return f"/camera/segmentation_{names[view] if view < len(names) else f'view{view}'}"
 
 
 def arm_radii() -> np.ndarray:
@@ -65,9 +78,11 @@ def arm_radii() -> np.ndarray:
     return np.array([capsules[name][2] for name in ARM_LINKS], dtype=np.float32)
 
 
-def default_blueprint(rgb: bool = False) -> rrb.Blueprint:
+def default_blueprint(rgb: bool = False, camera_views: Sequence[str] = ("top",)) -> rrb.Blueprint:
     """Camera image(s), reward terms and distances / actions / events on the left; the 3D scene on the right."""
-    cameras = [rrb.Spatial2DView(origin="/camera/segmentation", name="policy camera (segmentation)")]
+    cameras = [rrb.Spatial2DView(origin=camera_entity(v, camera_views),
+                                 name=f"policy camera{'' if len(camera_views) == 1 else ' ' + name} (segmentation)")
+               for v, name in enumerate(camera_views)]
     if rgb:
         cameras.append(rrb.Spatial2DView(origin="/camera/rgb", name="render camera"))
     left = rrb.Vertical(
@@ -151,12 +166,14 @@ class EpisodeRecorder:
     are dropped as they end). One recording per recorder: pass it to several ``evaluate`` calls and their episodes
     follow one another.
     ``rgb=True`` adds the human render camera for in-process envs (``envs.local``); it costs a render and a
-    JPEG encoding per recorded step (about 20 ms on a CPU). Close it (``close()`` or ``with``) to finish the file.
+    JPEG encoding per recorded step (about 20 ms on a CPU). ``camera_views`` names the observation's image channels
+    (the task's ``camera_views``) for their entities and the blueprint's panels. ``obstacle_radius`` is the size of a
+    predicted obstacle where the label holds no size. Close it (``close()`` or ``with``) to finish the file.
     """
 
     def __init__(self, path: str | Path, max_episodes: int | None = None, app_id: str = "ms_visavoid", rgb: bool = False,
                  jpeg_quality: int = 85, recording_id: str | None = None, obstacle_radius: float = OBSTACLE_RADIUS,
-                 outcomes: Sequence[str] | None = None):
+                 outcomes: Sequence[str] | None = None, camera_views: Sequence[str] = ("top",)):
         unknown = set(outcomes or ()) - set(OUTCOMES)
         if unknown:
             raise ValueError(f"unknown outcomes {sorted(unknown)}: choose from {list(OUTCOMES)}")
@@ -165,12 +182,14 @@ class EpisodeRecorder:
         self.outcomes = None if outcomes is None else frozenset(outcomes)
         self._kept = 0
         self.rgb, self.jpeg_quality, self.obstacle_radius = rgb, jpeg_quality, obstacle_radius
+        self.camera_views = tuple(camera_views)
+        self._shapes_seen: set[str] = {"sphere"}  # the obstacle entities logged at every episode (to clear them)
         self.radii = arm_radii()
         self.path.parent.mkdir(parents=True, exist_ok=True)
         recording_id = recording_id or str(uuid.uuid5(uuid.NAMESPACE_URL, f"ms_visavoid:{self.path.name}"))
         self.rec = rr.RecordingStream(app_id, recording_id=recording_id, send_properties=False)
         self.rec.set_log_time_enabled(False)
-        self.rec.save(self.path, default_blueprint=default_blueprint(rgb))
+        self.rec.save(self.path, default_blueprint=default_blueprint(rgb, self.camera_views))
         self.episodes_recorded = 0
         self.steps_recorded = 0
         self._open: dict[int, _Episode] = {}
@@ -232,7 +251,7 @@ class EpisodeRecorder:
         data = {k: _numpy(info[k]) for k in _STEP_KEYS}
         for k in ("success", "fail", *(f"collision_{kind}" for kind in COLLISION_KINDS)):
             data[k] = _numpy(info[k]) if k in info else np.zeros(len(rows), dtype=bool)
-        image = _numpy(obs["image"])[:, 0] if isinstance(obs, dict) and "image" in obs else None
+        image = _numpy(obs["image"]) if isinstance(obs, dict) and "image" in obs else None  # (N, views, H, W)
         reward, action = _numpy(reward), _numpy(action)
         prediction = None if prediction is None else _numpy(prediction)
         terminated, truncated = _numpy(done["terminated"]), _numpy(done["truncated"])
@@ -290,11 +309,12 @@ class EpisodeRecorder:
                 rr.TimeColumn("episode_step", sequence=[0, t - 1])]
 
         if "image" in ep.steps:
-            images = ep.array("image").astype(np.uint8, copy=False)
-            fmt = rr.components.ImageFormat(width=images.shape[2], height=images.shape[1], color_model="L",
+            views = ep.array("image").astype(np.uint8, copy=False)  # (T, views, H, W)
+            fmt = rr.components.ImageFormat(width=views.shape[3], height=views.shape[2], color_model="L",
                                             channel_datatype="U8")
-            rec.send_columns("/camera/segmentation", indexes=idx,
-                             columns=rr.SegmentationImage.columns(buffer=images.reshape(t, -1), format=[fmt] * t))
+            for v in range(views.shape[1]):
+                rec.send_columns(camera_entity(v, self.camera_views), indexes=idx, columns=rr.SegmentationImage.columns(
+                    buffer=views[:, v].reshape(t, -1), format=[fmt] * t))
         if "rgb" in ep.steps and len(ep.steps["rgb"]) == t:
             rec.send_columns("/camera/rgb", indexes=idx,
                              columns=rr.EncodedImage.columns(blob=ep.steps["rgb"], media_type=["image/jpeg"] * t))
@@ -307,9 +327,7 @@ class EpisodeRecorder:
         rec.send_columns("/world/tool_point", indexes=idx, columns=rr.Points3D.columns(positions=tool))
         rec.send_columns("/world/agent", indexes=idx, columns=rr.Points3D.columns(positions=agent))
         rec.send_columns("/world/target", indexes=first, columns=rr.Points3D.columns(positions=ep.steps["target_pos"][:1]))
-        obstacle = ep.steps["obstacle_pos"][0]
-        rec.send_columns("/world/obstacle", indexes=first, columns=rr.Ellipsoids3D.columns(
-            centers=[obstacle], half_sizes=[[self.obstacle_radius] * 3], colors=[(230, 60, 40)], fill_mode=["solid"]))
+        self._send_obstacles(ep, first)
         for name, path in (("tool_point", tool), ("agent", agent)):
             rec.send_columns(f"/world/trajectory/{name}", indexes=first,
                              columns=rr.LineStrips3D.columns(strips=[path]))
@@ -318,10 +336,16 @@ class EpisodeRecorder:
         scalars = {f"reward/{name}": (reward if key is None else ep.array(key)) for name, key in REWARD_TERMS.items()}
         scalars.update({f"distance/{name}": ep.array(key) for name, key in DISTANCES.items()})
         if "prediction" in ep.steps:
-            prediction = ep.array("prediction")
+            label = ep.array("obstacle_label")  # (T, K * F)
+            k = max(len(ep.steps["obstacle_shape"][0]), 1)
+            prediction = ep.array("prediction").reshape(t, k, -1)
+            centers = prediction[..., :3].reshape(t * k, 3)
+            sizes = (np.abs(prediction[..., 3:6]).reshape(t * k, 3) if prediction.shape[-1] >= 6
+                     else np.full((t * k, 3), self.obstacle_radius))
             rec.send_columns("/world/obstacle_predicted", indexes=idx, columns=rr.Ellipsoids3D.columns(
-                centers=prediction, half_sizes=np.full((t, 3), self.obstacle_radius)))
-            scalars["distance/obstacle_prediction_error"] = np.linalg.norm(prediction - ep.array("obstacle_pos"), axis=1)
+                centers=centers, half_sizes=sizes).partition([k] * t))
+            error = np.linalg.norm(prediction[..., :3] - label.reshape(t, k, -1)[..., :3], axis=-1)  # (T, K)
+            scalars["distance/obstacle_prediction_error"] = error.mean(-1)
         for name, values in scalars.items():
             rec.send_columns(f"/metrics/{name}", indexes=idx, columns=rr.Scalars.columns(scalars=values.astype(np.float64)))
         rec.send_columns("/metrics/action", indexes=idx,
@@ -332,6 +356,32 @@ class EpisodeRecorder:
             text=[f"episode {ep.index} (seed {ep.seed}): start",
                   f"episode {ep.index} (seed {ep.seed}): {ep.outcome} after {t} steps, return {reward.sum():.2f}"],
             level=[rr.TextLogLevel.INFO, level]))
+
+    def _send_obstacles(self, ep: _Episode, first: list) -> None:
+        """Every obstacle of the episode at its first step, with its shape and size: spheres as ellipsoids, boxes as
+        boxes, capsules as upright capsules; an entity once logged is logged at every episode (empty: cleared)."""
+        shape = np.asarray(ep.steps["obstacle_shape"][0]).reshape(-1)
+        centre = np.asarray(ep.steps["obstacle_pos"][0], dtype=np.float32).reshape(-1, 3)[: len(shape)]
+        half = np.asarray(ep.steps["obstacle_half_extents"][0], dtype=np.float32).reshape(-1, 3)
+        self._shapes_seen |= {OBSTACLE_SHAPES[i] for i in shape}
+        for name in OBSTACLE_SHAPES:
+            if name not in self._shapes_seen:
+                continue
+            mine = shape == OBSTACLE_SHAPES.index(name)
+            c, h, n = centre[mine], half[mine], int(mine.sum())
+            colors, fill = [OBSTACLE_COLOR] * n, ["solid"] * n
+            if name == "sphere":
+                entity, columns = "/world/obstacle", rr.Ellipsoids3D.columns(centers=c, half_sizes=h, colors=colors,
+                                                                             fill_mode=fill)
+            elif name == "box":
+                entity, columns = "/world/obstacle_box", rr.Boxes3D.columns(centers=c, half_sizes=h, colors=colors,
+                                                                            fill_mode=fill)
+            else:  # Rerun's capsule runs along +z from its translation: the lower end of the axis
+                axis = h[:, 2] - h[:, 0]
+                entity, columns = "/world/obstacle_capsule", rr.Capsules3D.columns(
+                    lengths=2 * axis, radii=h[:, 0], translations=c - np.stack([0 * axis, 0 * axis, axis], 1),
+                    colors=colors, fill_mode=fill)
+            self.rec.send_columns(entity, indexes=first, columns=columns.partition([n]))
 
     # ---------------------------------------------------------------------------------------------- closing
     def close(self) -> None:

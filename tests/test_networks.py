@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import torch
 
-from ms_visavoid.networks import Actor, count_parameters, legacy_net_kwargs, net_kwargs
+from ms_visavoid.networks import Actor, Critic, count_parameters, legacy_net_kwargs, net_kwargs
 from tests.fakes import make_actor, make_batch, make_critic, spaces
 
 
@@ -42,12 +42,37 @@ def test_forward_shapes_ranges_and_image_scaling():
 
 def test_networks_are_sized_from_the_spaces_and_old_checkpoints_keep_their_sizes():
     visual = net_kwargs(*spaces("visual"))
-    assert visual == dict(state_dim=23, action_dim=6, image_shape=[1, 64, 64], hidden_dim=256, feature_dim=128)
+    assert visual == dict(state_dim=23, action_dim=6, image_shape=[1, 64, 64], hidden_dim=256, feature_dim=128,
+                          obstacle_dim=3)
     assert net_kwargs(*spaces("scalar"))["image_shape"] is None
     # checkpoints written before the sizes were stored name the model instead
     assert legacy_net_kwargs({"model": "visual", "hidden_dim": 256, "feature_dim": 128}) == visual
     assert legacy_net_kwargs({"model": "scalar", "hidden_dim": 256, "feature_dim": 128}) == net_kwargs(*spaces("scalar"))
+    # and those written before obstacle_dim was stored have the dissertation's 3
+    before = {k: v for k, v in visual.items() if k != "obstacle_dim"}
+    assert legacy_net_kwargs(before) == visual
     # two image channels (two camera views) widen Conv1 only
     two_views = make_actor("visual")
     wide = Actor(**{**visual, "image_shape": [2, 64, 64]})
     assert count_parameters(wide) - count_parameters(two_views) == 16 * 4 * 4
+
+
+def test_the_variants_networks_are_sized_from_their_spaces():
+    """Two camera views widen Conv1 (the two-camera visual actor: 316,217 parameters); the clutter task's label (three
+    obstacles of 9 values) widens the auxiliary head, and is the scalar model's leading 27 values."""
+    from ms_visavoid.wrappers import single_observation_space
+
+    action_space = spaces("visual")[1]
+    two_cam = net_kwargs(single_observation_space("visual", num_views=2), action_space)
+    assert two_cam["image_shape"] == [2, 64, 64]
+    assert count_parameters(Actor(**two_cam)) == 316_217
+    assert count_parameters(Critic(**two_cam)) == 316_468
+    clutter = net_kwargs(single_observation_space("visual", obstacle_dim=27), action_space, obstacle_dim=27)
+    actor = Actor(**clutter)
+    assert count_parameters(actor.aux_head) == 128 * 27 + 27
+    image = torch.zeros(4, 1, 64, 64, dtype=torch.uint8)
+    assert actor.predict_obstacle({"image": image, "state": torch.zeros(4, 23)}).shape == (4, 27)
+    scalar = Actor(**net_kwargs(single_observation_space("scalar", obstacle_dim=27), action_space, obstacle_dim=27))
+    obs = torch.arange(4 * 50, dtype=torch.float32).reshape(4, 50)
+    assert scalar(obs).shape == (4, 6)
+    torch.testing.assert_close(scalar.predict_obstacle(obs), obs[:, :27])

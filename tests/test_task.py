@@ -235,7 +235,8 @@ def test_obstacle_count_and_radius_are_arguments():
     env = make("state_dict", num_obstacles=3, obstacle_radius=0.05)
     obs, info = env.reset(seed=0)
     assert obs["extra"]["obstacle_pos"].shape == (1, 9)
-    assert info["obstacles_pos"].shape == (1, 3, 3)
+    assert info["obstacle_pos"].shape == (1, 3, 3)
+    assert obs["extra"]["obstacle_label"].shape == (1, 9)  # positions, nearest to the start first
     assert len(env.unwrapped.obstacles) == 3
     env.close()
 
