@@ -67,9 +67,11 @@ INFO_SCHEMA = {
     "collision_self": "bool (N,): two links at least three apart in the chain touch",
     "target_pos": "float (N, 3): the target (m, sub-scene frame)",
     "obstacle_pos": "float (N, 3) with one obstacle (zeros without), (N, K, 3) with K > 1: every obstacle's centre (m)",
-    "obstacle_shape": "int64 (N, K): each obstacle's shape, an index of collision.OBSTACLE_SHAPES (0 sphere, 1 box, 2 capsule)",
+    "obstacle_shape": "int64 (N, K): each obstacle's shape, an index of collision.OBSTACLE_SHAPES (0 sphere, 1 box, "
+                      "2 capsule)",
     "obstacle_half_extents": "float (N, K, 3): each obstacle's size, the half sizes of its axis-aligned bounding box (m)",
-    "obstacle_label": "float (N, K * F): the auxiliary head's label (Gen3ReachAvoidEnv.obstacle_label); obstacle_pos by default",
+    "obstacle_label": "float (N, K * F): the auxiliary head's label (Gen3ReachAvoidEnv.obstacle_label); obstacle_pos "
+                      "by default",
     "tcp_pos": "float (N, 3): the tool point (m)",
     "agent_pos": "float (N, 3): the agent, the controller's target pose (m)",
     "d_target": "float (N,): tool point to target (m)",
@@ -115,9 +117,10 @@ class Gen3ReachAvoidEnv(BaseEnv):
     capsule (``obstacle_shapes``) of sizes drawn from ``obstacle_size_range``, seen by one or two fixed
     cameras (``camera_views``). The defaults are the dissertation's task, unchanged. Registered variants:
 
-    | id | differs from ``Gen3ReachAvoid-v1`` in |
+    | id | differs from ``Gen3ReachAvoid-v1`` in (``VARIANTS``) |
     |---|---|
-    | ``Gen3ReachAvoidClutter-v1`` | ``num_obstacles=3``, ``obstacle_shapes=("sphere", "box", "capsule")``, ``obstacle_size_range=(0.05, 0.1)`` |
+    | ``Gen3ReachAvoidClutter-v1`` | ``num_obstacles=3``, ``obstacle_shapes=("sphere", "box", "capsule")``, |
+    | | ``obstacle_size_range=(0.05, 0.1)`` |
     | ``Gen3ReachAvoidTwoCam-v1`` | ``camera_views=("top", "side")`` |
 
     *Shapes, sizes and how they are drawn.* Every obstacle is axis-aligned: a box does not turn, a
@@ -197,11 +200,12 @@ class Gen3ReachAvoidEnv(BaseEnv):
     it sees height, which the top view does not.
 
     ``ms_visavoid.wrappers.VisAvoidObservation(env, model="visual")`` (needs ``obs_mode="segmentation"``)
-    gives the dissertation's visual state, a dict:
+    gives the dissertation's visual state, a dict (the image has one channel per entry of ``camera_views``, in
+    that order: V = 1 by default):
 
     | key / index | meaning | unit |
     |---|---|---|
-    | ``image`` | uint8 (N, V, 64, 64), one channel per entry of ``camera_views`` in its order (V = 1 by default): floor/walls 0, obstacles 85, arm 255 (target and agent never drawn) | - |
+    | ``image`` | uint8 (N, V, 64, 64): floor/walls 0, obstacles 85, arm 255 (target and agent never drawn) | - |
     | ``state[0:3]`` | target position | m |
     | ``state[3:6]`` | agent position | m |
     | ``state[6:10]`` | agent orientation, quaternion wxyz with w >= 0 | - |
@@ -288,9 +292,9 @@ class Gen3ReachAvoidEnv(BaseEnv):
     |---|---|---|
     | ``robot_uids`` | ``"kinova_gen3"`` | the robot (the only one supported) |
     | ``num_obstacles`` | ``1`` | obstacles per scene; 0 gives the easy variant without obstacle |
-    | ``obstacle_radius`` | ``0.075`` | obstacle sphere radius (m; the dissertation's 15 cm sphere); every size without a size range, and the obstacle term's offset |
-    | ``obstacle_shapes`` | ``("sphere",)`` | the shapes each obstacle's is drawn from, uniformly: ``"sphere"``, ``"box"``, ``"capsule"`` |
-    | ``obstacle_size_range`` | ``None`` | (lo, hi): sizes drawn uniformly from it at each reconfiguration (m; above); None: ``obstacle_radius`` |
+    | ``obstacle_radius`` | ``0.075`` | sphere radius (m; the dissertation's 15 cm sphere); all sizes without a range |
+    | ``obstacle_shapes`` | ``("sphere",)`` | each obstacle's shape is drawn from these: "sphere", "box", "capsule" |
+    | ``obstacle_size_range`` | ``None`` | (lo, hi): sizes uniform in it, per reconfiguration (m); None: obstacle_radius |
     | ``camera_views`` | ``("top",)`` | the cameras, in image channel order: ``"top"`` (the dissertation's), ``"side"`` |
     | ``success_distance`` | ``0.10`` | tool point to target distance that counts as success (m) |
     | ``max_decoupling`` | ``0.3`` | largest agent to tool point distance (m; *project choice*) |
@@ -371,12 +375,14 @@ class Gen3ReachAvoidEnv(BaseEnv):
         self.obstacle_radius = float(obstacle_radius)
         shapes = (obstacle_shapes,) if isinstance(obstacle_shapes, str) else tuple(obstacle_shapes)
         if not shapes or len(set(shapes)) != len(shapes) or not set(shapes) <= set(OBSTACLE_SHAPES):
-            raise ValueError(f"{TASK_ID}: obstacle_shapes must be distinct names of {OBSTACLE_SHAPES}, got {obstacle_shapes!r}.")
+            raise ValueError(f"{TASK_ID}: obstacle_shapes must be distinct names of {OBSTACLE_SHAPES}, "
+                             f"got {obstacle_shapes!r}.")
         self.obstacle_shapes = shapes
         if obstacle_size_range is not None:
             lo, hi = (float(v) for v in obstacle_size_range)
             if not 0 < lo <= hi:
-                raise ValueError(f"{TASK_ID}: obstacle_size_range must be (lo, hi) with 0 < lo <= hi, got {obstacle_size_range!r}.")
+                raise ValueError(f"{TASK_ID}: obstacle_size_range must be (lo, hi) with 0 < lo <= hi, "
+                                 f"got {obstacle_size_range!r}.")
             obstacle_size_range = (lo, hi)
         self.obstacle_size_range = obstacle_size_range
         views = (camera_views,) if isinstance(camera_views, str) else tuple(camera_views)
@@ -645,7 +651,8 @@ class Gen3ReachAvoidEnv(BaseEnv):
         direction = torch.stack([torch.cos(theta), -torch.sin(theta) * torch.cos(phi), torch.sin(theta) * torch.sin(phi)], 1)
         return start + r[:, None] * direction
 
-    def sample_obstacles(self, start, target, arm_segments, shape=None, half_extents=None, max_tries: int = 100) -> torch.Tensor:
+    def sample_obstacles(self, start, target, arm_segments, shape=None, half_extents=None,
+                         max_tries: int = 100) -> torch.Tensor:
         """Obstacle centres (N, K, 3) around the start-target segment for obstacles of ``shape`` (N, K; ids of
         ``OBSTACLE_SHAPES``) and ``half_extents`` (N, K, 3), by default the first of ``obstacle_shapes`` with sub-scene
         0's sizes; resampled where one touches the arm or the agent at the start, or holds the target."""
@@ -713,7 +720,8 @@ class Gen3ReachAvoidEnv(BaseEnv):
         return dict(
             tcp_pos=self.agent.tcp._objs[0].entity_pose.p[None], agent_pos=self.agent_pose.p.numpy().copy(),
             target_pos=self._target_pos.numpy().copy(), obstacle_pos=self._obstacle_pos.numpy().copy(),
-            obstacle_shape=self._obstacle_shape.numpy().copy(), obstacle_half_extents=self._obstacle_half_extents.numpy().copy(),
+            obstacle_shape=self._obstacle_shape.numpy().copy(),
+            obstacle_half_extents=self._obstacle_half_extents.numpy().copy(),
             segments=self.arm.segments_numpy(), radii=self.arm.radii.numpy(), ik_success=ik_success.numpy().copy(),
         )
 
@@ -724,11 +732,12 @@ class Gen3ReachAvoidEnv(BaseEnv):
         xp = namespace(a)
         if self.num_obstacles:
             obs, agent = state["obstacle_pos"], state["agent_pos"][:, None]
-            core, radius = obstacle_core(state["obstacle_shape"], state["obstacle_half_extents"])  # (N, K, 3), (N, K)
             if self.spheres_only:  # the dissertation's distances, as they were
+                radius = state["obstacle_half_extents"][..., 0]  # (N, K)
                 dist = point_segment_distance(obs[:, :, None], a[:, None], b[:, None]) - radii  # (N, K, L)
                 inside = norm(obs - agent) <= radius
             else:  # exact for every shape: the capsule axis to the obstacle's core
+                core, radius = obstacle_core(state["obstacle_shape"], state["obstacle_half_extents"])  # (N, K, 3), (N, K)
                 dist = segment_box_distance(a[:, None], b[:, None], obs[:, :, None], core[:, :, None]) - radii
                 inside = point_box_distance(agent, obs, core) <= radius
             obstacle = (dist <= radius[..., None]).any(-1).any(-1) | inside.any(-1)
@@ -754,10 +763,14 @@ class Gen3ReachAvoidEnv(BaseEnv):
         d_target = norm(tcp_pos - state["target_pos"])
         shape, half = state["obstacle_shape"], state["obstacle_half_extents"]
         if self.num_obstacles:
-            surface = point_obstacle_distance(tcp_pos[:, None], obstacle_pos, shape, half)  # (N, K)
-            d_surface = xp.amin(surface, axis=1).clip(0, None)
+            if self.spheres_only:
+                centre = norm(obstacle_pos - tcp_pos[:, None])  # (N, K)
+                d_surface = xp.amin(centre - half[..., 0], axis=1).clip(0, None)
+            else:
+                surface = point_obstacle_distance(tcp_pos[:, None], obstacle_pos, shape, half)  # (N, K)
+                d_surface = xp.amin(surface, axis=1).clip(0, None)
             if self.dissertation_obstacles:  # the same number, as the dissertation computes it
-                d_obstacle = xp.amin(norm(obstacle_pos - tcp_pos[:, None]), axis=1)
+                d_obstacle = xp.amin(centre, axis=1)
             else:
                 d_obstacle = d_surface + self.obstacle_radius
         else:

@@ -135,8 +135,8 @@ def test_numpy_and_torch_agree():
     rng = np.random.default_rng(2)
     a, b, centre, shape, half = (x.astype(np.float32) if x.dtype == np.float64 else x for x in random_scenes(rng, 300))
     as_torch = [torch.from_numpy(x) for x in (a, b, centre, shape, half)]
-    np.testing.assert_allclose(segment_obstacle_distance(*as_torch).numpy(), segment_obstacle_distance(a, b, centre, shape, half),
-                               atol=1e-6)
+    np.testing.assert_allclose(segment_obstacle_distance(*as_torch).numpy(),
+                               segment_obstacle_distance(a, b, centre, shape, half), atol=1e-6)
     np.testing.assert_allclose(point_obstacle_distance(as_torch[0], *as_torch[2:]).numpy(),
                                point_obstacle_distance(a, centre, shape, half), atol=1e-6)
     # batched as the task does it: (N, K, L) from (N, 1, L, 3) segments and (N, K, 1, 3) obstacles

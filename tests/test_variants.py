@@ -73,7 +73,8 @@ def test_each_variant_in_every_observation_mode(env_id, obs_mode, clutter_camera
             assert env.single_observation_space["image"].shape == (views, 64, 64)
             assert set(torch.unique(obs["image"]).tolist()) <= set(GREY.values())
             for view in range(views):  # every camera sees the arm and the obstacle(s)
-                assert (obs["image"][0, view] == GREY["arm"]).sum() > 10 and (obs["image"][0, view] == GREY["obstacle"]).sum() > 3
+                image = obs["image"][0, view]
+                assert (image == GREY["arm"]).sum() > 10 and (image == GREY["obstacle"]).sum() > 3
         obs, reward, terminated, truncated, info = env.step(torch.zeros(1, 6))
         assert reward.shape == (1,) and reward.dtype == torch.float32 and terminated.dtype == torch.bool
     finally:
@@ -151,7 +152,8 @@ def test_reset_sampling_never_touches_the_arm_or_the_agent_nor_holds_the_target(
     shape = torch.randint(3, (n, K))
     draw = LO + (HI - LO) * torch.rand(n, K, 3)
     half = torch.where((shape == 0)[..., None], draw[..., :1].expand(n, K, 3), draw)
-    half = torch.where((shape == 2)[..., None], torch.stack([draw[..., 0], draw[..., 0], draw[..., 0] + draw[..., 2]], -1), half)
+    capsule = torch.stack([draw[..., 0], draw[..., 0], draw[..., 0] + draw[..., 2]], -1)
+    half = torch.where((shape == 2)[..., None], capsule, half)
     centre = base.sample_obstacles(start, target, (a, b), shape, half)
     gap = segment_obstacle_distance(a[:, None], b[:, None], centre[:, :, None], shape[..., None], half[:, :, None])
     assert (gap > base.arm.radii).all()  # (N, K, L): every link clear of every obstacle
@@ -189,7 +191,8 @@ def test_touching_a_box_or_a_capsule_ends_the_episode(shape, centre):
                 obs, reward, terminated, truncated, info = env.step(naive(obs))
                 if name == shape:
                     seg = info["arm_segments"][0].numpy()  # (L, 2, 3)
-                    gaps.append(min((point_segment_distance(points, s[0], s[1]) - r).min() for s, r in zip(seg, radii)))
+                    gaps.append(min((point_segment_distance(points, s[0], s[1]) - r).min()
+                                    for s, r in zip(seg, radii, strict=True)))
                 if terminated.any():
                     break
             ends[name] = info
