@@ -49,6 +49,16 @@ def test_variants_are_registered_beside_the_original():
     assert VARIANTS[TWO_CAMERA_TASK_ID] == dict(camera_views=("top", "side"))
 
 
+@pytest.mark.parametrize("kwargs,match", [(dict(obstacle_shapes=("sphere", "cone")), "obstacle_shapes"),
+                                          (dict(obstacle_shapes=()), "obstacle_shapes"),
+                                          (dict(obstacle_size_range=(0.1, 0.05)), "obstacle_size_range"),
+                                          (dict(obstacle_size_range=(0.0, 0.05)), "obstacle_size_range"),
+                                          (dict(camera_views=("top", "front")), "camera_views")])
+def test_bad_shape_size_or_camera_arguments_fail_clearly(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        gym.make(TASK_ID, obs_mode="state", **kwargs)
+
+
 @pytest.mark.parametrize("env_id,obs_mode", [(i, m) for i in (CLUTTER_TASK_ID, TWO_CAMERA_TASK_ID)
                                              for m in ("state", "state_dict", "segmentation")])
 def test_each_variant_in_every_observation_mode(env_id, obs_mode, clutter_cameras):
