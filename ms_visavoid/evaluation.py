@@ -154,7 +154,8 @@ def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed
             terminated, truncated = terminated.cpu().bool(), truncated.cpu().bool()
             ended = (terminated | truncated).numpy()
             final = info["final_info"]
-            scored = prediction is not None and "obstacle_pos" in final
+            # scored where the prediction is one obstacle's position (a several-obstacle label is not scored yet)
+            scored = prediction is not None and "obstacle_pos" in final and prediction.shape == final["obstacle_pos"].shape
             if scored:  # the obstacle does not move within an episode: the step's own is the one seen
                 error = (prediction.cpu() - final["obstacle_pos"].cpu()).double()
                 obstacle_errors += torch.linalg.norm(error, dim=-1)

@@ -24,12 +24,10 @@ POLICY_NAMES = ("random", "naive", "naive-align", "detour", "expert")
 """Policies ``load_policy`` knows by name; ``expert:FILE.pt`` is the modular baseline; anything else is a checkpoint or
 shipped policy (.pt)."""
 
-# Where the 23 shared values start in each model's state vector.
-_OFFSET = {"visual": 0, "scalar": STATE_DIM["scalar"] - STATE_DIM["visual"]}
-
-
 def _state(obs, model: str) -> torch.Tensor:
-    return (obs["state"] if isinstance(obs, dict) else obs)[:, _OFFSET[model]:]
+    """The 23 values both models share: the last 23 of either observation (the scalar one starts with the obstacle
+    label, 3 values for the dissertation's task, more for a several-obstacle variant)."""
+    return (obs["state"] if isinstance(obs, dict) else obs)[:, -STATE_DIM["visual"]:]
 
 
 class RandomPolicy:
@@ -94,6 +92,9 @@ class DetourPolicy:
 
     def __call__(self, obs) -> torch.Tensor:
         obs = torch.as_tensor(obs["state"] if isinstance(obs, dict) else obs, dtype=torch.float64)
+        if obs.shape[-1] != STATE_DIM["scalar"]:
+            raise ValueError(f"DetourPolicy steers around one sphere: it needs the 26-value scalar observation of "
+                             f"Gen3ReachAvoid-v1, got {obs.shape[-1]} values (a several-obstacle variant?)")
         obstacle, target, agent_pos, agent_quat = obs[:, 0:3], obs[:, 3:6], obs[:, 6:9], obs[:, 9:13]
         segment = target - agent_pos
         length = torch.linalg.norm(segment, dim=1, keepdim=True).clamp_min(1e-9)

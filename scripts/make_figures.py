@@ -1,6 +1,6 @@
-"""Write the README's pictures: the scene from the human camera and what the policy camera sees.
+"""Write the README's pictures: the scene from the human camera and what the policy camera sees, and each variant.
 
-    python scripts/make_figures.py        # -> docs/scene.png, docs/policy_camera.png
+    python scripts/make_figures.py        # -> docs/scene.png, docs/policy_camera.png, docs/variant_*.png
 """
 
 from pathlib import Path
@@ -10,6 +10,7 @@ import numpy as np
 from PIL import Image
 
 import ms_visavoid  # noqa: F401
+from ms_visavoid.task import CAMERAS, CLUTTER_TASK_ID, TWO_CAMERA_TASK_ID
 from ms_visavoid.wrappers import VisAvoidObservation
 
 OUT = Path(__file__).resolve().parents[1] / "docs"
@@ -28,6 +29,25 @@ def main(seed: int = 1):
     side = np.concatenate([big(rgb), np.full((256, 8, 3), 255, np.uint8), np.repeat(big(seg)[..., None], 3, -1)], axis=1)
     Image.fromarray(side).save(OUT / "policy_camera.png")
     print(f"wrote {OUT / 'scene.png'} and {OUT / 'policy_camera.png'} (seed {seed}; target {info['target_pos'][0].tolist()})")
+    env.close()
+    for env_id, name in ((CLUTTER_TASK_ID, "clutter"), (TWO_CAMERA_TASK_ID, "twocam")):
+        variant(env_id, OUT / f"variant_{name}.png", seed)
+
+
+def variant(env_id: str, path: Path, seed: int):
+    """The human camera's view of one scene of ``env_id`` beside every policy camera's segmentation (as the policy
+    gets it: one grey level per class)."""
+    env = gym.make(env_id, obs_mode="segmentation", render_mode="rgb_array")
+    obs, _ = env.reset(seed=seed)
+    scene = np.array(Image.fromarray(env.render()[0].cpu().numpy()).resize((256, 256), Image.BILINEAR))
+    grey = VisAvoidObservation._grey_lookup(env.unwrapped)
+    panels = [scene]
+    for view in env.unwrapped.camera_views:
+        seg = grey[obs["sensor_data"][CAMERAS[view]]["segmentation"][0, ..., 0].long()].numpy()
+        big = np.array(Image.fromarray(seg).resize((256, 256), Image.NEAREST))
+        panels += [np.full((256, 8, 3), 255, np.uint8), np.repeat(big[..., None], 3, -1)]
+    Image.fromarray(np.concatenate(panels, axis=1)).save(path)
+    print(f"wrote {path} ({env_id}, seed {seed}; views {list(env.unwrapped.camera_views)})")
     env.close()
 
 
