@@ -16,7 +16,7 @@ from ms_visavoid.vector import make_vec_env
 
 REPO = Path(__file__).resolve().parents[1]
 POLICIES = sorted((REPO / "baselines" / "policies").glob("*.pt"))
-DEFAULT_REPLAYS = ("visual_long_s1.pt", "scalar_s0.pt")
+DEFAULT_REPLAYS = ("dagger_visual_s0.pt", "scalar_s0.pt")
 """One model of each kind replays in the default run (the demo's visual model, a scalar one); ``-m slow`` replays
 every shipped model."""
 REPLAYED_EPISODES = 3
@@ -34,7 +34,7 @@ def test_the_demo_policy_ships():
 def test_shipped_policy_is_small_documented_and_replays_its_evaluation(path):
     assert path.stat().st_size < 2_000_000
     card = path.with_suffix(".md").read_text()
-    assert "python baselines/td3.py" in card and "## Evaluation" in card
+    assert ("python baselines/td3.py" in card or "python baselines/dagger.py" in card) and "## Evaluation" in card
     policy = load_policy(path)
     rows = [(result, r) for result in map(json.loads, map(Path.read_text, (REPO / "eval" / "results").glob("*.json")))
             for r in result.get("per_seed", []) if Path(r.get("policy", "")).name == path.name
