@@ -24,6 +24,7 @@ import tyro
 
 from ms_visavoid.evaluation import PERCEPTION_KEYS, evaluate, git_commit, mean_std, record_outcome
 from ms_visavoid.policies import POLICY_NAMES, load_policy
+from ms_visavoid.task import TASK_ID, VARIANTS
 from ms_visavoid.vector import make_vec_env
 
 SEED_STRIDE = 100_000
@@ -74,6 +75,9 @@ class Args:
     """parallel environments (at most --episodes)"""
     num_workers: int | None = None
     """worker processes stepping the environments; default 0 when recording, else 2"""
+    env_id: str = TASK_ID
+    """the task: Gen3ReachAvoid-v1 (the dissertation's) or a registered variant (Gen3ReachAvoidClutter-v1,
+    Gen3ReachAvoidTwoCam-v1)"""
     model: Literal["auto", "visual", "scalar"] = "auto"
     """observation for random / naive (their actions do not depend on it): auto = visual when recording
     (the camera image), else scalar (no rendering, faster); a checkpoint always uses its own model"""
@@ -149,6 +153,8 @@ def validate(args: Args) -> None:
         raise ValueError(f"--episodes must be in 1 .. {SEED_STRIDE}, got {args.episodes}")
     if not args.seeds:
         raise ValueError("--seeds needs at least one seed")
+    if args.env_id not in VARIANTS:
+        raise ValueError(f"--env-id {args.env_id!r} is not a task of this package: use one of {', '.join(VARIANTS)}")
     bad = [s for s in args.seeds if not 0 <= s <= MAX_SEED]
     if bad:
         raise ValueError(f"--seeds {' '.join(map(str, bad))}: evaluation seeds must be in 0 .. {MAX_SEED} (seed s plays "
@@ -182,9 +188,11 @@ def run(args: Args, argv: list[str] | None = None) -> dict[str, Any]:
         from ms_visavoid.viz import EpisodeRecorder
 
         recorder = EpisodeRecorder(args.rerun, max_episodes=args.rerun_episodes, rgb=args.rerun_rgb,
-                                   outcomes=args.rerun_outcomes)
+                                   outcomes=args.rerun_outcomes,
+                                   camera_views=VARIANTS[args.env_id].get("camera_views", ("top",)))
     per_seed = []
-    envs = make_vec_env(num_envs, model, seed=EVAL_SEED_BASE + args.seeds[0] * SEED_STRIDE, num_workers=num_workers)
+    envs = make_vec_env(num_envs, model, seed=EVAL_SEED_BASE + args.seeds[0] * SEED_STRIDE, num_workers=num_workers,
+                        env_id=args.env_id)
     try:
         for seed in args.seeds:
             if args.policy in POLICY_NAMES:
@@ -211,7 +219,7 @@ def run(args: Args, argv: list[str] | None = None) -> dict[str, Any]:
             recorder.close()
     argv = sys.argv[1:] if argv is None else argv
     out = {
-        "policy": args.policy, "model": model, "seeds": list(args.seeds), "episodes_per_seed": args.episodes,
+        "policy": args.policy, "env_id": args.env_id, "model": model, "seeds": list(args.seeds), "episodes_per_seed": args.episodes,
         **{k: mean_std([s[k] for s in per_seed]) for k in METRICS},
         **{k: mean_std([s[k] for s in per_seed]) for k in PERCEPTION_KEYS if all(k in s for s in per_seed)},
         "per_seed": per_seed,

@@ -211,6 +211,9 @@ def test_evaluate_refuses_seeds_outside_its_scheme_before_starting_anything(tmp_
     for bad in (-1, 5000):
         with pytest.raises(ValueError, match=rf"--seeds {bad}: evaluation seeds must be in 0 \.\. 4999"):
             cli.run(cli.Args(policy="naive", episodes=1, seeds=[0, bad], num_workers=0))
+    with pytest.raises(ValueError, match=r"--env-id 'Gen3Reach-v9' is not a task of this package: use one of "
+                                         r"Gen3ReachAvoid-v1, Gen3ReachAvoidClutter-v1, Gen3ReachAvoidTwoCam-v1"):
+        cli.run(cli.Args(policy="naive", episodes=1, seeds=[0], num_workers=0, env_id="Gen3Reach-v9"))
     # the largest valid seed plays its episodes below the in-training evaluation's seeds and below 2^32 - 1
     last = cli.EVAL_SEED_BASE + cli.MAX_SEED * cli.SEED_STRIDE + cli.SEED_STRIDE - 1
     assert last < td3.Args().eval_seed_offset < 2**32 - 1
