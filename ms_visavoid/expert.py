@@ -320,6 +320,10 @@ class ExpertPolicy:
         device = state.device if isinstance(state, torch.Tensor) else None
         s = state.detach().cpu().double().numpy() if isinstance(state, torch.Tensor) else np.asarray(state, np.float64)
         s = np.atleast_2d(s)
+        if s.shape[-1] != 26:
+            raise ValueError(f"ExpertPolicy plans around one sphere: it needs the 26-value scalar observation of "
+                             f"Gen3ReachAvoid-v1 (or its two-camera variant), got {s.shape[-1]} values (a "
+                             "several-obstacle variant?)")
         n = len(s)
         self.stats["calls"] += 1
         self.stats["rows"] += n

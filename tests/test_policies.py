@@ -75,3 +75,12 @@ def test_detour_goes_straight_when_clear_and_beside_the_obstacle_when_blocked():
     # a function of the state alone: the same rows in another order and batch give the same actions
     again = DetourPolicy()(obs[[2, 0, 1]])
     assert torch.equal(again, action[[2, 0, 1]])
+
+
+def test_the_one_sphere_teachers_refuse_a_several_obstacle_observation():
+    from ms_visavoid.expert import ExpertPolicy
+
+    clutter = torch.zeros(2, 50)  # Gen3ReachAvoidClutter-v1's scalar observation: a 27-value label + 23
+    for teacher in (DetourPolicy(), ExpertPolicy()):
+        with pytest.raises(ValueError, match="26-value scalar observation.*got 50 values"):
+            teacher(clutter)
