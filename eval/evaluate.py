@@ -219,7 +219,8 @@ def run(args: Args, argv: list[str] | None = None) -> dict[str, Any]:
             recorder.close()
     argv = sys.argv[1:] if argv is None else argv
     out = {
-        "policy": args.policy, "env_id": args.env_id, "model": model, "seeds": list(args.seeds), "episodes_per_seed": args.episodes,
+        "policy": args.policy, "env_id": args.env_id, "model": model, "seeds": list(args.seeds),
+        "episodes_per_seed": args.episodes,
         **{k: mean_std([s[k] for s in per_seed]) for k in METRICS},
         **{k: mean_std([s[k] for s in per_seed]) for k in PERCEPTION_KEYS if all(k in s for s in per_seed)},
         "per_seed": per_seed,

@@ -54,6 +54,7 @@ from transforms3d.euler import euler2mat
 
 from ms_visavoid.collision import read_capsules
 from ms_visavoid.robot import ARM_LINKS, KINEMATICS_URDF_PATH, URDF_PATH, KinovaGen3
+from ms_visavoid.wrappers import STATE_DIM
 
 POS_STEP = KinovaGen3.pos_step
 ROT_STEP = KinovaGen3.rot_step
@@ -320,7 +321,7 @@ class ExpertPolicy:
         device = state.device if isinstance(state, torch.Tensor) else None
         s = state.detach().cpu().double().numpy() if isinstance(state, torch.Tensor) else np.asarray(state, np.float64)
         s = np.atleast_2d(s)
-        if s.shape[-1] != 26:
+        if s.shape[-1] != STATE_DIM["scalar"]:
             raise ValueError(f"ExpertPolicy plans around one sphere: it needs the 26-value scalar observation of "
                              f"Gen3ReachAvoid-v1 (or its two-camera variant), got {s.shape[-1]} values (a "
                              "several-obstacle variant?)")
