@@ -135,7 +135,7 @@ class Gen3ReachAvoidEnv(BaseEnv):
     with ``obstacle_size_range=(lo, hi)`` a sphere's radius, each half extent of a box, and a capsule's
     radius and axis half-length are uniform in [lo, hi]; without one (the default) each of them is
     ``obstacle_radius``. ``reconfiguration_freq=1`` redraws the sizes at every reset on the CPU backend, from
-    the reset's seed (each such reset rebuilds the scene: 0.2-0.35 s measured on a 2-core CPU).
+    the reset's seed (each such reset rebuilds the scene).
     ``ms_visavoid.vector`` reconfigures at every full reset of a task with a size range, so row i's sizes
     follow from its first seed on either backend; ManiSkill cannot reconfigure on a partial reset, so GPU
     batches keep their sizes between full resets. The sizes in use are ``info["obstacle_half_extents"]``
