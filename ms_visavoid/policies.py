@@ -42,9 +42,11 @@ class RandomPolicy:
         return torch.rand(n, 6, generator=self.generator) * 2 - 1
 
 
-def _step_towards(goal: torch.Tensor, agent_pos: torch.Tensor, agent_quat: torch.Tensor, align: bool) -> torch.Tensor:
+def _step_towards(goal: torch.Tensor, agent_pos: torch.Tensor, agent_quat: torch.Tensor, align: bool,
+                  rot_gain: float = 1.0) -> torch.Tensor:
     """The action moving the agent at most one step (1 cm) straight to ``goal``; with ``align``, also turning the tool
-    axis (the agent frame's z) towards the goal, at most one rotation step (2 degrees) per axis."""
+    axis (the agent frame's z) towards the goal: the rotation vector / (``rot_gain`` * one rotation step, 2 degrees),
+    clipped to one step per axis (``rot_gain`` = 1: full steps unless nearly aligned)."""
     offset = goal - agent_pos
     dist = torch.linalg.norm(offset, dim=1, keepdim=True).clamp_min(1e-9)
     translation = offset / dist * torch.clamp(dist / KinovaGen3.pos_step, max=1.0)
@@ -56,7 +58,7 @@ def _step_towards(goal: torch.Tensor, agent_pos: torch.Tensor, agent_quat: torch
         axis = torch.linalg.cross(tool_axis, direction)
         angle = torch.atan2(torch.linalg.norm(axis, dim=1, keepdim=True), (tool_axis * direction).sum(1, keepdim=True))
         rotvec = axis / torch.linalg.norm(axis, dim=1, keepdim=True).clamp_min(1e-9) * angle
-        rotation = torch.clamp(rotvec / KinovaGen3.rot_step, -1.0, 1.0)
+        rotation = torch.clamp(rotvec / (rot_gain * KinovaGen3.rot_step), -1.0, 1.0)
     return torch.cat([translation, rotation], dim=1).float()
 
 
@@ -79,16 +81,26 @@ class NaivePolicy:
 class DetourPolicy:
     """A privileged closed-loop rule (scalar observation: it reads the true obstacle position): one detour waypoint.
 
-    Every step, from the current state alone: when the straight segment from the agent to the target passes within
-    ``trigger`` (the obstacle radius + 10 cm) of the obstacle centre, the goal is the point ``clearance`` from the
-    centre in the direction from the centre to the segment's closest point, tilted upwards (+``lift`` z) and made
-    perpendicular to the segment; otherwise the goal is the target. The action is naive-align's towards that goal (1 cm,
-    the tool axis turned towards the goal). Its action is a function of the observation (no plan, no memory), which
-    makes it a consistent DAgger teacher; ``ExpertPolicy`` (the whole-arm planner) solves more scenes.
+    Every step, from the current state alone: let d be the distance from the obstacle centre to the straight segment
+    from the agent to the target. The detour point lies ``clearance`` from the centre in the direction from the centre
+    to the segment's closest point, tilted upwards (+``lift`` z) and made perpendicular to the segment. The goal is the
+    detour point where d < ``trigger`` - ``band``, the target where d > ``trigger`` + ``band``, and between the two
+    linearly in d (``band`` = 0: a switch at ``trigger``, the obstacle radius + 10 cm). The action moves the agent 1 cm
+    towards the goal and turns the tool axis towards it, proportionally: the angle / (``rot_gain`` * 2 degrees) per
+    axis, clipped to one rotation step (``rot_gain`` = 1: full steps as naive-align).
+
+    Its action is a continuous function of the observation (no plan, no memory), which makes it a consistent DAgger
+    teacher; ``ExpertPolicy`` (the whole-arm planner) solves more scenes. ``band`` and ``rot_gain`` were chosen on
+    tuning scenes (seeds 7 * 10^8 ..) by ``eval/tune_detour.py``; ``DetourPolicy(band=0, rot_gain=1)`` is the learning
+    notes' switching rule, whose bang-bang rotation a student fits worst (docs/results.md).
     """
 
-    def __init__(self, trigger: float = 0.175, clearance: float = 0.25, lift: float = 0.7):
+    def __init__(self, trigger: float = 0.175, clearance: float = 0.25, lift: float = 0.7, band: float = 0.05,
+                 rot_gain: float = 10.0):
+        if band < 0 or rot_gain <= 0:
+            raise ValueError(f"DetourPolicy needs band >= 0 and rot_gain > 0, got band={band}, rot_gain={rot_gain}")
         self.model, self.trigger, self.clearance, self.lift = "scalar", trigger, clearance, lift
+        self.band, self.rot_gain = band, rot_gain
 
     def __call__(self, obs) -> torch.Tensor:
         obs = torch.as_tensor(obs["state"] if isinstance(obs, dict) else obs, dtype=torch.float64)
@@ -100,16 +112,19 @@ class DetourPolicy:
         length = torch.linalg.norm(segment, dim=1, keepdim=True).clamp_min(1e-9)
         along = segment / length
         t = ((obstacle - agent_pos) * along).sum(1, keepdim=True).clamp(min=0.0).minimum(length)
-        closest = agent_pos + t * along
-        away = closest - obstacle
-        blocked = torch.linalg.norm(away, dim=1, keepdim=True) < self.trigger
+        away = agent_pos + t * along - obstacle
+        distance = torch.linalg.norm(away, dim=1, keepdim=True)
+        if self.band > 0:
+            weight = ((self.trigger + self.band - distance) / (2 * self.band)).clamp(0.0, 1.0)
+        else:
+            weight = (distance < self.trigger).double()
         up = torch.zeros_like(away)
         up[:, 2] = self.lift
-        side = away / torch.linalg.norm(away, dim=1, keepdim=True).clamp_min(1e-9) + up
+        side = away / distance.clamp_min(1e-9) + up
         side = side - (side * along).sum(1, keepdim=True) * along
         side = side / torch.linalg.norm(side, dim=1, keepdim=True).clamp_min(1e-9)
-        goal = torch.where(blocked, obstacle + self.clearance * side, target)
-        return _step_towards(goal, agent_pos, agent_quat, align=True)
+        goal = weight * (obstacle + self.clearance * side) + (1 - weight) * target
+        return _step_towards(goal, agent_pos, agent_quat, align=True, rot_gain=self.rot_gain)
 
 
 class Policy:
