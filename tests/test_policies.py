@@ -66,7 +66,8 @@ def test_detour_goes_straight_when_clear_and_beside_the_obstacle_when_blocked():
     action = DetourPolicy()(obs)
     naive = NaivePolicy(model="scalar", align=True)(obs)
     assert action.shape == (3, 6) and action.dtype == torch.float32 and action.abs().max() <= 1.0
-    assert torch.allclose(action[0], naive[0])
+    assert torch.allclose(action[0, :3], naive[0, :3])  # the same step; the rotation proportional, not bang-bang
+    assert torch.allclose(DetourPolicy(band=0.0, rot_gain=1.0)(obs)[0], naive[0])
     for row in (1, 2):
         step = action[row, :3]
         assert torch.linalg.norm(step) == pytest.approx(1.0, abs=1e-5)  # one whole 1 cm step
@@ -75,6 +76,20 @@ def test_detour_goes_straight_when_clear_and_beside_the_obstacle_when_blocked():
     # a function of the state alone: the same rows in another order and batch give the same actions
     again = DetourPolicy()(obs[[2, 0, 1]])
     assert torch.equal(again, action[[2, 0, 1]])
+
+
+def test_detour_action_is_continuous_across_the_trigger_where_the_switching_rule_jumps():
+    agent, target = [0.0, -0.3, 0.6], [0.0, 0.3, 0.6]
+    # the obstacle moved 1 mm at a time through the trigger distance (0.175 m from the agent-target line)
+    offsets = torch.arange(0.15, 0.20, 0.001, dtype=torch.float64)
+    obstacles = torch.stack([offsets, torch.zeros_like(offsets), torch.full_like(offsets, 0.6)], 1)
+    obs = _scalar_obs(obstacles, [target] * len(offsets), [agent] * len(offsets))
+    smooth = DetourPolicy()(obs)
+    switching = DetourPolicy(band=0.0, rot_gain=1.0)(obs)
+    assert (smooth[1:] - smooth[:-1]).abs().max() < 0.05  # 1 mm changes the action by < 0.05 of its range
+    assert (switching[1:] - switching[:-1]).abs().max() > 0.3  # the learning notes' rule jumps at the trigger
+    with pytest.raises(ValueError, match="band >= 0 and rot_gain > 0"):
+        DetourPolicy(rot_gain=0.0)
 
 
 def test_the_one_sphere_teachers_refuse_a_several_obstacle_observation():
