@@ -8,8 +8,9 @@ segmentation image and the 23 values; scalar: 74,246 on the 26 values), the same
 While training, every state it visits is labelled by a teacher that reads the true obstacle position
 (``info["obstacle_pos"]``): DAgger (Ross, Gordon and Bagnell, AISTATS 2011). Two teachers (``--teacher``):
 
-- ``detour`` (default): ``ms_visavoid.policies.DetourPolicy``, a closed-loop rule whose action is a function of the
-  observed state alone (one detour waypoint beside the obstacle), so equal states get equal labels.
+- ``detour`` (default): ``ms_visavoid.policies.DetourPolicy``, a closed-loop rule whose action is a continuous
+  function of the observed state alone (one detour waypoint beside the obstacle), so equal states get equal labels
+  and near states near ones (the switching version's bang-bang labels left its students under it: docs/results.md).
 - ``expert``: ``ms_visavoid.expert.ExpertPolicy``, the whole-arm planner, in tracking mode (``track_tolerance``): an
   agent that left the plan cached for its episode by at most that much is steered back onto it, a larger departure is
   replanned. Its labels depend on that plan, not only on the state.
