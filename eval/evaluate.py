@@ -196,7 +196,7 @@ def run(args: Args, argv: list[str] | None = None) -> dict[str, Any]:
     try:
         for seed in args.seeds:
             if args.policy in POLICY_NAMES:
-                policy = load_policy(args.policy, model=model, seed=seed)
+                policy = load_policy(args.policy, model=model, seed=seed, env_id=args.env_id)
             else:
                 policy = checkpoints[seed if per_seed_models else args.seeds[0]]
             t_seed = time.time()

@@ -135,6 +135,13 @@ def obstacle_core(shape, half_extents):
     return core, radius
 
 
+def obstacle_extent(shape, half_extents, direction):
+    """How far obstacles reach from their centres along unit vectors ``direction`` (..., 3), broadcast: the support
+    function of a rounded box, ``core . |direction| + r`` (a sphere's radius in every direction); numpy or torch."""
+    core, radius = obstacle_core(shape, half_extents)
+    return (core * abs(direction)).sum(-1) + radius
+
+
 def point_obstacle_distance(p, centre, shape, half_extents):
     """Distance from points ``p`` to the surfaces of obstacles (``centre`` (..., 3), ``shape`` (...),
     ``half_extents`` (..., 3)), broadcast; negative inside a sphere or capsule, 0 inside a box's core."""

@@ -1,10 +1,12 @@
-"""A privileged closed-loop expert for Gen3ReachAvoid-v1 (scalar observation), planning with the whole arm.
+"""A privileged closed-loop expert for Gen3ReachAvoid-v1 and its variants (scalar observation), planning with the
+whole arm.
 
-``ExpertPolicy(model="scalar")`` reads only the 26-value scalar observation (obstacle position, target,
-agent pose, joints 1, 2, 4, 5, 6, 7 over pi, tool pose) and the robot's kinematic model (the URDF's joint
-chain and the task's capsule envelope, ``ms_visavoid.collision.read_capsules``). It never touches the
-simulator: its action is computed from the observation (plus a cached plan for the same scene), so it
-can act, or label a learner's states, from any state.
+``ExpertPolicy(model="scalar")`` reads only the scalar observation (the obstacle label, then target, agent pose,
+joints 1, 2, 4, 5, 6, 7 over pi, tool pose: 26 values for the dissertation's one sphere, 50 for the clutter variant's
+three obstacles with their sizes and shapes; ``task.LabelLayout`` parses the label) and the robot's kinematic model
+(the URDF's joint chain and the task's capsule envelope, ``ms_visavoid.collision.read_capsules``). It never touches
+the simulator: its action is computed from the observation (plus a cached plan for the same scene), so it can act, or
+label a learner's states, from any state.
 
 Method
 ------
@@ -14,9 +16,11 @@ Method
 2. *Candidate agent paths.* From the agent's position (and, when the agent is decoupled from the tool,
    also from the tool point: first bring the agent back) to the target: the straight line, and
    polylines through one waypoint at the obstacle centre + r * d, for 8 directions d perpendicular to
-   the line and radii r in ``radii``. Each path is combined with orientation modes: hold the agent's
-   orientation, turn the tool axis towards the motion (the current waypoint), towards the target, or
-   away from the robot's shoulder (the reach-friendly pose for far, high targets).
+   the line and radii r in ``radii`` (with several obstacles: around the one nearest to the line and any
+   other within ``block_distance`` of it; r grows by the obstacle's extent along d beyond the 7.5 cm
+   sphere). Each path is combined with orientation modes: hold the agent's orientation, turn the tool
+   axis towards the motion (the current waypoint), towards the target, or away from the robot's
+   shoulder (the reach-friendly pose for far, high targets).
 3. *Whole-body rollout.* Every candidate is rolled out step by step with a model of the task's
    controller: 1 cm / 2 degree agent steps (XYZ Euler rotation as the controller), the agent clamped to
    the workspace box and to 0.3 m from the tool point; the joint target is one damped least-squares IK
@@ -25,16 +29,17 @@ Method
    the shoulder (else the target is held and the agent decouples, as in the task); and the joints follow
    their target as first-order lags (``TRACKING``: the PD drives cover ~40% of the way per control step,
    which is why the real tool trails the agent by ~1.5 cm and why the model must include it). At each
-   step the rollout evaluates the task's capsule collision model (every link and the agent against the
-   obstacle sphere, link pairs three apart for self-collision on every other step, floor and walls) and
+   step the rollout evaluates the task's capsule collision model (every link and the agent against every
+   obstacle, spheres by the point-segment distance, boxes and capsules by ``collision.segment_obstacle_distance``,
+   the exact shape distance; link pairs three apart for self-collision on every other step, floor and walls) and
    flags joint jumps (a branch switch of the IK, whose swing the model cannot predict).
 4. *Choice.* A candidate is safe when its clearances stay above margins (``obstacle_margin`` for the
    arm against the obstacle, ``margin`` for the rest) and no joint jump occurs; among safe candidates
    that reach the target (tool within ``success_distance``) the cheapest wins: steps plus a penalty for
    clearance under ``soft_clearance``. Without one, the candidate with the most clearance / progress
    is taken and a replan is forced a few steps later.
-5. *Closed-loop tracking.* The chosen rollout is cached per environment row, keyed on (target,
-   obstacle). At every call the observed agent pose, tool point and link origins are matched against
+5. *Closed-loop tracking.* The chosen rollout is cached per environment row, keyed on (obstacle
+   label, target): every obstacle. At every call the observed agent pose, tool point and link origins are matched against
    the rollout; the action is the step from the observed agent pose to the rollout's next agent pose.
    When the state departs from the rollout (the arm branches or lags otherwise than modelled, the agent is
    decoupled unexpectedly, another scene, or the plan ran out) the row is replanned from the
@@ -45,6 +50,7 @@ All rows needing a plan in one call are planned in one batched rollout (rows x c
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import xml.etree.ElementTree as ET
 
@@ -52,9 +58,15 @@ import numpy as np
 import torch
 from transforms3d.euler import euler2mat
 
-from ms_visavoid.collision import read_capsules
+from ms_visavoid.collision import (
+    OBSTACLE_SHAPES,
+    obstacle_extent,
+    point_obstacle_distance,
+    read_capsules,
+    segment_obstacle_distance,
+)
 from ms_visavoid.robot import ARM_LINKS, KINEMATICS_URDF_PATH, URDF_PATH, KinovaGen3
-from ms_visavoid.wrappers import STATE_DIM
+from ms_visavoid.task import LabelLayout, Obstacles
 
 POS_STEP = KinovaGen3.pos_step
 ROT_STEP = KinovaGen3.rot_step
@@ -147,7 +159,6 @@ class Gen3Model:
         self.pair_i = np.array([p[0] for p in SELF_PAIRS])
         self.pair_j = np.array([p[1] for p in SELF_PAIRS])
         self.pair_r = self.radii[self.pair_i] + self.radii[self.pair_j]
-        self._rad_obs = self.radii + self.obstacle_radius
         rot, pos, tool_r, tool_p = self.fk(np.zeros((1, 7)))
         self.wrist_in_tool = tool_r[0].T @ (pos[0, 6] - tool_p[0])  # the wrist centre (J6) in the tool frame
         self.eye6 = np.eye(6)
@@ -234,14 +245,26 @@ class Gen3Model:
     def clearances(self, state, agent_pos, obstacle, self_check: bool = True):
         """Per row: arm-obstacle, agent-obstacle, self, workspace clearances (m; <= 0 is a collision).
 
+        ``obstacle``: ``Obstacles`` (B, K), every one checked (spheres with the point-segment distance, other shapes
+        with ``collision.segment_obstacle_distance``), or centres (B, 3) of spheres of ``obstacle_radius``.
         ``self_check=False`` skips the (costlier) self-collision term (returned as +inf)."""
-        a, b = self.capsules(state)
-        a = np.moveaxis(a, 2, 0)  # (3, B, 8): coordinates first, elementwise arithmetic below
-        b = np.moveaxis(b, 2, 0)
-        o = obstacle.T[:, :, None]
-        arm = (_psd(o, a, b) - self._rad_obs).min(1)
-        da = agent_pos - obstacle
-        agent = np.sqrt((da * da).sum(1)) - self.obstacle_radius
+        ends = self.capsules(state)
+        a = np.moveaxis(ends[0], 2, 0)  # (3, B, 8): coordinates first, elementwise arithmetic below
+        b = np.moveaxis(ends[1], 2, 0)
+        if not isinstance(obstacle, Obstacles):
+            obstacle = Obstacles(obstacle[:, None], np.zeros((len(obstacle), 1), dtype=np.int64),
+                                 np.full((len(obstacle), 1, 3), self.obstacle_radius))
+        if (obstacle.shape == OBSTACLE_SHAPES.index("sphere")).all():
+            o = np.moveaxis(obstacle.centre, 2, 0)[..., None]  # (3, B, K, 1)
+            radius = obstacle.half[..., 0]  # (B, K)
+            arm = (_psd(o, a[:, :, None], b[:, :, None]) - (self.radii + radius[..., None])).min(2).min(1)
+            da = agent_pos[:, None] - obstacle.centre
+            agent = (np.sqrt((da * da).sum(2)) - radius).min(1)
+        else:  # exact for every shape
+            gap = segment_obstacle_distance(ends[0][:, None], ends[1][:, None], obstacle.centre[:, :, None],
+                                            obstacle.shape[:, :, None], obstacle.half[:, :, None])  # (B, K, 8)
+            arm = (gap - self.radii).min(2).min(1)
+            agent = point_obstacle_distance(agent_pos[:, None], *obstacle).min(1)
         if self_check:
             i, j = self.pair_i, self.pair_j
             selfc = (_ssd(a[:, :, i], b[:, :, i], a[:, :, j], b[:, :, j]) - self.pair_r).min(1)
@@ -285,7 +308,10 @@ class ExpertPolicy:
     """Privileged whole-arm expert on the scalar observation (see the module docstring for the method).
 
     ``policy(obs) -> (N, 6)`` float32 actions in [-1, 1], ordered (dx, dy, dz, droll, dpitch, dyaw);
-    ``obs`` is the (N, 26) scalar observation, or a dict with it under ``"state"``.
+    ``obs`` is the (N, D + 23) scalar observation, or a dict with it under ``"state"``: (N, 26) for the dissertation's
+    task; ``layout`` (a ``task.LabelLayout`` or a task id) says how its obstacle label is laid out, None: the registered
+    task of that width (50 values: the clutter variant). ``obstacle_radius`` is the obstacles' size where the label has
+    none; ``block_distance`` (m) adds detour candidates around a further obstacle that near the straight line.
     """
 
     def __init__(self, model: str = "scalar", radii=(0.2, 0.27, 0.35), directions: int = 8,
@@ -293,7 +319,8 @@ class ExpertPolicy:
                  soft_weight: float = 300.0, success_distance: float = 0.085, horizon: int = 180,
                  max_decoupling: float = 0.3, obstacle_radius: float = 0.075, jump: float = 0.35,
                  tool_tolerance: float = 0.02, link_tolerance: float = 0.03, alpha=None, modes=(0, 1, 2, 3),
-                 track_tolerance: float | None = None, track_angle: float = 0.35):
+                 track_tolerance: float | None = None, track_angle: float = 0.35, block_distance: float = 0.15,
+                 layout: LabelLayout | str | None = None):
         if model != "scalar":
             raise ValueError(f"ExpertPolicy reads the obstacle position: model must be 'scalar', got {model!r}")
         self.model = model
@@ -309,6 +336,8 @@ class ExpertPolicy:
         self.tool_tolerance, self.link_tolerance = tool_tolerance, link_tolerance
         self.modes = tuple(modes)
         self.track_tolerance, self.track_cos = track_tolerance, math.cos(track_angle)
+        self.block_distance = block_distance
+        self.layout = LabelLayout.of(layout) if isinstance(layout, str) else layout
         self.alpha = np.asarray(TRACKING if alpha is None else alpha, dtype=np.float64)
         self.plans: dict[int, dict] = {}
         self.stats = dict(calls=0, rows=0, replans=0, plan_rows=0, tracked_rows=0)
@@ -321,29 +350,31 @@ class ExpertPolicy:
         device = state.device if isinstance(state, torch.Tensor) else None
         s = state.detach().cpu().double().numpy() if isinstance(state, torch.Tensor) else np.asarray(state, np.float64)
         s = np.atleast_2d(s)
-        if s.shape[-1] != STATE_DIM["scalar"]:
-            raise ValueError(f"ExpertPolicy plans around one sphere: it needs the 26-value scalar observation of "
-                             f"Gen3ReachAvoid-v1 (or its two-camera variant), got {s.shape[-1]} values (a "
-                             "several-obstacle variant?)")
-        n = len(s)
+        layout = LabelLayout.resolve(s.shape[-1], self.layout, "ExpertPolicy")
+        n, d = len(s), layout.dim
         self.stats["calls"] += 1
         self.stats["rows"] += n
-        obstacle, target = s[:, 0:3], s[:, 3:6]
-        agent_p, agent_q = s[:, 6:9], s[:, 9:13]
-        q = self.kin.full_q(s[:, 13:19] * math.pi, s[:, 22:26])
+        if not layout.sized:  # every obstacle of the expert's obstacle_radius
+            layout = dataclasses.replace(layout, radius=self.kin.obstacle_radius)
+        obstacles = layout.parse(s[:, :d])
+        key = s[:, : d + 3]  # a plan's scene: the label and the target
+        st = s[:, d:]  # the 23 values
+        target = st[:, 0:3]
+        agent_p, agent_q = st[:, 3:6], st[:, 6:10]
+        q = self.kin.full_q(st[:, 10:16] * math.pi, st[:, 19:23])
         kstate = self.kin.fk(q)
         links = kstate[1]
-        tool_p = s[:, 19:22]
+        tool_p = st[:, 16:19]
         agent_r = quat_to_matrix(agent_q)
         actions = np.zeros((n, 6))
         replan = []
         index = np.zeros(n, dtype=np.int64)
         tracked = {}
         for i in range(n):
-            k = self._match(i, s[i], links[i], tool_p[i], agent_r[i])
+            k = self._match(i, key[i], agent_p[i], links[i], tool_p[i], agent_r[i])
             if k is not None:
                 index[i] = k
-            elif (action := self._track(i, s[i], agent_r[i])) is not None:
+            elif (action := self._track(i, key[i], agent_p[i], agent_r[i])) is not None:
                 tracked[i] = action
             else:
                 replan.append(i)
@@ -352,8 +383,8 @@ class ExpertPolicy:
             rows = np.array(replan)
             self.stats["replans"] += 1
             self.stats["plan_rows"] += len(rows)
-            self._plan(rows, obstacle[rows], target[rows], agent_p[rows], agent_q[rows], q[rows], tool_p[rows],
-                       s[rows, 22:26], tuple(x[rows] for x in kstate))
+            self._plan(rows, key[rows], obstacles.take(rows), target[rows], agent_p[rows], agent_q[rows], q[rows],
+                       tool_p[rows], st[rows, 19:23], tuple(x[rows] for x in kstate))
             index[rows] = 0
         for i in range(n):
             if i in tracked:
@@ -372,44 +403,47 @@ class ExpertPolicy:
         self.plans.clear()
 
     # ------------------------------------------------------------------ plan tracking
-    def _match(self, i: int, s: np.ndarray, links: np.ndarray, tool_p: np.ndarray, agent_r: np.ndarray) -> int | None:
-        """Index of the cached plan's point this observation is at, or None (replan)."""
+    def _match(self, i: int, key: np.ndarray, agent_p: np.ndarray, links: np.ndarray, tool_p: np.ndarray,
+               agent_r: np.ndarray) -> int | None:
+        """Index of the cached plan's point this observation (its scene ``key``: label and target) is at, or None
+        (replan)."""
         plan = self.plans.get(i)
         if plan is None:
             return None
-        if np.abs(plan["key"] - s[0:6]).max() > 1e-5:
+        if plan["key"].shape != key.shape or np.abs(plan["key"] - key).max() > 1e-5:
             return None
         valid = plan["valid"]
         for k in (plan["k"] + 1, plan["k"]):
-            if k < valid and self._close(plan, k, s, links, tool_p, agent_r):
+            if k < valid and self._close(plan, k, agent_p, links, tool_p, agent_r):
                 return k
-        d = np.linalg.norm(plan["P"][:valid] - s[6:9], axis=1)
+        d = np.linalg.norm(plan["P"][:valid] - agent_p, axis=1)
         for k in np.argsort(d)[:3]:
-            if d[k] < 3e-3 and self._close(plan, int(k), s, links, tool_p, agent_r):
+            if d[k] < 3e-3 and self._close(plan, int(k), agent_p, links, tool_p, agent_r):
                 return int(k)
         return None
 
-    def _track(self, i: int, s: np.ndarray, agent_r: np.ndarray) -> np.ndarray | None:
+    def _track(self, i: int, key: np.ndarray, agent_p: np.ndarray, agent_r: np.ndarray) -> np.ndarray | None:
         """With ``track_tolerance`` (labelling a learner's states, DAgger): the action back onto the cached plan for an
         agent that left it by at most ``track_tolerance`` (m) and ``track_angle`` (rad), instead of a replan: the
         step from the observed agent pose to the plan's pose after the nearest one. None: replan."""
         plan = self.plans.get(i)
-        if self.track_tolerance is None or plan is None or np.abs(plan["key"] - s[0:6]).max() > 1e-5:
+        if (self.track_tolerance is None or plan is None or plan["key"].shape != key.shape
+                or np.abs(plan["key"] - key).max() > 1e-5):
             return None
         valid = plan["valid"]
-        d = np.linalg.norm(plan["P"][:valid] - s[6:9], axis=1)
+        d = np.linalg.norm(plan["P"][:valid] - agent_p, axis=1)
         k = int(np.argmin(d))
         if d[k] > self.track_tolerance or (np.trace(plan["R"][k].T @ agent_r) - 1) / 2 < self.track_cos:
             return None
         plan["k"] = k
         action = np.empty(6)
-        action[:3] = np.clip((plan["P"][k + 1] - s[6:9]) / POS_STEP, -1, 1)
+        action[:3] = np.clip((plan["P"][k + 1] - agent_p) / POS_STEP, -1, 1)
         action[3:] = np.clip(rotation_log(plan["R"][k + 1] @ agent_r.T) / ROT_STEP, -1, 1)
         return action
 
-    def _close(self, plan, k, s, links, tool_p, agent_r) -> bool:
+    def _close(self, plan, k, agent_p, links, tool_p, agent_r) -> bool:
         why = None
-        if np.linalg.norm(plan["P"][k] - s[6:9]) > 3e-3:
+        if np.linalg.norm(plan["P"][k] - agent_p) > 3e-3:
             why = "agent"
         elif np.trace(plan["R"][k].T @ agent_r) < 2.999:
             why = "quat"
@@ -423,11 +457,14 @@ class ExpertPolicy:
         return why is None
 
     # ------------------------------------------------------------------ planning
-    def _candidates(self, obstacle, target, agent_p, tool_p):
-        """Per row, a list of agent paths, each its vertices (V, 3) after the agent's position (the last the target)."""
+    def _candidates(self, obstacles: Obstacles, target, agent_p, tool_p):
+        """Per row, a list of agent paths, each its vertices (V, 3) after the agent's position (the last the target):
+        the straight line and one waypoint around an obstacle, the one nearest to the line (least surface distance)
+        and any other within ``block_distance`` of it, at ``radii`` from its centre plus its extent in that direction
+        beyond the dissertation's sphere (``obstacle_radius``)."""
         out = []
         for r in range(len(target)):
-            c, g = obstacle[r], target[r]
+            g = target[r]
             starts = [agent_p[r]]
             if np.linalg.norm(agent_p[r] - tool_p[r]) > 0.02:
                 starts.append(tool_p[r])
@@ -442,16 +479,28 @@ class ExpertPolicy:
                     e1 = np.array([0.0, 1.0, 0.0]) - u[1] * u
                 e1 /= np.linalg.norm(e1)
                 e2 = np.cross(u, e1)
-                for k in range(self.directions):
-                    ang = 2 * math.pi * k / self.directions
-                    d = math.cos(ang) * e1 + math.sin(ang) * e2
-                    for rad in self.radii:
-                        paths.append(np.array(pre + [c + rad * d, g]))
+                for c, shape, half in self._blocking(obstacles.take(r), s0, g):
+                    for k in range(self.directions):
+                        ang = 2 * math.pi * k / self.directions
+                        d = math.cos(ang) * e1 + math.sin(ang) * e2
+                        grow = obstacle_extent(shape, half, d) - self.kin.obstacle_radius  # 0 for the sphere
+                        for rad in self.radii:
+                            paths.append(np.array(pre + [c + (rad + grow) * d, g]))
             out.append(paths)
         return out
 
-    def _plan(self, rows, obstacle, target, agent_p, agent_q, q, tool_p, tool_q, kstate):
-        paths = self._candidates(obstacle, target, agent_p, tool_p)
+    def _blocking(self, obstacles: Obstacles, start, goal) -> list[tuple]:
+        """(centre, shape, half extents) of a scene's obstacles (K) to go around from ``start`` to ``goal``: the
+        nearest to the segment, then any other within ``block_distance`` of it (by surface distance)."""
+        if len(obstacles.shape) == 1:
+            return [(obstacles.centre[0], obstacles.shape[0], obstacles.half[0])]
+        gap = segment_obstacle_distance(start, goal, *obstacles)
+        order = np.argsort(gap, kind="stable")
+        return [(obstacles.centre[j], obstacles.shape[j], obstacles.half[j])
+                for n, j in enumerate(order) if n == 0 or gap[j] < self.block_distance]
+
+    def _plan(self, rows, key, obstacles: Obstacles, target, agent_p, agent_q, q, tool_p, tool_q, kstate):
+        paths = self._candidates(obstacles, target, agent_p, tool_p)
         decoupled = np.linalg.norm(agent_p - tool_p, axis=1) > 0.02
         # Flatten (row, path, mode) into one batch.
         owner, verts, mode = [], [], []
@@ -471,7 +520,7 @@ class ExpertPolicy:
             vert[j, : len(v)] = v
             vert[j, len(v):] = v[-1]
             nvert[j] = len(v)
-        obs_c, goal = obstacle[owner], target[owner]
+        obs_c, goal = obstacles.take(owner), target[owner]
         h = self.horizon
         P = np.zeros((h + 1, b, 3))
         RA = np.zeros((h + 1, b, 3, 3))
@@ -551,7 +600,8 @@ class ExpertPolicy:
                 live = live[keep]
                 p, ra, qc, q_goal, vi = p[keep], ra[keep], qc[keep], q_goal[keep], vi[keep]
                 ks = tuple(x[keep] for x in ks)
-                c_obs, c_goal, c_mode, c_vert, c_nvert = c_obs[keep], c_goal[keep], c_mode[keep], c_vert[keep], c_nvert[keep]
+                c_obs, c_goal, c_mode = c_obs.take(keep), c_goal[keep], c_mode[keep]
+                c_vert, c_nvert = c_vert[keep], c_nvert[keep]
                 c_owner, c_tool_r = c_owner[keep], c_tool_r[keep]
         # ---- choose per row
         cost = np.full(b, np.inf)
@@ -575,7 +625,7 @@ class ExpertPolicy:
                 limit = int(dead_at[j]) - 1 if dead_at[j] > 0 else int(end[best_i])
                 n_steps = max(1, min(8, limit))
             self.plans[int(row)] = dict(
-                key=np.concatenate([obstacle[r], target[r]]),
+                key=key[r].copy(),
                 P=P[: n_steps + 1, j].copy(), R=RA[: n_steps + 1, j].copy(), U=U[:n_steps, j].copy(),
                 X=X[: n_steps + 1, j].copy(), L=L[: n_steps + 1, j].copy(), k=0, valid=n_steps,
                 info=dict(cost=float(cost[j]), mode=int(mode[j]), vertices=verts[j], min_arm=float(min_arm[j]),

@@ -9,20 +9,28 @@ the obstacle position (N, 3), which evaluation and Rerun review show beside the 
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from ms_visavoid.checkpoint import load_actor
+from ms_visavoid.collision import obstacle_extent, point_obstacle_distance, segment_obstacle_distance
 from ms_visavoid.expert import ExpertPolicy
 from ms_visavoid.networks import Actor, obs_to
 from ms_visavoid.robot import KinovaGen3
+from ms_visavoid.task import TASK_ID, LabelLayout, Obstacles
 from ms_visavoid.wrappers import STATE_DIM
 
 POLICY_NAMES = ("random", "naive", "naive-align", "detour", "expert")
 """Policies ``load_policy`` knows by name; ``expert:FILE.pt`` is the modular baseline; anything else is a checkpoint or
 shipped policy (.pt)."""
+
+SPHERE_RADIUS = LabelLayout.of(TASK_ID).radius
+"""The dissertation's sphere radius (m; the task's ``obstacle_radius``): the reference the detour rule's trigger and
+clearance are set for."""
+
 
 def _state(obs, model: str) -> torch.Tensor:
     """The 23 values both models share: the last 23 of either observation (the scalar one starts with the obstacle
@@ -79,7 +87,7 @@ class NaivePolicy:
 
 
 class DetourPolicy:
-    """A privileged closed-loop rule (scalar observation: it reads the true obstacle position): one detour waypoint.
+    """A privileged closed-loop rule (scalar observation: it reads the true obstacle positions): one detour waypoint.
 
     Every step, from the current state alone: let d be the distance from the obstacle centre to the straight segment
     from the agent to the target. The detour point lies ``clearance`` from the centre in the direction from the centre
@@ -89,42 +97,96 @@ class DetourPolicy:
     towards the goal and turns the tool axis towards it, proportionally: the angle / (``rot_gain`` * 2 degrees) per
     axis, clipped to one rotation step (``rot_gain`` = 1: full steps as naive-align).
 
-    Its action is a continuous function of the observation (no plan, no memory), which makes it a consistent DAgger
-    teacher; ``ExpertPolicy`` (the whole-arm planner) solves more scenes. ``band`` and ``rot_gain`` were chosen on
-    tuning scenes (seeds 7 * 10^8 ..) by ``eval/tune_detour.py``; ``DetourPolicy(band=0, rot_gain=1)`` is the learning
-    notes' switching rule, whose bang-bang rotation a student fits worst (docs/results.md).
+    Other obstacles (a variant's label, ``LabelLayout``): d is the segment's distance to the obstacle's surface plus
+    the dissertation's radius (``SPHERE_RADIUS``; the task's d_obstacle convention: the sphere's d at the same
+    clearance; exact for every shape, ``collision.segment_obstacle_distance``), the detour goes around the obstacle
+    of least d, and its point lies ``clearance`` + (the obstacle's extent in that direction - ``SPHERE_RADIUS``) from
+    the centre. With several obstacles the detour direction is turned about the segment, 45 degrees at a time, to
+    the first whose point is at least ``trigger`` - ``SPHERE_RADIUS`` (10 cm) from every other obstacle's surface
+    (else the one farthest from them). ``layout``: the label's layout (a ``LabelLayout`` or a task id); None reads it
+    from the observation's width (26 values: the dissertation's one sphere; 50: the clutter variant).
+
+    Its action is a continuous function of the observation (no plan, no memory) on one obstacle, which makes it a
+    consistent DAgger teacher (with several, the choice of obstacle and of direction can switch); ``ExpertPolicy``
+    (the whole-arm planner) solves more scenes. ``band`` and ``rot_gain`` were chosen on tuning scenes (seeds 7 *
+    10^8 ..) by ``eval/tune_detour.py``; ``DetourPolicy(band=0, rot_gain=1)`` is the learning notes' switching rule,
+    whose bang-bang rotation a student fits worst (docs/results.md).
     """
 
+    TURNS = (0, 45, -45, 90, -90, 135, -135, 180)
+    """Detour directions tried with several obstacles (degrees about the segment, in order)."""
+
     def __init__(self, trigger: float = 0.175, clearance: float = 0.25, lift: float = 0.7, band: float = 0.05,
-                 rot_gain: float = 10.0):
+                 rot_gain: float = 10.0, layout: LabelLayout | str | None = None):
         if band < 0 or rot_gain <= 0:
             raise ValueError(f"DetourPolicy needs band >= 0 and rot_gain > 0, got band={band}, rot_gain={rot_gain}")
         self.model, self.trigger, self.clearance, self.lift = "scalar", trigger, clearance, lift
         self.band, self.rot_gain = band, rot_gain
+        self.layout = LabelLayout.of(layout) if isinstance(layout, str) else layout
 
     def __call__(self, obs) -> torch.Tensor:
         obs = torch.as_tensor(obs["state"] if isinstance(obs, dict) else obs, dtype=torch.float64)
-        if obs.shape[-1] != STATE_DIM["scalar"]:
-            raise ValueError(f"DetourPolicy steers around one sphere: it needs the 26-value scalar observation of "
-                             f"Gen3ReachAvoid-v1, got {obs.shape[-1]} values (a several-obstacle variant?)")
-        obstacle, target, agent_pos, agent_quat = obs[:, 0:3], obs[:, 3:6], obs[:, 6:9], obs[:, 9:13]
+        layout = LabelLayout.resolve(obs.shape[-1], self.layout, "DetourPolicy")
+        d = layout.dim
+        obstacles = _tensors(layout.parse(obs[:, :d]))
+        target, agent_pos, agent_quat = obs[:, d:d + 3], obs[:, d + 3:d + 6], obs[:, d + 6:d + 10]
+        centre = obstacles.centre  # (N, K, 3)
         segment = target - agent_pos
         length = torch.linalg.norm(segment, dim=1, keepdim=True).clamp_min(1e-9)
         along = segment / length
-        t = ((obstacle - agent_pos) * along).sum(1, keepdim=True).clamp(min=0.0).minimum(length)
-        away = agent_pos + t * along - obstacle
-        distance = torch.linalg.norm(away, dim=1, keepdim=True)
+        t = ((centre - agent_pos[:, None]) * along[:, None]).sum(-1, keepdim=True).clamp(min=0.0).minimum(length[:, None])
+        away = agent_pos[:, None] + t * along[:, None] - centre
+        if layout.shapes == ("sphere",):  # the centre's distance (the dissertation's rule, as it was)
+            distance = torch.linalg.norm(away, dim=-1) + (SPHERE_RADIUS - obstacles.half[..., 0])
+        else:
+            distance = segment_obstacle_distance(agent_pos[:, None], target[:, None], centre, obstacles.shape,
+                                                 obstacles.half) + SPHERE_RADIUS
+        j = distance.argmin(1, keepdim=True)  # the most blocking obstacle
+        distance = distance.gather(1, j)
+        pick = j[..., None].expand(-1, 1, 3)
+        centre_j, away = centre.gather(1, pick)[:, 0], away.gather(1, pick)[:, 0]
         if self.band > 0:
             weight = ((self.trigger + self.band - distance) / (2 * self.band)).clamp(0.0, 1.0)
         else:
             weight = (distance < self.trigger).double()
         up = torch.zeros_like(away)
         up[:, 2] = self.lift
-        side = away / distance.clamp_min(1e-9) + up
+        side = away / _norm(away) + up
         side = side - (side * along).sum(1, keepdim=True) * along
         side = side / torch.linalg.norm(side, dim=1, keepdim=True).clamp_min(1e-9)
-        goal = weight * (obstacle + self.clearance * side) + (1 - weight) * target
+        if layout.num_obstacles > 1:
+            detour = self._free_detour(side, along, obstacles, j)
+        else:
+            grow = obstacle_extent(obstacles.shape[:, 0], obstacles.half[:, 0], side)[:, None] - SPHERE_RADIUS  # sphere: 0
+            detour = centre_j + (self.clearance + grow) * side
+        goal = weight * detour + (1 - weight) * target
         return _step_towards(goal, agent_pos, agent_quat, align=True, rot_gain=self.rot_gain)
+
+    def _free_detour(self, side, along, obstacles, j) -> torch.Tensor:
+        """(N, 3): the detour point around obstacle ``j`` (N, 1) in the first of ``TURNS`` (side turned about the
+        segment) that keeps ``trigger`` - ``SPHERE_RADIUS`` from every other obstacle, else the most clear one."""
+        n, k = obstacles.shape.shape
+        angles = torch.deg2rad(torch.tensor(self.TURNS, dtype=torch.float64))[None, :, None]
+        sides = side[:, None] * torch.cos(angles) + torch.linalg.cross(along, side)[:, None] * torch.sin(angles)
+        blocking = obstacles.take((torch.arange(n)[:, None], j.expand(-1, len(self.TURNS))))  # (N, M)
+        grow = obstacle_extent(blocking.shape, blocking.half, sides) - SPHERE_RADIUS
+        points = blocking.centre + (self.clearance + grow)[..., None] * sides
+        gap = point_obstacle_distance(points[:, :, None], obstacles.centre[:, None], obstacles.shape[:, None],
+                                      obstacles.half[:, None])  # (N, M, K)
+        others = torch.arange(k)[None, None] != j[:, :, None]
+        gap = torch.where(others, gap, torch.full_like(gap, math.inf)).amin(-1)  # (N, M)
+        free = gap >= self.trigger - SPHERE_RADIUS
+        choice = torch.where(free.any(1), free.double().argmax(1), gap.argmax(1))
+        return points[torch.arange(n), choice]
+
+
+def _norm(v: torch.Tensor) -> torch.Tensor:
+    """|v| (N, 1), at least 1e-9."""
+    return torch.linalg.norm(v, dim=1, keepdim=True).clamp_min(1e-9)
+
+
+def _tensors(obstacles: Obstacles) -> Obstacles:
+    return Obstacles(*(torch.as_tensor(x) for x in obstacles))
 
 
 class Policy:
@@ -163,21 +225,25 @@ class ModularPolicy:
         return self.expert(torch.cat([estimate, torch.as_tensor(obs["state"]).cpu()], dim=1))
 
 
-def load_policy(spec: str | Path, model: str = "visual", seed: int = 0, device: torch.device | str = "cpu"):
+def load_policy(spec: str | Path, model: str = "visual", seed: int = 0, device: torch.device | str = "cpu",
+                env_id: str | None = None):
     """A policy by name or file: "random" (seeded with ``seed``), "naive", "naive-align", "detour" and "expert" (privileged:
     the scalar observation), "expert:FILE.pt" (the expert on FILE's obstacle estimate: ``ModularPolicy``), or a .pt
     written by baselines/td3.py (a shipped policy, best.pt or latest.pt; it brings its own model).
 
     ``model`` is the observation random and naive read ("visual" or "scalar"; their actions do not depend on it).
+    ``env_id``: the task whose scalar observation "detour" and "expert" parse (its ``LabelLayout``); None: the layout
+    its width names.
     """
+    layout = LabelLayout.of(env_id) if env_id is not None else None
     if spec == "random":
         return RandomPolicy(model, seed)
     if spec in ("naive", "naive-align"):
         return NaivePolicy(model, align=spec == "naive-align")
     if spec == "detour":
-        return DetourPolicy()
+        return DetourPolicy(layout=layout)
     if spec == "expert":
-        return ExpertPolicy()
+        return ExpertPolicy(layout=layout)
     if str(spec).startswith("expert:"):
         return ModularPolicy(load_policy(str(spec)[len("expert:"):], device=device))
     path = Path(spec)

@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import math
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import pytorch_kinematics as pk
@@ -43,6 +43,7 @@ from ms_visavoid.collision import (
 )
 from ms_visavoid.render_check import CAMERA_OBS_MODES, renderer_available, require_renderer
 from ms_visavoid.robot import ARM_LINKS, KINEMATICS_URDF_PATH, START_QPOS, URDF_PATH, KinovaGen3
+from ms_visavoid.wrappers import STATE_DIM
 
 TASK_ID = "Gen3ReachAvoid-v1"
 CLUTTER_TASK_ID = "Gen3ReachAvoidClutter-v1"
@@ -95,6 +96,106 @@ def huber(x, delta: float):
     """Huber loss: x^2/2 for |x| <= delta, else delta * (|x| - delta/2); numpy or torch."""
     ax = abs(x)
     return namespace(x).where(ax <= delta, 0.5 * x * x, delta * (ax - 0.5 * delta))
+
+
+class Obstacles(NamedTuple):
+    """Obstacles as arrays (numpy or torch), batched (..., K): centres (..., K, 3), shape ids (..., K) of
+    ``OBSTACLE_SHAPES`` and half extents (..., K, 3)."""
+
+    centre: Any
+    shape: Any
+    half: Any
+
+    def take(self, index) -> Obstacles:
+        """The rows ``index`` of every field."""
+        return Obstacles(self.centre[index], self.shape[index], self.half[index])
+
+
+@dataclasses.dataclass(frozen=True)
+class LabelLayout:
+    """How ``obstacle_label`` (the scalar observation's first values) is laid out for a task's arguments, known without
+    building the task: ``num_obstacles`` obstacles of ``shapes``, F values each (``feature_names``: centre, then half
+    extents where ``sized``, then a one-hot of the shape where there are several shapes); ``radius`` is every size
+    where the label has none (the task's ``obstacle_radius``). ``LabelLayout.of(env_id)`` is a registered task's;
+    ``LabelLayout.for_width(D + 23)`` the registered one a scalar observation's width names."""
+
+    num_obstacles: int = 1
+    shapes: tuple[str, ...] = ("sphere",)
+    sized: bool = False
+    radius: float = 0.075
+
+    @classmethod
+    def of(cls, env_id: str = TASK_ID) -> LabelLayout:
+        """The layout of the registered task ``env_id`` (its ``VARIANTS`` entry over the task's defaults)."""
+        if env_id not in VARIANTS:
+            raise ValueError(f"{env_id!r} is not a task of this package: use one of {', '.join(VARIANTS)}")
+        defaults = {p.name: p.default for p in inspect.signature(Gen3ReachAvoidEnv.__init__).parameters.values()}
+        args = {**defaults, **VARIANTS[env_id]}
+        shapes = (args["obstacle_shapes"],) if isinstance(args["obstacle_shapes"], str) else tuple(args["obstacle_shapes"])
+        return cls(int(args["num_obstacles"]), shapes, args["obstacle_size_range"] is not None or len(shapes) > 1,
+                   float(args["obstacle_radius"]))
+
+    @classmethod
+    def for_width(cls, width: int) -> LabelLayout:
+        """The layout of the registered tasks whose scalar observation has ``width`` values (D + 23); a ValueError
+        saying the widths there are where none or several different layouts have it."""
+        layouts: dict[LabelLayout, list[str]] = {}
+        for env_id in VARIANTS:
+            layouts.setdefault(cls.of(env_id), []).append(env_id)
+        fits = [layout for layout in layouts if layout.dim + STATE_DIM["visual"] == width]
+        if len(fits) != 1:
+            known = "; ".join(f"{lay.dim + STATE_DIM['visual']} values: {', '.join(ids)}" for lay, ids in layouts.items())
+            raise ValueError(f"a scalar observation of {width} values fits {'no' if not fits else 'more than one'} "
+                             f"registered task ({known}); name the task (env_id=...) or pass its LabelLayout")
+        return fits[0]
+
+    @classmethod
+    def resolve(cls, width: int, layout: LabelLayout | None = None, who: str = "a privileged policy") -> LabelLayout:
+        """The layout of a scalar observation ``width`` values wide: ``layout`` (checked against the width), or
+        ``for_width``'s; a ValueError saying what was expected otherwise."""
+        if layout is None:
+            try:
+                return cls.for_width(width)
+            except ValueError as e:
+                raise ValueError(f"{who} reads the scalar observation (obstacle label + 23 values): {e}") from None
+        if layout.dim + STATE_DIM["visual"] != width:
+            raise ValueError(f"{who} was made for scalar observations of {layout.dim + STATE_DIM['visual']} values "
+                             f"({layout}), got {width} values: make it for this task (env_id=... or layout=...)")
+        return layout
+
+    @property
+    def feature_names(self) -> list[str]:
+        """The F values of one obstacle."""
+        names = ["x", "y", "z"]
+        if self.sized:
+            names += ["half_x", "half_y", "half_z"]
+        if len(self.shapes) > 1:
+            names += [f"is_{shape}" for shape in self.shapes]
+        return names
+
+    @property
+    def dim(self) -> int:
+        """Width of the label: K * F (3 zeros without obstacles)."""
+        return self.num_obstacles * len(self.feature_names) if self.num_obstacles else 3
+
+    def parse(self, label) -> Obstacles:
+        """The ``Obstacles`` (N, K) a batch of labels (N, D) describes (numpy; sizes from ``radius`` where the label has
+        none: (r, r, r), a capsule's (r, r, 2 r), as the task builds them)."""
+        label = np.asarray(label, dtype=np.float64)
+        n, k = len(label), self.num_obstacles
+        features = label.reshape(n, k, -1)
+        if len(self.shapes) > 1:
+            local = features[..., -len(self.shapes):].argmax(-1)
+        else:
+            local = np.zeros((n, k), dtype=np.int64)
+        shape = np.array([OBSTACLE_SHAPES.index(s) for s in self.shapes])[local]
+        if self.sized:
+            half = features[..., 3:6].copy()
+        else:
+            half = np.full((n, k, 3), self.radius)
+            if self.shapes == ("capsule",):
+                half[..., 2] *= 2
+        return Obstacles(features[..., 0:3].copy(), shape, half)
 
 
 @register_env(TASK_ID, max_episode_steps=250)
@@ -462,17 +563,18 @@ class Gen3ReachAvoidEnv(BaseEnv):
     def obstacle_feature_names(self) -> list[str]:
         """The F values of one obstacle in ``obstacle_label``: centre, then half extents where sizes can differ, then a
         one-hot of the shape over ``obstacle_shapes`` where there are several."""
-        names = ["x", "y", "z"]
-        if self.obstacle_size_range is not None or len(self.obstacle_shapes) > 1:
-            names += ["half_x", "half_y", "half_z"]
-        if len(self.obstacle_shapes) > 1:
-            names += [f"is_{shape}" for shape in self.obstacle_shapes]
-        return names
+        return self.label_layout.feature_names
 
     @property
     def obstacle_label_dim(self) -> int:
         """Width of ``obstacle_label``: K * F (3 zeros without obstacles)."""
-        return self.num_obstacles * len(self.obstacle_feature_names) if self.num_obstacles else 3
+        return self.label_layout.dim
+
+    @property
+    def label_layout(self) -> LabelLayout:
+        """The layout of ``obstacle_label`` (what the privileged policies parse it with)."""
+        return LabelLayout(self.num_obstacles, self.obstacle_shapes,
+                           self.obstacle_size_range is not None or len(self.obstacle_shapes) > 1, self.obstacle_radius)
 
     @property
     def numpy_path(self) -> bool:

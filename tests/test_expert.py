@@ -109,3 +109,61 @@ def test_kinematic_model_matches_the_simulated_arm(env):
         task = point_segment_distance(torch.tensor(centre, dtype=torch.float32), a[0], b[0]) - base.arm.radii
         arm, *_ = kin.clearances(state, centre[None], centre[None])
         assert abs(arm[0] - (task.min().item() - base.obstacle_radius)) < 1e-4
+
+
+# ------------------------------------------------------------------------------------ several obstacles, each shape
+FAR_OBSTACLES = [[-0.5, -0.6, 0.3], [-0.5, 0.6, 0.3]]
+"""Two clutter obstacles behind the robot, out of every path to the scenes' targets."""
+
+
+@pytest.fixture(scope="module")
+def clutter_env():
+    e = VisAvoidObservation(gym.make("Gen3ReachAvoidClutter-v1", obs_mode="state_dict"), "scalar")
+    e.reset(seed=0)  # the obstacle sizes of this build (drawn per reconfiguration)
+    yield e
+    e.close()
+
+
+def play_clutter(env, policy, scene, shapes, steps=250):
+    target, obstacle = scene
+    obs, info = env.reset(options=dict(target_pos=target, obstacle_pos=[obstacle, *FAR_OBSTACLES], obstacle_shapes=shapes))
+    for _ in range(steps):
+        obs, _, terminated, truncated, info = env.step(policy(obs))
+        if terminated.any() or truncated.any():
+            break
+    return {k: bool(info[k][0]) for k in ("success", "collision_obstacle", "collision_self", "collision_workspace")}
+
+
+@pytest.mark.parametrize("shape", ["box", "capsule"])
+def test_expert_goes_around_a_box_or_capsule_where_naive_collides(clutter_env, shape):
+    scene, shapes = DETOUR_SCENES["low-front"], [shape, "sphere", "sphere"]
+    naive = play_clutter(clutter_env, NaivePolicy("scalar"), scene, shapes)
+    assert not naive["success"] and naive["collision_obstacle"], naive
+    expert = ExpertPolicy()
+    result = play_clutter(clutter_env, expert, scene, shapes)
+    assert result["success"], result
+    assert expert.plans[0]["key"].shape == (27 + 3,)  # the plan is keyed on every obstacle and the target
+
+
+def test_kinematic_model_checks_every_obstacle_with_the_exact_shape_distance():
+    """Gen3Model.clearances on several obstacles of each shape: the least of collision.py's exact distances (spheres
+    alone take the point-segment path, to the same numbers)."""
+    from ms_visavoid.collision import point_obstacle_distance, segment_obstacle_distance
+    from ms_visavoid.task import Obstacles
+
+    kin = Gen3Model()
+    rng = np.random.default_rng(1)
+    state = kin.fk(rng.uniform(kin.lower / 2, kin.upper / 2, (4, 7)))
+    a, b = kin.capsules(state)
+    agent = rng.uniform(-0.5, 0.5, (4, 3))
+    centre = rng.uniform([-0.4, -0.4, 0.2], [0.4, 0.4, 0.9], (4, 3, 3))
+    mixed = Obstacles(centre, np.tile([0, 1, 2], (4, 1)),
+                      np.tile([[0.06, 0.06, 0.06], [0.05, 0.08, 0.1], [0.07, 0.07, 0.15]], (4, 1, 1)))
+    spheres = Obstacles(centre, np.zeros((4, 3), dtype=np.int64), np.full((4, 3, 3), 0.075))
+    for obstacles in (mixed, spheres):
+        arm, agent_gap, *_ = kin.clearances(state, agent, obstacles)
+        for i in range(4):
+            one = [Obstacles(*(x[i, k] for x in obstacles)) for k in range(3)]
+            exact = min((segment_obstacle_distance(a[i], b[i], *o) - kin.radii).min() for o in one)
+            assert arm[i] == pytest.approx(exact, abs=1e-9)
+            assert agent_gap[i] == pytest.approx(min(point_obstacle_distance(agent[i], *o) for o in one), abs=1e-9)

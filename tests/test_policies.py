@@ -92,10 +92,66 @@ def test_detour_action_is_continuous_across_the_trigger_where_the_switching_rule
         DetourPolicy(rot_gain=0.0)
 
 
-def test_the_one_sphere_teachers_refuse_a_several_obstacle_observation():
+def test_the_teachers_read_each_registered_width_and_refuse_others_saying_what_fits():
     from ms_visavoid.expert import ExpertPolicy
 
-    clutter = torch.zeros(2, 50)  # Gen3ReachAvoidClutter-v1's scalar observation: a 27-value label + 23
     for teacher in (DetourPolicy(), ExpertPolicy()):
-        with pytest.raises(ValueError, match="26-value scalar observation.*got 50 values"):
-            teacher(clutter)
+        with pytest.raises(ValueError, match="30 values fits no registered task .*26 values: Gen3ReachAvoid-v1.*50 "
+                                             "values: Gen3ReachAvoidClutter-v1.*env_id"):
+            teacher(torch.zeros(2, 30))
+    for teacher in (DetourPolicy(layout="Gen3ReachAvoid-v1"), load_policy("expert", env_id="Gen3ReachAvoid-v1")):
+        with pytest.raises(ValueError, match="made for scalar observations of 26 values.*got 50 values"):
+            teacher(torch.zeros(2, 50))
+    assert load_policy("detour", env_id="Gen3ReachAvoidClutter-v1").layout.num_obstacles == 3
+
+
+def test_the_teachers_act_on_the_26_value_observation_as_before():
+    """Bit for bit the actions of the one-sphere teachers (commit 4014bc3) on recorded DAgger states: the detour rule
+    is the teacher of running experiments."""
+    from ms_visavoid.expert import ExpertPolicy
+
+    data = np.load(REPO / "tests" / "data" / "teachers_26.npz")
+    obs = torch.as_tensor(data["obs"])
+    assert np.array_equal(DetourPolicy()(obs).numpy(), data["detour"])
+    assert np.array_equal(DetourPolicy(band=0.0, rot_gain=1.0)(obs).numpy(), data["detour_switching"])
+    assert np.array_equal(ExpertPolicy()(obs[: len(data["expert"])]).numpy(), data["expert"])
+
+
+CLUTTER_SHAPES = ("sphere", "box", "capsule")
+
+
+def _clutter_obs(obstacles, target, agent) -> torch.Tensor:
+    """One Gen3ReachAvoidClutter-v1 scalar observation (1, 50): obstacles as (centre, shape, half extents), the agent's
+    tool axis pointing down."""
+    label = [[*c, *h, *(float(shape == s) for s in CLUTTER_SHAPES)] for c, shape, h in obstacles]
+    rest = [*target, *agent, 0.0, 1.0, 0.0, 0.0] + [0.0] * 13
+    return torch.tensor([sum(label, []) + rest])
+
+
+FAR = [([0.8, 0.8, 0.2], "sphere", [0.05] * 3), ([-0.8, 0.8, 0.2], "box", [0.05] * 3)]
+"""Two obstacles far from every scene below."""
+
+
+def test_detour_in_clutter_acts_as_the_one_sphere_rule_where_the_others_are_far():
+    agent, target = [0.0, -0.3, 0.6], [0.0, 0.3, 0.6]
+    for centre in ([0.05, 0.0, 0.6], [0.0, 0.0, 0.6], [0.19, 0.0, 0.6], [0.4, 0.0, 0.6]):
+        one = DetourPolicy()(_scalar_obs([centre], [target], [agent]))
+        clutter = DetourPolicy()(_clutter_obs([(centre, "sphere", [0.075] * 3), *FAR], target, agent))
+        assert torch.allclose(one, clutter, atol=1e-5), centre
+
+
+def test_detour_grows_with_the_obstacle_and_keeps_its_point_clear_of_the_others():
+    agent, target = [0.0, -0.3, 0.6], [0.0, 0.3, 0.6]
+    naive = NaivePolicy(model="scalar", align=True)(_scalar_obs([[0.0, 0.0, 0.0]], [target], [agent]))
+    beside = [0.23, 0.0, 0.6]  # 23 cm from the line: the dissertation's sphere is clear of the trigger's band
+    sphere = DetourPolicy()(_clutter_obs([(beside, "sphere", [0.075] * 3), *FAR], target, agent))
+    box = DetourPolicy()(_clutter_obs([(beside, "box", [0.1] * 3), *FAR], target, agent))
+    assert torch.allclose(sphere[:, :3], naive[:, :3], atol=1e-6)  # straight on
+    assert box[0, 0] < -0.005 and box[0, 2] > 0.05  # a 10 cm box there (13 cm of clearance) bends the path away, up
+
+    # A sphere on the line, a box where its detour point (25 cm straight up) would be: the detour turns aside.
+    blocked = [([0.0, 0.0, 0.6], "sphere", [0.075] * 3), ([0.0, 0.0, 0.87], "box", [0.08] * 3), FAR[0]]
+    alone = DetourPolicy()(_clutter_obs([blocked[0], *FAR], target, agent))
+    action = DetourPolicy()(_clutter_obs(blocked, target, agent))
+    assert alone[0, 0].abs() < 1e-6 and alone[0, 2] > 0.3  # over the sphere
+    assert action[0, 0].abs() > 0.3 and action[0, 1] > 0 and action[0, 2] < alone[0, 2]  # around it, not over
