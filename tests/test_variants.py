@@ -11,7 +11,7 @@ import ms_visavoid  # noqa: F401
 from ms_visavoid.collision import OBSTACLE_SHAPES, point_obstacle_distance, point_segment_distance, segment_obstacle_distance
 from ms_visavoid.policies import NaivePolicy
 from ms_visavoid.task import (CAMERAS, CLUTTER_TASK_ID, START_TCP, TASK_ID, TWO_CAMERA_TASK_ID, VARIANTS,
-                              Gen3ReachAvoidEnv)
+                              Gen3ReachAvoidEnv, LabelLayout)
 from ms_visavoid.wrappers import GREY, VisAvoidObservation
 from tests.test_collision import surface_points
 
@@ -148,6 +148,11 @@ def test_the_label_lists_every_obstacle_nearest_to_the_start_first(clutter):
         torch.testing.assert_close(info["obstacle_label"][0], expected)
         torch.testing.assert_close(obs[0, :D], expected)
         assert obs.shape == (1, D + 23)
+        parsed = LabelLayout.of(CLUTTER_TASK_ID).parse(obs[:, :D])  # what the privileged policies read
+        np.testing.assert_allclose(parsed.centre[0], pos[order].numpy(), atol=1e-6)
+        np.testing.assert_allclose(parsed.half[0], half[order].numpy(), atol=1e-6)
+        assert parsed.shape[0].tolist() == shape[order].tolist()
+    assert clutter.unwrapped.label_layout == LabelLayout.of(CLUTTER_TASK_ID) == LabelLayout.for_width(D + 23)
 
 
 def test_reset_sampling_never_touches_the_arm_or_the_agent_nor_holds_the_target(clutter):
