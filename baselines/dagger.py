@@ -70,6 +70,11 @@ class Args:
     """labelled transitions to collect, all rounds and environments together"""
     teacher: Literal["detour", "expert"] = "detour"
     """who labels every state: the detour rule (a function of the state) or the whole-arm planner (tracking its plan)"""
+    detour_trigger: float = 0.175
+    """teacher detour: it detours where the agent-target segment passes within this distance of the obstacle centre"""
+    detour_clearance: float = 0.25
+    """teacher detour: distance (m) of its detour point from the obstacle centre (wider margins make a teacher that a
+    student with a less exact view of the obstacle can follow: docs/results.md)"""
     reset_scenes: int = 20_000
     """scenes whose first observation is labelled before round 0 (a reset each, no steps; 0: none)"""
     expert_steps: int = 16_000
@@ -130,6 +135,9 @@ def resolve_args(args: Args) -> Args:
                              f"({args.num_envs}): rounds end on whole steps of every environment")
     if not 0.0 <= args.beta <= 1.0 or args.noise < 0 or args.track_tolerance < 0 or args.aux_weight < 0:
         raise ValueError(f"need 0 <= beta <= 1 and noise, track_tolerance, aux_weight >= 0: {args}")
+    if not 0.0 < args.detour_trigger < args.detour_clearance:
+        raise ValueError(f"need 0 < --detour-trigger < --detour-clearance (the detour point lies beyond the distance "
+                         f"that triggers it), got {args.detour_trigger} and {args.detour_clearance}")
     return args
 
 
@@ -191,7 +199,9 @@ def expert_input(obs: Obs, obstacle_pos: torch.Tensor) -> torch.Tensor:
 
 def make_teacher(args: Args):
     """The labelling policy on the scalar observation: ``DetourPolicy`` or ``ExpertPolicy`` in tracking mode."""
-    return DetourPolicy() if args.teacher == "detour" else ExpertPolicy(track_tolerance=args.track_tolerance)
+    if args.teacher == "detour":
+        return DetourPolicy(trigger=args.detour_trigger, clearance=args.detour_clearance)
+    return ExpertPolicy(track_tolerance=args.track_tolerance)
 
 
 def label_reset_scenes(envs, teacher, dataset: LabelledStates, scenes: int, seed: int) -> None:
