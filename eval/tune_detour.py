@@ -1,52 +1,94 @@
-"""Choose the detour rule's smoothing on tuning scenes: success of ``DetourPolicy`` for each (band, rot_gain).
+"""Choose the detour rule's settings on tuning scenes: success of ``DetourPolicy`` per setting, given the true
+obstacle position or a perturbed one (what a student that sees the obstacle only in an image works from).
 
-    python eval/tune_detour.py --json eval/results/tune_detour.json
+    python eval/tune_detour.py --json eval/results/tune_detour.json                      # smoothing: band x rot_gain
+    python eval/tune_detour.py --bands 0.05 --rot-gains 10 --margins 0.175,0.25 0.22,0.30 0.25,0.32 \
+        --noise 0.02 0.02 0.045 --json eval/results/tune_detour_margins.json            # margins, exact and perturbed
 
 The scenes are seeded from ``--first-seed`` (7 * 10^8), apart from training (0 .. ~10^7), the reset scenes of
 baselines/dagger.py (5 * 10^8 ..), the final evaluation (10^9 ..) and the in-training evaluations (1.5 * 10^9 ..), so
-nothing is tuned on the scenes a result is reported on. Every configuration plays the same ``--episodes`` scenes through
-``ms_visavoid.evaluation.evaluate``. ``band`` = 0 and ``rot_gain`` = 1 is the learning notes' switching rule.
+nothing is tuned on the scenes a result is reported on. Every setting plays the same ``--episodes`` scenes through
+``ms_visavoid.evaluation.evaluate``. ``--noise SX SY SZ``: each setting also plays them with the obstacle position the
+rule reads offset by a bias drawn per episode from N(0, diag(SX, SY, SZ)^2) (m), like a perception error that is fixed
+for a scene: the visual students' auxiliary heads are 4-6 cm off, mostly in height. ``band`` = 0, ``rot_gain`` = 1 is
+the learning notes' switching rule; margins are ``trigger,clearance`` pairs (m).
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import shlex
 import sys
 import time
 from pathlib import Path
 
+import torch
+
 from ms_visavoid.evaluation import evaluate, git_commit
 from ms_visavoid.policies import DetourPolicy
 from ms_visavoid.vector import make_vec_env
 
 
+class PerturbedObstacle:
+    """``rule`` reading the obstacle position plus a per-episode bias ~ N(0, diag(sd)^2): a new bias wherever a row's
+    true obstacle position changes (a new episode; the obstacle does not move within one)."""
+
+    def __init__(self, rule: DetourPolicy, sd, seed: int = 0):
+        self.rule, self.model = rule, "scalar"
+        self.sd = torch.as_tensor(sd, dtype=torch.float64)
+        self.generator = torch.Generator().manual_seed(seed)
+        self.last = self.bias = None
+
+    def __call__(self, obs) -> torch.Tensor:
+        obs = torch.as_tensor(obs["state"] if isinstance(obs, dict) else obs, dtype=torch.float64).clone()
+        true = obs[:, :3].clone()
+        new = (torch.ones(len(true), dtype=torch.bool) if self.last is None
+               else (true != self.last).any(1))
+        if self.bias is None:
+            self.bias = torch.zeros_like(true)
+        self.bias[new] = torch.randn(int(new.sum()), 3, generator=self.generator, dtype=torch.float64) * self.sd
+        self.last = true
+        obs[:, :3] = true + self.bias
+        return self.rule(obs)
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--bands", type=float, nargs="+", default=[0.0, 0.05])
-    parser.add_argument("--rot-gains", type=float, nargs="+", default=[1.0, 5.0, 10.0, 15.0])
-    parser.add_argument("--episodes", type=int, default=400)
+    parser.add_argument("--rot-gains", type=float, nargs="+", default=[1.0, 10.0])
+    parser.add_argument("--margins", nargs="+", default=["0.175,0.25"], help="trigger,clearance pairs (m)")
+    parser.add_argument("--noise", type=float, nargs=3, default=None, metavar=("SX", "SY", "SZ"))
+    parser.add_argument("--episodes", type=int, default=200)
     parser.add_argument("--first-seed", type=int, default=700_000_000)
+    parser.add_argument("--num-workers", type=int, default=2)
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
+    margins = [tuple(float(v) for v in m.split(",")) for m in args.margins]
+    if any(len(m) != 2 or not 0 < m[0] < m[1] for m in margins):
+        parser.error(f"--margins takes trigger,clearance pairs with 0 < trigger < clearance, got {args.margins}")
     t0, commit = time.time(), git_commit()
-    envs = make_vec_env(10, "scalar", seed=args.first_seed, num_workers=2)
+    envs = make_vec_env(10, "scalar", seed=args.first_seed, num_workers=args.num_workers)
     rows = []
     try:
-        for band in args.bands:
-            for rot_gain in args.rot_gains:
-                t = time.time()
-                r = evaluate(DetourPolicy(band=band, rot_gain=rot_gain), envs, args.episodes, seed=args.first_seed)
-                row = {"band": band, "rot_gain": rot_gain,
-                       **{k: r[k] for k in ("success_rate", "collision_obstacle_rate", "collision_self_rate",
-                                            "collision_workspace_rate", "timeout_rate", "episode_length")},
-                       "wall_time_s": time.time() - t}
-                rows.append(row)
-                print(f"band {band:.2f}, rot_gain {rot_gain:5.1f}: success {row['success_rate']:.1%} (obstacle "
-                      f"{row['collision_obstacle_rate']:.1%}, self {row['collision_self_rate']:.1%}, workspace "
-                      f"{row['collision_workspace_rate']:.1%}, timeout {row['timeout_rate']:.1%}), length "
-                      f"{row['episode_length']:.1f} ({row['wall_time_s']:.0f} s)", flush=True)
+        for band, rot_gain, (trigger, clearance), noise in itertools.product(
+                args.bands, args.rot_gains, margins, [None] + ([args.noise] if args.noise else [])):
+            rule = DetourPolicy(trigger=trigger, clearance=clearance, band=band, rot_gain=rot_gain)
+            t = time.time()
+            r = evaluate(rule if noise is None else PerturbedObstacle(rule, noise), envs, args.episodes,
+                         seed=args.first_seed)
+            row = {"band": band, "rot_gain": rot_gain, "trigger": trigger, "clearance": clearance, "noise_sd": noise,
+                   **{k: r[k] for k in ("success_rate", "collision_obstacle_rate", "collision_self_rate",
+                                        "collision_workspace_rate", "timeout_rate", "episode_length")},
+                   "wall_time_s": time.time() - t}
+            rows.append(row)
+            seen = "exact" if noise is None else "perturbed (sd " + "/".join(f"{v * 100:g}" for v in noise) + " cm)"
+            print(f"band {band:.2f}, rot_gain {rot_gain:4.1f}, trigger {trigger:.3f}, clearance {clearance:.2f}, "
+                  f"{seen}: success {row['success_rate']:.1%} (obstacle {row['collision_obstacle_rate']:.1%}, "
+                  f"self {row['collision_self_rate']:.1%}, workspace {row['collision_workspace_rate']:.1%}, "
+                  f"timeout {row['timeout_rate']:.1%}), length {row['episode_length']:.1f} "
+                  f"({row['wall_time_s']:.0f} s)", flush=True)
     finally:
         envs.close()
     out = {"episodes": args.episodes, "first_seed": args.first_seed, "rows": rows, "git_commit": commit,
