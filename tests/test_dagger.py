@@ -120,3 +120,19 @@ def test_bad_arguments_are_refused_with_what_to_change():
         dagger.resolve_args(dagger.Args(beta=1.5))
     with pytest.raises(ValueError, match="--updates"):
         dagger.resolve_args(dagger.Args(updates=0))
+    with pytest.raises(ValueError, match="--detour-trigger < --detour-clearance"):
+        dagger.resolve_args(dagger.Args(detour_trigger=0.3, detour_clearance=0.25))
+
+
+def test_the_detour_teachers_margins_come_from_the_arguments():
+    teacher = dagger.make_teacher(dagger.resolve_args(dagger.Args(detour_trigger=0.25, detour_clearance=0.32)))
+    assert (teacher.trigger, teacher.clearance) == (0.25, 0.32)
+    # a segment 24 cm from the obstacle centre: clear for the default teacher (0.175 + a 5 cm band), a detour for the
+    # wider one (0.25)
+    obs = torch.zeros(1, 26)
+    obs[0, 0:3] = torch.tensor([0.24, 0.0, 0.6])  # obstacle
+    obs[0, 3:6] = torch.tensor([0.0, 0.3, 0.6])  # target
+    obs[0, 6:9] = torch.tensor([0.0, -0.3, 0.6])  # agent
+    obs[0, 9:13] = torch.tensor([0.0, 1.0, 0.0, 0.0])
+    default = dagger.make_teacher(dagger.resolve_args(dagger.Args()))
+    assert default(obs)[0, 0].abs() < 1e-6 and teacher(obs)[0, 0] < -0.1  # straight on; away from the obstacle
