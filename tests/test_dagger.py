@@ -135,4 +135,4 @@ def test_the_detour_teachers_margins_come_from_the_arguments():
     obs[0, 6:9] = torch.tensor([0.0, -0.3, 0.6])  # agent
     obs[0, 9:13] = torch.tensor([0.0, 1.0, 0.0, 0.0])
     default = dagger.make_teacher(dagger.resolve_args(dagger.Args()))
-    assert default(obs)[0, 0].abs() < 1e-6 and teacher(obs)[0, 0] < -0.1  # straight on; away from the obstacle
+    assert default(obs)[0, 2].abs() < 1e-6 and teacher(obs)[0, 2] > 0.2  # straight on; up over the obstacle
