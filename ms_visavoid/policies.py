@@ -50,13 +50,18 @@ class RandomPolicy:
         return torch.rand(n, 6, generator=self.generator) * 2 - 1
 
 
+def _norm(v: torch.Tensor) -> torch.Tensor:
+    """|v| (N, 1), at least 1e-9."""
+    return torch.linalg.norm(v, dim=1, keepdim=True).clamp_min(1e-9)
+
+
 def _step_towards(goal: torch.Tensor, agent_pos: torch.Tensor, agent_quat: torch.Tensor, align: bool,
                   rot_gain: float = 1.0) -> torch.Tensor:
     """The action moving the agent at most one step (1 cm) straight to ``goal``; with ``align``, also turning the tool
     axis (the agent frame's z) towards the goal: the rotation vector / (``rot_gain`` * one rotation step, 2 degrees),
     clipped to one step per axis (``rot_gain`` = 1: full steps unless nearly aligned)."""
     offset = goal - agent_pos
-    dist = torch.linalg.norm(offset, dim=1, keepdim=True).clamp_min(1e-9)
+    dist = _norm(offset)
     translation = offset / dist * torch.clamp(dist / KinovaGen3.pos_step, max=1.0)
     rotation = torch.zeros_like(translation)
     if align:
@@ -65,7 +70,7 @@ def _step_towards(goal: torch.Tensor, agent_pos: torch.Tensor, agent_quat: torch
         direction = offset / dist
         axis = torch.linalg.cross(tool_axis, direction)
         angle = torch.atan2(torch.linalg.norm(axis, dim=1, keepdim=True), (tool_axis * direction).sum(1, keepdim=True))
-        rotvec = axis / torch.linalg.norm(axis, dim=1, keepdim=True).clamp_min(1e-9) * angle
+        rotvec = axis / _norm(axis) * angle
         rotation = torch.clamp(rotvec / (rot_gain * KinovaGen3.rot_step), -1.0, 1.0)
     return torch.cat([translation, rotation], dim=1).float()
 
@@ -132,7 +137,7 @@ class DetourPolicy:
         target, agent_pos, agent_quat = obs[:, d:d + 3], obs[:, d + 3:d + 6], obs[:, d + 6:d + 10]
         centre = obstacles.centre  # (N, K, 3)
         segment = target - agent_pos
-        length = torch.linalg.norm(segment, dim=1, keepdim=True).clamp_min(1e-9)
+        length = _norm(segment)
         along = segment / length
         t = ((centre - agent_pos[:, None]) * along[:, None]).sum(-1, keepdim=True).clamp(min=0.0).minimum(length[:, None])
         away = agent_pos[:, None] + t * along[:, None] - centre
@@ -153,7 +158,7 @@ class DetourPolicy:
         up[:, 2] = self.lift
         side = away / _norm(away) + up
         side = side - (side * along).sum(1, keepdim=True) * along
-        side = side / torch.linalg.norm(side, dim=1, keepdim=True).clamp_min(1e-9)
+        side = side / _norm(side)
         if layout.num_obstacles > 1:
             detour = self._free_detour(side, along, obstacles, j)
         else:
@@ -178,11 +183,6 @@ class DetourPolicy:
         free = gap >= self.trigger - SPHERE_RADIUS
         choice = torch.where(free.any(1), free.double().argmax(1), gap.argmax(1))
         return points[torch.arange(n), choice]
-
-
-def _norm(v: torch.Tensor) -> torch.Tensor:
-    """|v| (N, 1), at least 1e-9."""
-    return torch.linalg.norm(v, dim=1, keepdim=True).clamp_min(1e-9)
 
 
 def _tensors(obstacles: Obstacles) -> Obstacles:
