@@ -75,6 +75,11 @@ class Args:
     detour_clearance: float = 0.25
     """teacher detour: distance (m) of its detour point from the obstacle centre (wider margins make a teacher that a
     student with a less exact view of the obstacle can follow: docs/results.md)"""
+    detour_lift: float = 0.7
+    """teacher detour: upward tilt of its detour direction (DetourPolicy's lift)"""
+    detour_height_weight: float = 1.0
+    """teacher detour: weight of the obstacle's height offset in its detour direction (0: the way around from the
+    horizontal offset alone, robust to a top-down view's height error; DetourPolicy's height_weight)"""
     reset_scenes: int = 20_000
     """scenes whose first observation is labelled before round 0 (a reset each, no steps; 0: none)"""
     expert_steps: int = 16_000
@@ -135,6 +140,8 @@ def resolve_args(args: Args) -> Args:
                              f"({args.num_envs}): rounds end on whole steps of every environment")
     if not 0.0 <= args.beta <= 1.0 or args.noise < 0 or args.track_tolerance < 0 or args.aux_weight < 0:
         raise ValueError(f"need 0 <= beta <= 1 and noise, track_tolerance, aux_weight >= 0: {args}")
+    if not 0.0 <= args.detour_height_weight <= 1.0:
+        raise ValueError(f"--detour-height-weight must be in [0, 1], got {args.detour_height_weight}")
     if not 0.0 < args.detour_trigger < args.detour_clearance:
         raise ValueError(f"need 0 < --detour-trigger < --detour-clearance (the detour point lies beyond the distance "
                          f"that triggers it), got {args.detour_trigger} and {args.detour_clearance}")
@@ -200,7 +207,8 @@ def expert_input(obs: Obs, obstacle_pos: torch.Tensor) -> torch.Tensor:
 def make_teacher(args: Args):
     """The labelling policy on the scalar observation: ``DetourPolicy`` or ``ExpertPolicy`` in tracking mode."""
     if args.teacher == "detour":
-        return DetourPolicy(trigger=args.detour_trigger, clearance=args.detour_clearance)
+        return DetourPolicy(trigger=args.detour_trigger, clearance=args.detour_clearance, lift=args.detour_lift,
+                            height_weight=args.detour_height_weight)
     return ExpertPolicy(track_tolerance=args.track_tolerance)
 
 

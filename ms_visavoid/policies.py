@@ -102,6 +102,13 @@ class DetourPolicy:
     towards the goal and turns the tool axis towards it, proportionally: the angle / (``rot_gain`` * 2 degrees) per
     axis, clipped to one rotation step (``rot_gain`` = 1: full steps as naive-align).
 
+    ``height_weight`` scales the height (z) of the centre-to-segment direction before the detour direction is taken
+    from it: 1 (the default) is the rule above; 0 takes the side from the horizontal offset alone (then lifted), so
+    the way around does not flip between over and under with the obstacle's height relative to the path, which a
+    top-down camera sees worst (a visual student's estimate is off 3-4 cm in height, 1-1.5 cm along x / y). On the
+    tuning scenes, fed with the visual student ``dagger_visual_s0``'s estimate, ``height_weight=0, lift=0.5`` solves
+    98.0% where the default solves 85.0% (docs/results.md).
+
     Other obstacles (a variant's label, ``LabelLayout``): d is the segment's distance to the obstacle's surface plus
     the dissertation's radius (``SPHERE_RADIUS``; the task's d_obstacle convention: the sphere's d at the same
     clearance; exact for every shape, ``collision.segment_obstacle_distance``), the detour goes around the obstacle
@@ -122,11 +129,12 @@ class DetourPolicy:
     """Detour directions tried with several obstacles (degrees about the segment, in order)."""
 
     def __init__(self, trigger: float = 0.175, clearance: float = 0.25, lift: float = 0.7, band: float = 0.05,
-                 rot_gain: float = 10.0, layout: LabelLayout | str | None = None):
-        if band < 0 or rot_gain <= 0:
-            raise ValueError(f"DetourPolicy needs band >= 0 and rot_gain > 0, got band={band}, rot_gain={rot_gain}")
+                 rot_gain: float = 10.0, height_weight: float = 1.0, layout: LabelLayout | str | None = None):
+        if band < 0 or rot_gain <= 0 or not 0.0 <= height_weight <= 1.0:
+            raise ValueError(f"DetourPolicy needs band >= 0, rot_gain > 0 and 0 <= height_weight <= 1, got band={band}, "
+                             f"rot_gain={rot_gain}, height_weight={height_weight}")
         self.model, self.trigger, self.clearance, self.lift = "scalar", trigger, clearance, lift
-        self.band, self.rot_gain = band, rot_gain
+        self.band, self.rot_gain, self.height_weight = band, rot_gain, height_weight
         self.layout = LabelLayout.of(layout) if isinstance(layout, str) else layout
 
     def __call__(self, obs) -> torch.Tensor:
@@ -156,6 +164,8 @@ class DetourPolicy:
             weight = (distance < self.trigger).double()
         up = torch.zeros_like(away)
         up[:, 2] = self.lift
+        if self.height_weight != 1.0:  # the direction from the obstacle's offset in height, weighted
+            away = away * away.new_tensor([1.0, 1.0, self.height_weight])
         side = away / _norm(away) + up
         side = side - (side * along).sum(1, keepdim=True) * along
         side = side / _norm(side)

@@ -88,8 +88,27 @@ def test_detour_action_is_continuous_across_the_trigger_where_the_switching_rule
     switching = DetourPolicy(band=0.0, rot_gain=1.0)(obs)
     assert (smooth[1:] - smooth[:-1]).abs().max() < 0.05  # 1 mm changes the action by < 0.05 of its range
     assert (switching[1:] - switching[:-1]).abs().max() > 0.3  # the learning notes' rule jumps at the trigger
-    with pytest.raises(ValueError, match="band >= 0 and rot_gain > 0"):
+    with pytest.raises(ValueError, match="band >= 0, rot_gain > 0"):
         DetourPolicy(rot_gain=0.0)
+
+
+def test_detour_with_height_weight_0_goes_the_same_way_around_whatever_the_obstacles_height():
+    agent, target = [0.0, -0.3, 0.6], [0.0, 0.3, 0.6]
+    # obstacles 1 cm to +x of the line, from 4 cm below it to 4 cm above: the rule's way around flips from over to
+    # under with the height offset; height_weight=0 goes the same way (its detour point moves with the centre only)
+    heights = torch.tensor([-0.04, -0.01, 0.01, 0.04], dtype=torch.float64)
+    obstacles = torch.stack([torch.full_like(heights, 0.01), torch.zeros_like(heights), 0.6 + heights], 1)
+    obs = _scalar_obs(obstacles, [target] * 4, [agent] * 4)
+    level, default = DetourPolicy(height_weight=0.0, lift=0.5), DetourPolicy()
+
+    def heading(rule):  # the step's direction (towards the detour point: d < trigger - band here)
+        step = rule(obs)[:, :3]
+        return step / step.norm(dim=1, keepdim=True)
+
+    assert (heading(level)[:, 0] < -0.1).all() and (heading(level)[:, 2] > 0.1).all()  # to -x and over, every height
+    assert (heading(default)[:, 2] < -0.1).any() and (heading(default)[:, 2] > 0.1).any()  # under some, over others
+    with pytest.raises(ValueError, match="height_weight <= 1"):
+        DetourPolicy(height_weight=1.5)
 
 
 def test_the_teachers_read_each_registered_width_and_refuse_others_saying_what_fits():
