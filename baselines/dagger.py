@@ -58,6 +58,7 @@ from baselines.td3 import evaluate_policy
 from ms_visavoid.expert import ExpertPolicy
 from ms_visavoid.networks import Actor, Obs, count_parameters, net_kwargs, obs_to
 from ms_visavoid.policies import DetourPolicy, Policy
+from ms_visavoid.task import TASK_ID, VARIANTS, LabelLayout
 
 
 @dataclass
@@ -116,8 +117,11 @@ class Args:
     """the reset scenes are seeded seed + scene_seed_offset + k: apart from training's and both evaluations' seeds"""
     buffer_size: int = 200_000
     """capacity of the aggregate dataset in states (the oldest are dropped beyond it)"""
+    env_id: str = TASK_ID
+    """the task: Gen3ReachAvoid-v1 or a registered variant with one obstacle (ms_visavoid.task.VARIANTS), e.g.
+    Gen3ReachAvoidTwoCam-v1 (the visual student then sees the top and the side camera)"""
     num_obstacles: int = 1
-    """obstacles per scene"""
+    """obstacles per scene (one: the auxiliary head and the teacher's label are one obstacle position)"""
     device: str = "auto"
     """torch device of the actor: auto (cuda if available), cpu, cuda, ..."""
     torch_threads: int = 2
@@ -140,6 +144,11 @@ def resolve_args(args: Args) -> Args:
                              f"({args.num_envs}): rounds end on whole steps of every environment")
     if not 0.0 <= args.beta <= 1.0 or args.noise < 0 or args.track_tolerance < 0 or args.aux_weight < 0:
         raise ValueError(f"need 0 <= beta <= 1 and noise, track_tolerance, aux_weight >= 0: {args}")
+    if args.env_id not in VARIANTS:
+        raise ValueError(f"--env-id {args.env_id!r} is not a task of this package: use one of {', '.join(VARIANTS)}")
+    if args.num_obstacles != 1 or LabelLayout.of(args.env_id).num_obstacles != 1:
+        raise ValueError(f"DAgger learns one obstacle's position (the auxiliary head's label): --env-id {args.env_id} "
+                         f"with --num-obstacles {args.num_obstacles} has more; use a one-obstacle task")
     if not 0.0 <= args.detour_height_weight <= 1.0:
         raise ValueError(f"--detour-height-weight must be in [0, 1], got {args.detour_height_weight}")
     if not 0.0 < args.detour_trigger < args.detour_clearance:
@@ -248,7 +257,7 @@ def make_envs(args: Args, num_envs: int, seed: int):
     from ms_visavoid.vector import make_vec_env
 
     return make_vec_env(num_envs, args.model, seed=seed, num_workers=args.num_workers,
-                        task_kwargs=dict(num_obstacles=args.num_obstacles))
+                        task_kwargs=dict(num_obstacles=args.num_obstacles), env_id=args.env_id)
 
 
 # ------------------------------------------------------------------------------------------------ training loop

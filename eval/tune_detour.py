@@ -4,14 +4,19 @@ obstacle position or a perturbed one (what a student that sees the obstacle only
     python eval/tune_detour.py --json eval/results/tune_detour.json                      # smoothing: band x rot_gain
     python eval/tune_detour.py --bands 0.05 --rot-gains 10 --margins 0.175,0.25 0.22,0.30 0.25,0.32 \
         --noise 0.02 0.02 0.045 --json eval/results/tune_detour_margins.json            # margins, exact and perturbed
+    python eval/tune_detour.py --bands 0.05 --rot-gains 10 --lifts 0.7 0.5 0.3 --height-weights 1 0.5 0.25 0 \
+        --perception baselines/policies/dagger_visual_s0.pt --json eval/results/tune_detour_height.json  # way around
 
 The scenes are seeded from ``--first-seed`` (7 * 10^8), apart from training (0 .. ~10^7), the reset scenes of
 baselines/dagger.py (5 * 10^8 ..), the final evaluation (10^9 ..) and the in-training evaluations (1.5 * 10^9 ..), so
 nothing is tuned on the scenes a result is reported on. Every setting plays the same ``--episodes`` scenes through
 ``ms_visavoid.evaluation.evaluate``. ``--noise SX SY SZ``: each setting also plays them with the obstacle position the
 rule reads offset by a bias drawn per episode from N(0, diag(SX, SY, SZ)^2) (m), like a perception error that is fixed
-for a scene: the visual students' auxiliary heads are 4-6 cm off, mostly in height. ``band`` = 0, ``rot_gain`` = 1 is
-the learning notes' switching rule; margins are ``trigger,clearance`` pairs (m).
+for a scene: the visual students' auxiliary heads are 4-6 cm off, mostly in height. ``--perception FILE.pt``: each
+setting also plays them on the visual observation with the obstacle position FILE's auxiliary head estimates from the
+image (``ModularPolicy``): the errors a visual student really makes, scene by scene. ``band`` = 0, ``rot_gain`` = 1 is
+the learning notes' switching rule; margins are ``trigger,clearance`` pairs (m); ``lift`` and ``height_weight`` shape
+the detour direction (``DetourPolicy``).
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ from pathlib import Path
 import torch
 
 from ms_visavoid.evaluation import evaluate, git_commit
-from ms_visavoid.policies import DetourPolicy
+from ms_visavoid.policies import DetourPolicy, ModularPolicy, load_policy
 from ms_visavoid.vector import make_vec_env
 
 
@@ -59,39 +64,59 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--bands", type=float, nargs="+", default=[0.0, 0.05])
     parser.add_argument("--rot-gains", type=float, nargs="+", default=[1.0, 10.0])
     parser.add_argument("--margins", nargs="+", default=["0.175,0.25"], help="trigger,clearance pairs (m)")
+    parser.add_argument("--lifts", type=float, nargs="+", default=[0.7])
+    parser.add_argument("--height-weights", type=float, nargs="+", default=[1.0])
     parser.add_argument("--noise", type=float, nargs=3, default=None, metavar=("SX", "SY", "SZ"))
+    parser.add_argument("--perception", default=None, metavar="FILE.pt",
+                        help="also play every setting on this visual policy's obstacle estimate")
     parser.add_argument("--episodes", type=int, default=200)
     parser.add_argument("--first-seed", type=int, default=700_000_000)
     parser.add_argument("--num-workers", type=int, default=2)
+    parser.add_argument("--num-envs", type=int, default=10)
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     margins = [tuple(float(v) for v in m.split(",")) for m in args.margins]
     if any(len(m) != 2 or not 0 < m[0] < m[1] for m in margins):
         parser.error(f"--margins takes trigger,clearance pairs with 0 < trigger < clearance, got {args.margins}")
+    perception = load_policy(args.perception) if args.perception else None
+    if perception is not None and perception.model != "visual":
+        parser.error(f"--perception needs a visual policy (its auxiliary head reads the image), got {args.perception}")
     t0, commit = time.time(), git_commit()
-    envs = make_vec_env(10, "scalar", seed=args.first_seed, num_workers=args.num_workers)
+    envs = make_vec_env(args.num_envs, "scalar", seed=args.first_seed, num_workers=args.num_workers)
+    visual_envs = make_vec_env(args.num_envs, "visual", seed=args.first_seed, num_workers=args.num_workers) if perception else None
+    seen_as = [None] + ([tuple(args.noise)] if args.noise else []) + (["estimate"] if perception else [])
     rows = []
     try:
-        for band, rot_gain, (trigger, clearance), noise in itertools.product(
-                args.bands, args.rot_gains, margins, [None] + ([args.noise] if args.noise else [])):
-            rule = DetourPolicy(trigger=trigger, clearance=clearance, band=band, rot_gain=rot_gain)
+        for band, rot_gain, (trigger, clearance), lift, height_weight, seen in itertools.product(
+                args.bands, args.rot_gains, margins, args.lifts, args.height_weights, seen_as):
+            rule = DetourPolicy(trigger=trigger, clearance=clearance, band=band, rot_gain=rot_gain, lift=lift,
+                                height_weight=height_weight)
             t = time.time()
-            r = evaluate(rule if noise is None else PerturbedObstacle(rule, noise), envs, args.episodes,
-                         seed=args.first_seed)
-            row = {"band": band, "rot_gain": rot_gain, "trigger": trigger, "clearance": clearance, "noise_sd": noise,
+            if seen == "estimate":
+                r = evaluate(ModularPolicy(perception, rule), visual_envs, args.episodes, seed=args.first_seed)
+            else:
+                r = evaluate(rule if seen is None else PerturbedObstacle(rule, seen), envs, args.episodes,
+                             seed=args.first_seed)
+            row = {"band": band, "rot_gain": rot_gain, "trigger": trigger, "clearance": clearance, "lift": lift,
+                   "height_weight": height_weight, "noise_sd": seen if isinstance(seen, tuple) else None,
+                   "obstacle_seen": "exact" if seen is None else "perturbed" if isinstance(seen, tuple) else "estimate",
                    **{k: r[k] for k in ("success_rate", "collision_obstacle_rate", "collision_self_rate",
                                         "collision_workspace_rate", "timeout_rate", "episode_length")},
                    "wall_time_s": time.time() - t}
             rows.append(row)
-            seen = "exact" if noise is None else "perturbed (sd " + "/".join(f"{v * 100:g}" for v in noise) + " cm)"
+            label = ("exact" if seen is None else f"estimated by {args.perception}" if seen == "estimate"
+                     else "perturbed (sd " + "/".join(f"{v * 100:g}" for v in seen) + " cm)")
             print(f"band {band:.2f}, rot_gain {rot_gain:4.1f}, trigger {trigger:.3f}, clearance {clearance:.2f}, "
-                  f"{seen}: success {row['success_rate']:.1%} (obstacle {row['collision_obstacle_rate']:.1%}, "
+                  f"lift {lift:.2f}, height_weight {height_weight:.2f}, {label}: success {row['success_rate']:.1%} "
+                  f"(obstacle {row['collision_obstacle_rate']:.1%}, "
                   f"self {row['collision_self_rate']:.1%}, workspace {row['collision_workspace_rate']:.1%}, "
                   f"timeout {row['timeout_rate']:.1%}), length {row['episode_length']:.1f} "
                   f"({row['wall_time_s']:.0f} s)", flush=True)
     finally:
         envs.close()
-    out = {"episodes": args.episodes, "first_seed": args.first_seed, "rows": rows, "git_commit": commit,
+        if visual_envs is not None:
+            visual_envs.close()
+    out = {"perception": args.perception, "episodes": args.episodes, "first_seed": args.first_seed, "rows": rows, "git_commit": commit,
            "command": shlex.join(["python", "eval/tune_detour.py", *(sys.argv[1:] if argv is None else argv)]),
            "wall_time_s": time.time() - t0}
     if args.json is not None:

@@ -122,11 +122,19 @@ def test_bad_arguments_are_refused_with_what_to_change():
         dagger.resolve_args(dagger.Args(updates=0))
     with pytest.raises(ValueError, match="--detour-trigger < --detour-clearance"):
         dagger.resolve_args(dagger.Args(detour_trigger=0.3, detour_clearance=0.25))
+    with pytest.raises(ValueError, match="--detour-height-weight must be in"):
+        dagger.resolve_args(dagger.Args(detour_height_weight=-1.0))
+    with pytest.raises(ValueError, match="not a task of this package: use one of Gen3ReachAvoid-v1"):
+        dagger.resolve_args(dagger.Args(env_id="PushCube-v1"))
+    with pytest.raises(ValueError, match="one obstacle's position.*Gen3ReachAvoidClutter-v1"):
+        dagger.resolve_args(dagger.Args(env_id="Gen3ReachAvoidClutter-v1"))
 
 
 def test_the_detour_teachers_margins_come_from_the_arguments():
     teacher = dagger.make_teacher(dagger.resolve_args(dagger.Args(detour_trigger=0.25, detour_clearance=0.32)))
     assert (teacher.trigger, teacher.clearance) == (0.25, 0.32)
+    level = dagger.make_teacher(dagger.resolve_args(dagger.Args(detour_lift=0.5, detour_height_weight=0.0)))
+    assert (level.lift, level.height_weight) == (0.5, 0.0)
     # a segment 24 cm from the obstacle centre: clear for the default teacher (0.175 + a 5 cm band), a detour for the
     # wider one (0.25)
     obs = torch.zeros(1, 26)

@@ -224,3 +224,18 @@ def test_the_scalar_models_line_says_it_is_given_the_obstacle_position():
     assert cli.perception(given, "scalar") == ", given the obstacle position"
     assert cli.perception({"obstacle_error": 0.05, "obstacle_error_xyz": [0.01, 0.02, 0.03]}, "visual") == (
         ", obstacle estimate off by 5.0 cm (x 1.0, y 2.0, z 3.0)")
+
+
+def test_tune_detour_plays_every_setting_on_the_true_and_the_estimated_obstacle(tmp_path):
+    from eval import tune_detour
+
+    out = tune_detour.main(["--bands", "0.05", "--rot-gains", "10", "--height-weights", "1", "0", "--episodes", "2",
+                            "--num-envs", "2", "--num-workers", "0", "--perception", "baselines/policies/dagger_visual_s0.pt",
+                            "--json", str(tmp_path / "tune.json")])
+    rows = json.loads((tmp_path / "tune.json").read_text())["rows"]
+    assert rows == json.loads(json.dumps(out["rows"]))
+    assert [(r["height_weight"], r["obstacle_seen"]) for r in rows] == [(1.0, "exact"), (1.0, "estimate"),
+                                                                         (0.0, "exact"), (0.0, "estimate")]
+    assert all(0.0 <= r["success_rate"] <= 1.0 and r["episode_length"] > 0 for r in rows)
+    with pytest.raises(SystemExit):  # a scalar policy has no image to estimate from
+        tune_detour.main(["--perception", "baselines/policies/dagger_scalar_s0.pt", "--episodes", "2"])
