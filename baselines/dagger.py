@@ -25,7 +25,8 @@ The rounds:
   stored with the teacher's action for it and the obstacle position, in one aggregate dataset (``LabelledStates``).
 - After each round: ``updates`` Adam steps on batches of ``batch_size`` drawn uniformly from everything gathered;
   loss = MSE(actor(obs), expert action) + ``aux_weight`` * MSE(Fc2(Fc1(image)), obstacle position) (visual model:
-  the auxiliary head of the dissertation, trained on the true position as in TD3's feature augmentation).
+  the auxiliary head of the dissertation, trained on the true position as in TD3's feature augmentation); the
+  learning rate is ``lr``, or with ``lr_final`` falls on a cosine from ``lr`` to it over the run's steps.
 - Then an in-training evaluation on ``eval_episodes`` fixed episodes (seeds far from eval/evaluate.py's);
   best.pt keeps the best mean return, latest.pt and replay.npz (the dataset) are written after every round.
 
@@ -40,6 +41,7 @@ Resume: ``--resume`` continues after the last completed round with the saved arg
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -99,6 +101,9 @@ class Args:
     """states per Adam step"""
     lr: float = 1e-3
     """Adam learning rate of the actor (its encoder and auxiliary head included)"""
+    lr_final: float | None = None
+    """None: a constant --lr; else the learning rate falls from --lr to this on a cosine over the run's Adam steps
+    (every round's --updates, as many rounds as --total-timesteps makes)"""
     aux_weight: float = 10.0
     """weight of the auxiliary obstacle-position MSE beside the action MSE (visual model)"""
     num_envs: int = 8
@@ -144,6 +149,8 @@ def resolve_args(args: Args) -> Args:
                              f"({args.num_envs}): rounds end on whole steps of every environment")
     if not 0.0 <= args.beta <= 1.0 or args.noise < 0 or args.track_tolerance < 0 or args.aux_weight < 0:
         raise ValueError(f"need 0 <= beta <= 1 and noise, track_tolerance, aux_weight >= 0: {args}")
+    if args.lr <= 0 or (args.lr_final is not None and not 0 < args.lr_final <= args.lr):
+        raise ValueError(f"need --lr > 0 and 0 < --lr-final <= --lr, got {args.lr} and {args.lr_final}")
     if args.env_id not in VARIANTS:
         raise ValueError(f"--env-id {args.env_id!r} is not a task of this package: use one of {', '.join(VARIANTS)}")
     if args.num_obstacles != 1 or LabelLayout.of(args.env_id).num_obstacles != 1:
@@ -167,8 +174,10 @@ class DAgger:
     """The student actor, its optimiser and ``update``: one supervised step on labelled states."""
 
     def __init__(self, observation_space: gym.Space, action_space: gym.Space, *, lr: float = 1e-3,
-                 aux_weight: float = 10.0, device: torch.device | str = "cpu"):
+                 aux_weight: float = 10.0, device: torch.device | str = "cpu", lr_final: float | None = None,
+                 total_updates: int = 1):
         self.device = torch.device(device)
+        self.lr, self.lr_final, self.total_updates = lr, lr_final, max(1, total_updates)
         self.net_kwargs = net_kwargs(observation_space, action_space)
         self.actor = Actor(**self.net_kwargs).to(self.device)
         self.model = self.actor.model
@@ -183,7 +192,16 @@ class DAgger:
             action = (action + noise * torch.randn_like(action)).clamp(-1.0, 1.0)
         return action
 
+    def learning_rate(self) -> float:
+        """The learning rate of the next Adam step: --lr, or on the cosine from --lr to --lr-final."""
+        if self.lr_final is None:
+            return self.lr
+        progress = min(self.num_updates / self.total_updates, 1.0)
+        return self.lr_final + 0.5 * (self.lr - self.lr_final) * (1.0 + math.cos(math.pi * progress))
+
     def update(self, obs: Obs, expert_action: torch.Tensor, obstacle_pos: torch.Tensor) -> dict[str, float]:
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.learning_rate()
         action, obstacle = self.actor.act_and_predict(obs)
         action_loss = F.mse_loss(action, expert_action)
         loss, out = action_loss, {"action_loss": action_loss.item()}
@@ -293,7 +311,7 @@ def train_loop(args: Args, student: DAgger, dataset: LabelledStates, rng: np.ran
         learn_time = time.time() - learn_start
         state.wall_time = wall0 + time.time() - start
         log_line(log_path, {"kind": "train", "step": state.global_step, "wall_time": state.wall_time, "round": r,
-                            "beta": beta, "dataset": dataset.size, "num_updates": student.num_updates,
+                            "beta": beta, "dataset": dataset.size, "num_updates": student.num_updates, "lr": student.learning_rate(),
                             "collect_time": collect_time, "learn_time": learn_time, "sps": steps / collect_time,
                             **stats.pop()})
         torch.set_num_threads(1)
@@ -325,7 +343,9 @@ def main(args: Args | None = None, env_fn=make_envs) -> dict[str, Any]:
         eval_envs = env_fn(args, min(args.eval_episodes, args.num_envs), args.seed + args.eval_seed_offset)
         try:
             obs_space, act_space = envs.single_observation_space, envs.single_action_space
-            student = DAgger(obs_space, act_space, lr=args.lr, aux_weight=args.aux_weight, device=device)
+            rounds = round_of(args.total_timesteps - 1, args) + 1
+            student = DAgger(obs_space, act_space, lr=args.lr, aux_weight=args.aux_weight, device=device,
+                             lr_final=args.lr_final, total_updates=args.updates * rounds)
             dataset = LabelledStates(args.buffer_size, obs_space, act_space)
             gb = sum(v.nbytes for v in dataset.data.values()) / 1e9
             print(f"dagger {args.model}: actor {count_parameters(student.actor):,} params, dataset up to "

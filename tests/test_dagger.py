@@ -62,6 +62,17 @@ def test_labelled_states_sample_what_was_added_and_survive_a_save(model, tmp_pat
         LabelledStates(20, obs_space, act_space).load(tmp_path / "d.npz")
 
 
+def test_the_learning_rate_falls_on_a_cosine_from_lr_to_lr_final():
+    obs_space, act_space = spaces("scalar")
+    student = dagger.DAgger(obs_space, act_space, lr=1e-3, lr_final=1e-4, total_updates=100)
+    rates = []
+    for u in (0, 50, 100, 150):
+        student.num_updates = u
+        rates.append(student.learning_rate())
+    assert rates == pytest.approx([1e-3, 5.5e-4, 1e-4, 1e-4])
+    assert dagger.DAgger(obs_space, act_space, lr=1e-3).learning_rate() == 1e-3  # constant without lr_final
+
+
 def test_the_supervised_step_fits_the_experts_actions_and_the_obstacle():
     torch.manual_seed(0)
     obs_space, act_space = spaces("visual")
@@ -122,6 +133,8 @@ def test_bad_arguments_are_refused_with_what_to_change():
         dagger.resolve_args(dagger.Args(updates=0))
     with pytest.raises(ValueError, match="--detour-trigger < --detour-clearance"):
         dagger.resolve_args(dagger.Args(detour_trigger=0.3, detour_clearance=0.25))
+    with pytest.raises(ValueError, match="0 < --lr-final <= --lr"):
+        dagger.resolve_args(dagger.Args(lr_final=0.01))
     with pytest.raises(ValueError, match="--detour-height-weight must be in"):
         dagger.resolve_args(dagger.Args(detour_height_weight=-1.0))
     with pytest.raises(ValueError, match="not a task of this package: use one of Gen3ReachAvoid-v1"):
