@@ -311,7 +311,8 @@ def train_loop(args: Args, student: DAgger, dataset: LabelledStates, rng: np.ran
         learn_time = time.time() - learn_start
         state.wall_time = wall0 + time.time() - start
         log_line(log_path, {"kind": "train", "step": state.global_step, "wall_time": state.wall_time, "round": r,
-                            "beta": beta, "dataset": dataset.size, "num_updates": student.num_updates, "lr": student.learning_rate(),
+                            "beta": beta, "dataset": dataset.size, "num_updates": student.num_updates,
+                            "lr": student.learning_rate(),
                             "collect_time": collect_time, "learn_time": learn_time, "sps": steps / collect_time,
                             **stats.pop()})
         torch.set_num_threads(1)

@@ -83,7 +83,8 @@ def main(argv: list[str] | None = None) -> dict:
         parser.error(f"--perception needs a visual policy (its auxiliary head reads the image), got {args.perception}")
     t0, commit = time.time(), git_commit()
     envs = make_vec_env(args.num_envs, "scalar", seed=args.first_seed, num_workers=args.num_workers)
-    visual_envs = make_vec_env(args.num_envs, "visual", seed=args.first_seed, num_workers=args.num_workers) if perception else None
+    visual_envs = (make_vec_env(args.num_envs, "visual", seed=args.first_seed, num_workers=args.num_workers)
+                   if perception else None)
     seen_as = [None] + ([tuple(args.noise)] if args.noise else []) + (["estimate"] if perception else [])
     rows = []
     try:
@@ -116,7 +117,8 @@ def main(argv: list[str] | None = None) -> dict:
         envs.close()
         if visual_envs is not None:
             visual_envs.close()
-    out = {"perception": args.perception, "episodes": args.episodes, "first_seed": args.first_seed, "rows": rows, "git_commit": commit,
+    out = {"perception": args.perception, "episodes": args.episodes, "first_seed": args.first_seed, "rows": rows,
+           "git_commit": commit,
            "command": shlex.join(["python", "eval/tune_detour.py", *(sys.argv[1:] if argv is None else argv)]),
            "wall_time_s": time.time() - t0}
     if args.json is not None:

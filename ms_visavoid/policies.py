@@ -131,8 +131,8 @@ class DetourPolicy:
     def __init__(self, trigger: float = 0.175, clearance: float = 0.25, lift: float = 0.7, band: float = 0.05,
                  rot_gain: float = 10.0, height_weight: float = 1.0, layout: LabelLayout | str | None = None):
         if band < 0 or rot_gain <= 0 or not 0.0 <= height_weight <= 1.0:
-            raise ValueError(f"DetourPolicy needs band >= 0, rot_gain > 0 and 0 <= height_weight <= 1, got band={band}, "
-                             f"rot_gain={rot_gain}, height_weight={height_weight}")
+            raise ValueError(f"DetourPolicy needs band >= 0, rot_gain > 0 and 0 <= height_weight <= 1, got "
+                             f"band={band}, rot_gain={rot_gain}, height_weight={height_weight}")
         self.model, self.trigger, self.clearance, self.lift = "scalar", trigger, clearance, lift
         self.band, self.rot_gain, self.height_weight = band, rot_gain, height_weight
         self.layout = LabelLayout.of(layout) if isinstance(layout, str) else layout
