@@ -106,8 +106,9 @@ class DetourPolicy:
     from it: 1 (the default) is the rule above; 0 takes the side from the horizontal offset alone (then lifted), so
     the way around does not flip between over and under with the obstacle's height relative to the path, which a
     top-down camera sees worst (a visual student's estimate is off 3-4 cm in height, 1-1.5 cm along x / y). On the
-    tuning scenes, fed with the visual student ``dagger_visual_s0``'s estimate, ``height_weight=0, lift=0.5`` solves
-    98.0% where the default solves 85.0% (docs/results.md).
+    tuning scenes, fed with a visual student's estimate (the continuous-rule ``dagger_visual_s0`` at commit ac53644),
+    ``height_weight=0, lift=0.5`` solves 98.0% where the default solves 85.0% (``eval/results/tune_detour_height.json``;
+    the visual DAgger recipe's teacher).
 
     Other obstacles (a variant's label, ``LabelLayout``): d is the segment's distance to the obstacle's surface plus
     the dissertation's radius (``SPHERE_RADIUS``; the task's d_obstacle convention: the sphere's d at the same
