@@ -102,7 +102,8 @@ def model_card(policy: dict[str, Any], out: Path, args: Args) -> str:
     if algo == "DAgger":
         teacher = saved.get("teacher", "expert")  # runs before --teacher existed were labelled by the planner
         if teacher == "detour" and "detour_clearance" in saved:
-            teacher += f" (trigger {saved['detour_trigger']} m, clearance {saved['detour_clearance']} m)"
+            teacher += (f" (trigger {saved['detour_trigger']} m, clearance {saved['detour_clearance']} m, lift "
+                        f"{saved.get('detour_lift', 0.7)}, height weight {saved.get('detour_height_weight', 1.0)})")
         settings = (f"| teacher, rounds | {teacher}; {saved.get('reset_scenes', 0):,} labelled reset scenes, "
                     f"{saved['expert_steps']:,} teacher steps, then {saved['round_steps']:,} per round with the "
                     f"teacher's share beta^round, beta {saved['beta']}; {saved['updates']:,} Adam steps per round, batch "
