@@ -24,7 +24,8 @@ import tyro
 
 from ms_visavoid.evaluation import PERCEPTION_KEYS, evaluate, git_commit, mean_std, record_outcome
 from ms_visavoid.policies import POLICY_NAMES, load_policy
-from ms_visavoid.task import TASK_ID, VARIANTS
+from ms_visavoid.task import TASK_ID, VARIANTS, LabelLayout
+from ms_visavoid.wrappers import STATE_DIM
 from ms_visavoid.vector import make_vec_env
 
 SEED_STRIDE = 100_000
@@ -162,6 +163,22 @@ def validate(args: Args) -> None:
                          "evaluation's 1.5 * 10^9)")
 
 
+def check_fits(policy: Any, spec: str, env_id: str) -> None:
+    """Refuse a trained policy whose observation is not the task's (another camera count, another label), saying which
+    task fits, before anything starts."""
+    actor = getattr(policy, "actor", None) or getattr(getattr(policy, "perception", None), "actor", None)
+    if actor is None:
+        return
+    views = VARIANTS[env_id].get("camera_views", ("top",))
+    if actor.image_shape is not None and actor.image_shape[0] != len(views):
+        raise ValueError(f"{spec} sees {actor.image_shape[0]} camera view(s), but --env-id {env_id} gives "
+                         f"{len(views)} ({', '.join(views)}): pass the --env-id it was trained on (its card's command)")
+    width = LabelLayout.of(env_id).dim + STATE_DIM["visual"]
+    if actor.image_shape is None and actor.state_dim != width:
+        raise ValueError(f"{spec} reads {actor.state_dim} scalar values, but --env-id {env_id} gives {width}: pass the "
+                         f"--env-id it was trained on (its card's command)")
+
+
 def run(args: Args, argv: list[str] | None = None) -> dict[str, Any]:
     validate(args)
     t0, commit = time.time(), git_commit()  # the code that runs, not what HEAD is when it ends
@@ -178,6 +195,8 @@ def run(args: Args, argv: list[str] | None = None) -> dict[str, Any]:
     else:
         checkpoints = {seed: load_policy(args.policy.replace("{seed}", str(seed)))
                        for seed in (args.seeds if per_seed_models else args.seeds[:1])}
+        for seed, checkpoint in checkpoints.items():
+            check_fits(checkpoint, args.policy.replace("{seed}", str(seed)), args.env_id)
         models = {c.model for c in checkpoints.values()}
         if len(models) > 1:
             raise ValueError(f"{args.policy} names models of different kinds ({sorted(models)}): evaluate them apart")

@@ -93,7 +93,8 @@ class _ObsNet(nn.Module):
     def __init__(self, state_dim: int, image_shape: list[int] | None, feature_dim: int, obstacle_dim: int = OBSTACLE_DIM):
         super().__init__()
         self.model = "visual" if image_shape is not None else "scalar"
-        self.obstacle_dim = obstacle_dim
+        self.obstacle_dim, self.state_dim = obstacle_dim, state_dim
+        self.image_shape = list(image_shape) if image_shape is not None else None
         if image_shape is not None:
             self.encoder = ObstacleEncoder(image_shape, feature_dim)
             self.aux_head = nn.Linear(feature_dim, obstacle_dim)  # Fc2

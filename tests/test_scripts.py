@@ -226,6 +226,15 @@ def test_the_scalar_models_line_says_it_is_given_the_obstacle_position():
         ", obstacle estimate off by 5.0 cm (x 1.0, y 2.0, z 3.0)")
 
 
+def test_evaluate_refuses_a_policy_trained_for_another_variant_before_starting_anything():
+    for spec in ("baselines/policies/dagger_visual_s0.pt", "expert:baselines/policies/dagger_visual_s0.pt"):
+        with pytest.raises(ValueError, match=r"sees 1 camera view.*TwoCam-v1 gives 2 \(top, side\).*--env-id it was"):
+            cli.main(["--policy", spec, "--env-id", "Gen3ReachAvoidTwoCam-v1", "--episodes", "1", "--seeds", "0"])
+    with pytest.raises(ValueError, match="reads 26 scalar values, but --env-id Gen3ReachAvoidClutter-v1 gives 50"):
+        cli.main(["--policy", "baselines/policies/dagger_scalar_s0.pt", "--env-id", "Gen3ReachAvoidClutter-v1",
+                  "--episodes", "1", "--seeds", "0"])
+
+
 def test_tune_detour_plays_every_setting_on_the_true_and_the_estimated_obstacle(tmp_path):
     from eval import tune_detour
 
