@@ -4,7 +4,7 @@ obstacle position or a perturbed one (what a student that sees the obstacle only
     python eval/tune_detour.py --json eval/results/tune_detour.json                      # smoothing: band x rot_gain
     python eval/tune_detour.py --bands 0.05 --rot-gains 10 --margins 0.175,0.25 0.22,0.30 0.25,0.32 \
         --noise 0.02 0.02 0.045 --json eval/results/tune_detour_margins.json            # margins, exact and perturbed
-    python eval/tune_detour.py --bands 0.05 --rot-gains 10 --lifts 0.7 0.5 0.3 --height-weights 1 0.5 0.25 0 \
+    python eval/tune_detour.py --bands 0.05 --rot-gains 10 --lifts 0.7 0.5 --height-weights 1 0.5 0 \
         --perception baselines/policies/dagger_visual_s0.pt --json eval/results/tune_detour_height.json  # way around
 
 The scenes are seeded from ``--first-seed`` (7 * 10^8), apart from training (0 .. ~10^7), the reset scenes of
