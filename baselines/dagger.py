@@ -60,7 +60,7 @@ from baselines.td3 import evaluate_policy
 from ms_visavoid.expert import ExpertPolicy
 from ms_visavoid.networks import Actor, Obs, count_parameters, net_kwargs, obs_to
 from ms_visavoid.policies import DetourPolicy, Policy
-from ms_visavoid.task import TASK_ID, VARIANTS, LabelLayout
+from ms_visavoid.task import TASK_ID, LabelLayout
 
 
 @dataclass
@@ -151,9 +151,7 @@ def resolve_args(args: Args) -> Args:
         raise ValueError(f"need 0 <= beta <= 1 and noise, track_tolerance, aux_weight >= 0: {args}")
     if args.lr <= 0 or (args.lr_final is not None and not 0 < args.lr_final <= args.lr):
         raise ValueError(f"need --lr > 0 and 0 < --lr-final <= --lr, got {args.lr} and {args.lr_final}")
-    if args.env_id not in VARIANTS:
-        raise ValueError(f"--env-id {args.env_id!r} is not a task of this package: use one of {', '.join(VARIANTS)}")
-    if args.num_obstacles != 1 or LabelLayout.of(args.env_id).num_obstacles != 1:
+    if LabelLayout.of(args.env_id).num_obstacles != 1 or args.num_obstacles != 1:  # .of refuses an unknown id
         raise ValueError(f"DAgger learns one obstacle's position (the auxiliary head's label): --env-id {args.env_id} "
                          f"with --num-obstacles {args.num_obstacles} has more; use a one-obstacle task")
     if not 0.0 <= args.detour_height_weight <= 1.0:

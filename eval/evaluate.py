@@ -25,7 +25,6 @@ import tyro
 from ms_visavoid.evaluation import PERCEPTION_KEYS, evaluate, git_commit, mean_std, record_outcome
 from ms_visavoid.policies import POLICY_NAMES, load_policy
 from ms_visavoid.task import TASK_ID, VARIANTS, LabelLayout
-from ms_visavoid.wrappers import STATE_DIM
 from ms_visavoid.vector import make_vec_env
 
 SEED_STRIDE = 100_000
@@ -173,7 +172,7 @@ def check_fits(policy: Any, spec: str, env_id: str) -> None:
     if actor.image_shape is not None and actor.image_shape[0] != len(views):
         raise ValueError(f"{spec} sees {actor.image_shape[0]} camera view(s), but --env-id {env_id} gives "
                          f"{len(views)} ({', '.join(views)}): pass the --env-id it was trained on (its card's command)")
-    width = LabelLayout.of(env_id).dim + STATE_DIM["visual"]
+    width = LabelLayout.of(env_id).scalar_width
     if actor.image_shape is None and actor.state_dim != width:
         raise ValueError(f"{spec} reads {actor.state_dim} scalar values, but --env-id {env_id} gives {width}: pass the "
                          f"--env-id it was trained on (its card's command)")

@@ -142,9 +142,9 @@ class LabelLayout:
         layouts: dict[LabelLayout, list[str]] = {}
         for env_id in VARIANTS:
             layouts.setdefault(cls.of(env_id), []).append(env_id)
-        fits = [layout for layout in layouts if layout.dim + STATE_DIM["visual"] == width]
+        fits = [layout for layout in layouts if layout.scalar_width == width]
         if len(fits) != 1:
-            known = "; ".join(f"{lay.dim + STATE_DIM['visual']} values: {', '.join(ids)}" for lay, ids in layouts.items())
+            known = "; ".join(f"{lay.scalar_width} values: {', '.join(ids)}" for lay, ids in layouts.items())
             raise ValueError(f"a scalar observation of {width} values fits {'no' if not fits else 'more than one'} "
                              f"registered task ({known}); name the task (env_id=...) or pass its LabelLayout")
         return fits[0]
@@ -158,8 +158,8 @@ class LabelLayout:
                 return cls.for_width(width)
             except ValueError as e:
                 raise ValueError(f"{who} reads the scalar observation (obstacle label + 23 values): {e}") from None
-        if layout.dim + STATE_DIM["visual"] != width:
-            raise ValueError(f"{who} was made for scalar observations of {layout.dim + STATE_DIM['visual']} values "
+        if layout.scalar_width != width:
+            raise ValueError(f"{who} was made for scalar observations of {layout.scalar_width} values "
                              f"({layout}), got {width} values: make it for this task (env_id=... or layout=...)")
         return layout
 
@@ -177,6 +177,11 @@ class LabelLayout:
     def dim(self) -> int:
         """Width of the label: K * F (3 zeros without obstacles)."""
         return self.num_obstacles * len(self.feature_names) if self.num_obstacles else 3
+
+    @property
+    def scalar_width(self) -> int:
+        """Width of the scalar observation: the label and the 23 values."""
+        return self.dim + STATE_DIM["visual"]
 
     def parse(self, label) -> Obstacles:
         """The ``Obstacles`` (N, K) a batch of labels (N, D) describes (numpy; sizes from ``radius`` where the label has

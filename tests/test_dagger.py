@@ -71,6 +71,10 @@ def test_the_learning_rate_falls_on_a_cosine_from_lr_to_lr_final():
         rates.append(student.learning_rate())
     assert rates == pytest.approx([1e-3, 5.5e-4, 1e-4, 1e-4])
     assert dagger.DAgger(obs_space, act_space, lr=1e-3).learning_rate() == 1e-3  # constant without lr_final
+    student.num_updates = 50  # the step takes the scheduled rate
+    obs = torch.zeros(4, obs_space.shape[-1])
+    student.update(obs, torch.zeros(4, act_space.shape[-1]), torch.zeros(4, 3))
+    assert student.optimizer.param_groups[0]["lr"] == pytest.approx(5.5e-4)
 
 
 def test_the_supervised_step_fits_the_experts_actions_and_the_obstacle():
