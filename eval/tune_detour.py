@@ -6,6 +6,9 @@ obstacle position or a perturbed one (what a student that sees the obstacle only
         --noise 0.02 0.02 0.045 --json eval/results/tune_detour_margins.json            # margins, exact and perturbed
     python eval/tune_detour.py --bands 0.05 --rot-gains 10 --lifts 0.7 0.5 --height-weights 1 0.5 0 \
         --perception baselines/policies/dagger_visual_s0.pt --json eval/results/tune_detour_height.json  # way around
+    python eval/tune_detour.py --bands 0.05 --rot-gains 10 --lifts 0.5 --height-weights 0 --side-scales 0 0.03 0.06 0.1 \
+        --noise 0.01 0.01 0.035 --perception baselines/policies/dagger_visual_s0.pt \
+        --json eval/results/tune_detour_side.json                                        # side near the path
 
 The scenes are seeded from ``--first-seed`` (7 * 10^8), apart from training (0 .. ~10^7), the reset scenes of
 baselines/dagger.py (5 * 10^8 ..), the final evaluation (10^9 ..) and the in-training evaluations (1.5 * 10^9 ..), so
@@ -15,8 +18,8 @@ rule reads offset by a bias drawn per episode from N(0, diag(SX, SY, SZ)^2) (m),
 for a scene: the visual students' auxiliary heads are 4-6 cm off, mostly in height. ``--perception FILE.pt``: each
 setting also plays them on the visual observation with the obstacle position FILE's auxiliary head estimates from the
 image (``ModularPolicy``): the errors a visual student really makes, scene by scene. ``band`` = 0, ``rot_gain`` = 1 is
-the learning notes' switching rule; margins are ``trigger,clearance`` pairs (m); ``lift`` and ``height_weight`` shape
-the detour direction (``DetourPolicy``).
+the learning notes' switching rule; margins are ``trigger,clearance`` pairs (m); ``lift``, ``height_weight`` and
+``side_scale`` shape the detour direction (``DetourPolicy``).
 """
 
 from __future__ import annotations
@@ -66,6 +69,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--margins", nargs="+", default=["0.175,0.25"], help="trigger,clearance pairs (m)")
     parser.add_argument("--lifts", type=float, nargs="+", default=[0.7])
     parser.add_argument("--height-weights", type=float, nargs="+", default=[1.0])
+    parser.add_argument("--side-scales", type=float, nargs="+", default=[0.0])
     parser.add_argument("--noise", type=float, nargs=3, default=None, metavar=("SX", "SY", "SZ"))
     parser.add_argument("--perception", default=None, metavar="FILE.pt",
                         help="also play every setting on this visual policy's obstacle estimate")
@@ -88,10 +92,10 @@ def main(argv: list[str] | None = None) -> dict:
     seen_as = [None] + ([tuple(args.noise)] if args.noise else []) + (["estimate"] if perception else [])
     rows = []
     try:
-        for band, rot_gain, (trigger, clearance), lift, height_weight, seen in itertools.product(
-                args.bands, args.rot_gains, margins, args.lifts, args.height_weights, seen_as):
+        for band, rot_gain, (trigger, clearance), lift, height_weight, side_scale, seen in itertools.product(
+                args.bands, args.rot_gains, margins, args.lifts, args.height_weights, args.side_scales, seen_as):
             rule = DetourPolicy(trigger=trigger, clearance=clearance, band=band, rot_gain=rot_gain, lift=lift,
-                                height_weight=height_weight)
+                                height_weight=height_weight, side_scale=side_scale)
             t = time.time()
             if seen == "estimate":
                 r = evaluate(ModularPolicy(perception, rule), visual_envs, args.episodes, seed=args.first_seed)
@@ -99,7 +103,8 @@ def main(argv: list[str] | None = None) -> dict:
                 r = evaluate(rule if seen is None else PerturbedObstacle(rule, seen), envs, args.episodes,
                              seed=args.first_seed)
             row = {"band": band, "rot_gain": rot_gain, "trigger": trigger, "clearance": clearance, "lift": lift,
-                   "height_weight": height_weight, "noise_sd": seen if isinstance(seen, tuple) else None,
+                   "height_weight": height_weight, "side_scale": side_scale,
+                   "noise_sd": seen if isinstance(seen, tuple) else None,
                    "obstacle_seen": "exact" if seen is None else "perturbed" if isinstance(seen, tuple) else "estimate",
                    **{k: r[k] for k in ("success_rate", "collision_obstacle_rate", "collision_self_rate",
                                         "collision_workspace_rate", "timeout_rate", "episode_length")},
@@ -108,7 +113,8 @@ def main(argv: list[str] | None = None) -> dict:
             label = ("exact" if seen is None else f"estimated by {args.perception}" if seen == "estimate"
                      else "perturbed (sd " + "/".join(f"{v * 100:g}" for v in seen) + " cm)")
             print(f"band {band:.2f}, rot_gain {rot_gain:4.1f}, trigger {trigger:.3f}, clearance {clearance:.2f}, "
-                  f"lift {lift:.2f}, height_weight {height_weight:.2f}, {label}: success {row['success_rate']:.1%} "
+                  f"lift {lift:.2f}, height_weight {height_weight:.2f}, side_scale {side_scale:.2f}, {label}: "
+                  f"success {row['success_rate']:.1%} "
                   f"(obstacle {row['collision_obstacle_rate']:.1%}, "
                   f"self {row['collision_self_rate']:.1%}, workspace {row['collision_workspace_rate']:.1%}, "
                   f"timeout {row['timeout_rate']:.1%}), length {row['episode_length']:.1f} "
