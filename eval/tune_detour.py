@@ -6,8 +6,8 @@ obstacle position or a perturbed one (what a student that sees the obstacle only
         --noise 0.02 0.02 0.045 --json eval/results/tune_detour_margins.json            # margins, exact and perturbed
     python eval/tune_detour.py --bands 0.05 --rot-gains 10 --lifts 0.7 0.5 --height-weights 1 0.5 0 \
         --perception baselines/policies/dagger_visual_s0.pt --json eval/results/tune_detour_height.json  # way around
-    python eval/tune_detour.py --bands 0.05 --rot-gains 10 --lifts 0.5 --height-weights 0 --side-scales 0 0.03 0.06 0.1 \
-        --noise 0.01 0.01 0.035 --perception baselines/policies/dagger_visual_s0.pt \
+    python eval/tune_detour.py --bands 0.05 --rot-gains 10 --lifts 0.5 --height-weights 0 --side-biases 0 0.1 0.2 \
+        --noise 0.01 0.01 0.035 --average 16 --perception baselines/policies/dagger_visual_s0.pt \
         --json eval/results/tune_detour_side.json                                        # side near the path
 
 The scenes are seeded from ``--first-seed`` (7 * 10^8), apart from training (0 .. ~10^7), the reset scenes of
@@ -15,11 +15,13 @@ baselines/dagger.py (5 * 10^8 ..), the final evaluation (10^9 ..) and the in-tra
 nothing is tuned on the scenes a result is reported on. Every setting plays the same ``--episodes`` scenes through
 ``ms_visavoid.evaluation.evaluate``. ``--noise SX SY SZ``: each setting also plays them with the obstacle position the
 rule reads offset by a bias drawn per episode from N(0, diag(SX, SY, SZ)^2) (m), like a perception error that is fixed
-for a scene: the visual students' auxiliary heads are 4-6 cm off, mostly in height. ``--perception FILE.pt``: each
-setting also plays them on the visual observation with the obstacle position FILE's auxiliary head estimates from the
-image (``ModularPolicy``): the errors a visual student really makes, scene by scene. ``band`` = 0, ``rot_gain`` = 1 is
-the learning notes' switching rule; margins are ``trigger,clearance`` pairs (m); ``lift``, ``height_weight`` and
-``side_scale`` shape the detour direction (``DetourPolicy``).
+for a scene: the visual students' auxiliary heads are 4-6 cm off, mostly in height. ``--average K`` (with
+``--noise``): each setting also plays the mean of its actions over K obstacle positions drawn with that spread every
+step, the answer an MSE student of that accuracy converges to. ``--perception FILE.pt``: each setting also plays them
+on the visual observation with the obstacle position FILE's auxiliary head estimates from the image
+(``ModularPolicy``): the errors a visual student really makes, scene by scene. ``band`` = 0, ``rot_gain`` = 1 is the
+learning notes' switching rule; margins are ``trigger,clearance`` pairs (m); ``lift``, ``height_weight`` and
+``side_bias`` shape the detour direction (``DetourPolicy``).
 """
 
 from __future__ import annotations
@@ -62,6 +64,24 @@ class PerturbedObstacle:
         return self.rule(obs)
 
 
+class AveragedOverNoise:
+    """The mean of ``rule``'s actions over ``k`` obstacle positions drawn around the true one ~ N(0, diag(sd)^2),
+    fresh every step: what a student trained by MSE converges to where its view leaves the obstacle that uncertain
+    (it regresses the conditional mean of its teacher's labels). A rule whose mean answer still succeeds is one a
+    student of that accuracy can imitate."""
+
+    def __init__(self, rule: DetourPolicy, sd, k: int, seed: int = 0):
+        self.rule, self.model, self.k = rule, "scalar", k
+        self.sd = torch.as_tensor(sd, dtype=torch.float64)
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def __call__(self, obs) -> torch.Tensor:
+        obs = torch.as_tensor(obs["state"] if isinstance(obs, dict) else obs, dtype=torch.float64)
+        many = obs.repeat(self.k, 1)
+        many[:, :3] += torch.randn(len(many), 3, generator=self.generator, dtype=torch.float64) * self.sd
+        return self.rule(many).reshape(self.k, len(obs), -1).mean(0)
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--bands", type=float, nargs="+", default=[0.0, 0.05])
@@ -69,8 +89,10 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--margins", nargs="+", default=["0.175,0.25"], help="trigger,clearance pairs (m)")
     parser.add_argument("--lifts", type=float, nargs="+", default=[0.7])
     parser.add_argument("--height-weights", type=float, nargs="+", default=[1.0])
-    parser.add_argument("--side-scales", type=float, nargs="+", default=[0.0])
+    parser.add_argument("--side-biases", type=float, nargs="+", default=[0.0])
     parser.add_argument("--noise", type=float, nargs=3, default=None, metavar=("SX", "SY", "SZ"))
+    parser.add_argument("--average", type=int, default=0, metavar="K",
+                        help="with --noise, also play every setting's mean action over K noisy obstacle positions")
     parser.add_argument("--perception", default=None, metavar="FILE.pt",
                         help="also play every setting on this visual policy's obstacle estimate")
     parser.add_argument("--episodes", type=int, default=200)
@@ -89,31 +111,40 @@ def main(argv: list[str] | None = None) -> dict:
     envs = make_vec_env(args.num_envs, "scalar", seed=args.first_seed, num_workers=args.num_workers)
     visual_envs = (make_vec_env(args.num_envs, "visual", seed=args.first_seed, num_workers=args.num_workers)
                    if perception else None)
-    seen_as = [None] + ([tuple(args.noise)] if args.noise else []) + (["estimate"] if perception else [])
+    if args.average and not args.noise:
+        parser.error("--average K needs --noise SX SY SZ (the spread it averages over)")
+    seen_as = ([None] + ([tuple(args.noise)] if args.noise else []) + (["averaged"] if args.average else [])
+               + (["estimate"] if perception else []))
     rows = []
     try:
-        for band, rot_gain, (trigger, clearance), lift, height_weight, side_scale, seen in itertools.product(
-                args.bands, args.rot_gains, margins, args.lifts, args.height_weights, args.side_scales, seen_as):
+        for band, rot_gain, (trigger, clearance), lift, height_weight, side_bias, seen in itertools.product(
+                args.bands, args.rot_gains, margins, args.lifts, args.height_weights, args.side_biases, seen_as):
             rule = DetourPolicy(trigger=trigger, clearance=clearance, band=band, rot_gain=rot_gain, lift=lift,
-                                height_weight=height_weight, side_scale=side_scale)
+                                height_weight=height_weight, side_bias=side_bias)
             t = time.time()
             if seen == "estimate":
                 r = evaluate(ModularPolicy(perception, rule), visual_envs, args.episodes, seed=args.first_seed)
+            elif seen == "averaged":
+                r = evaluate(AveragedOverNoise(rule, args.noise, args.average), envs, args.episodes,
+                             seed=args.first_seed)
             else:
                 r = evaluate(rule if seen is None else PerturbedObstacle(rule, seen), envs, args.episodes,
                              seed=args.first_seed)
             row = {"band": band, "rot_gain": rot_gain, "trigger": trigger, "clearance": clearance, "lift": lift,
-                   "height_weight": height_weight, "side_scale": side_scale,
-                   "noise_sd": seen if isinstance(seen, tuple) else None,
-                   "obstacle_seen": "exact" if seen is None else "perturbed" if isinstance(seen, tuple) else "estimate",
+                   "height_weight": height_weight, "side_bias": side_bias,
+                   "noise_sd": seen if isinstance(seen, tuple) else args.noise if seen == "averaged" else None,
+                   "average": args.average if seen == "averaged" else None,
+                   "obstacle_seen": ("exact" if seen is None else "perturbed" if isinstance(seen, tuple) else seen),
                    **{k: r[k] for k in ("success_rate", "collision_obstacle_rate", "collision_self_rate",
                                         "collision_workspace_rate", "timeout_rate", "episode_length")},
                    "wall_time_s": time.time() - t}
             rows.append(row)
+            spread = "/".join(f"{v * 100:g}" for v in args.noise) if args.noise else ""
             label = ("exact" if seen is None else f"estimated by {args.perception}" if seen == "estimate"
-                     else "perturbed (sd " + "/".join(f"{v * 100:g}" for v in seen) + " cm)")
+                     else f"mean over {args.average} positions (sd {spread} cm)" if seen == "averaged"
+                     else f"perturbed (sd {spread} cm)")
             print(f"band {band:.2f}, rot_gain {rot_gain:4.1f}, trigger {trigger:.3f}, clearance {clearance:.2f}, "
-                  f"lift {lift:.2f}, height_weight {height_weight:.2f}, side_scale {side_scale:.2f}, {label}: "
+                  f"lift {lift:.2f}, height_weight {height_weight:.2f}, side_bias {side_bias:.2f}, {label}: "
                   f"success {row['success_rate']:.1%} "
                   f"(obstacle {row['collision_obstacle_rate']:.1%}, "
                   f"self {row['collision_self_rate']:.1%}, workspace {row['collision_workspace_rate']:.1%}, "

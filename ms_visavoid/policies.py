@@ -102,11 +102,13 @@ class DetourPolicy:
     towards the goal and turns the tool axis towards it, proportionally: the angle / (``rot_gain`` * 2 degrees) per
     axis, clipped to one rotation step (``rot_gain`` = 1: full steps as naive-align).
 
-    ``side_scale`` (m) softens the side on which the detour goes: the unit offset is replaced by offset /
-    sqrt(|offset|^2 + ``side_scale``^2), so an obstacle closer to the path than about ``side_scale`` is passed
-    over the top (the lift) rather than on a side chosen by its offset's sign. 0 (the default) is the rule above,
-    whose side flips where the offset crosses zero: a student that sees the obstacle 1 cm off there cannot tell
-    the two ways apart, and the mean of its teacher's two answers runs straight at the obstacle.
+    ``side_bias`` (m) adds that length, horizontal and to the left of the path (times the path's horizontal share: none
+    on a vertical path), to the centre-to-segment offset before
+    its direction is taken: the detour then goes left of an obstacle on the path and of one less than ``side_bias`` to
+    its left, and the side flips where the obstacle is ``side_bias`` left of the path rather than on it. A student that
+    sees the obstacle 1 cm off cannot tell the two ways apart where the side flips, and regresses their mean: straight
+    ahead, which runs into an obstacle on the path and passes one ``side_bias`` off it. 0 (the default) is the rule
+    above.
 
     ``height_weight`` scales the height (z) of the centre-to-segment direction before the detour direction is taken
     from it: 1 (the default) is the rule above; 0 takes the side from the horizontal offset alone (then lifted), so
@@ -136,14 +138,14 @@ class DetourPolicy:
     """Detour directions tried with several obstacles (degrees about the segment, in order)."""
 
     def __init__(self, trigger: float = 0.175, clearance: float = 0.25, lift: float = 0.7, band: float = 0.05,
-                 rot_gain: float = 10.0, height_weight: float = 1.0, side_scale: float = 0.0,
+                 rot_gain: float = 10.0, height_weight: float = 1.0, side_bias: float = 0.0,
                  layout: LabelLayout | str | None = None):
-        if band < 0 or rot_gain <= 0 or not 0.0 <= height_weight <= 1.0 or side_scale < 0:
-            raise ValueError(f"DetourPolicy needs band >= 0, rot_gain > 0, 0 <= height_weight <= 1 and side_scale "
+        if band < 0 or rot_gain <= 0 or not 0.0 <= height_weight <= 1.0 or side_bias < 0:
+            raise ValueError(f"DetourPolicy needs band >= 0, rot_gain > 0, 0 <= height_weight <= 1 and side_bias "
                              f">= 0, got band={band}, rot_gain={rot_gain}, height_weight={height_weight}, "
-                             f"side_scale={side_scale}")
+                             f"side_bias={side_bias}")
         self.model, self.trigger, self.clearance, self.lift = "scalar", trigger, clearance, lift
-        self.band, self.rot_gain, self.height_weight, self.side_scale = band, rot_gain, height_weight, side_scale
+        self.band, self.rot_gain, self.height_weight, self.side_bias = band, rot_gain, height_weight, side_bias
         self.layout = LabelLayout.of(layout) if isinstance(layout, str) else layout
 
     def __call__(self, obs) -> torch.Tensor:
@@ -175,7 +177,10 @@ class DetourPolicy:
         up[:, 2] = self.lift
         if self.height_weight != 1.0:  # the direction from the obstacle's offset in height, weighted
             away = away * away.new_tensor([1.0, 1.0, self.height_weight])
-        side = away / (_norm(away) ** 2 + self.side_scale ** 2).sqrt() + up
+        if self.side_bias > 0:  # to the path's left, whatever the obstacle's side (|left|: the path's horizontal share)
+            left = torch.stack([-along[:, 1], along[:, 0], torch.zeros_like(along[:, 0])], 1)
+            away = away + self.side_bias * left
+        side = away / _norm(away) + up
         side = side - (side * along).sum(1, keepdim=True) * along
         side = side / _norm(side)
         if layout.num_obstacles > 1:
