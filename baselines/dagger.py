@@ -6,7 +6,8 @@ The student is the dissertation's actor (``ms_visavoid.networks.Actor``; visual:
 segmentation image and the 23 values; scalar: 74,246 on the 26 values), the same class and checkpoint format as
 ``baselines/td3.py``, so it loads, evaluates and ships like every policy. At test time it sees only its observation.
 While training, every state it visits is labelled by a teacher that reads the true obstacle position
-(``info["obstacle_pos"]``): DAgger (Ross, Gordon and Bagnell, AISTATS 2011). Two teachers (``--teacher``):
+(``info["obstacle_label"]``: the obstacle position, or on a several-obstacle variant every obstacle's position, size
+and shape): DAgger (Ross, Gordon and Bagnell, AISTATS 2011). Two teachers (``--teacher``):
 
 - ``detour`` (default): ``ms_visavoid.policies.DetourPolicy``, a closed-loop rule whose action is a continuous
   function of the observed state alone (one detour waypoint beside the obstacle), so equal states get equal labels
@@ -123,10 +124,11 @@ class Args:
     buffer_size: int = 200_000
     """capacity of the aggregate dataset in states (the oldest are dropped beyond it)"""
     env_id: str = TASK_ID
-    """the task: Gen3ReachAvoid-v1 or a registered variant with one obstacle (ms_visavoid.task.VARIANTS), e.g.
-    Gen3ReachAvoidTwoCam-v1 (the visual student then sees the top and the side camera)"""
-    num_obstacles: int = 1
-    """obstacles per scene (one: the auxiliary head and the teacher's label are one obstacle position)"""
+    """the task: Gen3ReachAvoid-v1 or a registered variant (ms_visavoid.task.VARIANTS): Gen3ReachAvoidTwoCam-v1 (the
+    visual student sees the top and the side camera), Gen3ReachAvoidClutter-v1 (its auxiliary head and the teacher read
+    the label of all three obstacles)"""
+    num_obstacles: int | None = None
+    """obstacles per scene (None: the task's own)"""
     device: str = "auto"
     """torch device of the actor: auto (cuda if available), cpu, cuda, ..."""
     torch_threads: int = 2
@@ -151,15 +153,21 @@ def resolve_args(args: Args) -> Args:
         raise ValueError(f"need 0 <= beta <= 1 and noise, track_tolerance, aux_weight >= 0: {args}")
     if args.lr <= 0 or (args.lr_final is not None and not 0 < args.lr_final <= args.lr):
         raise ValueError(f"need --lr > 0 and 0 < --lr-final <= --lr, got {args.lr} and {args.lr_final}")
-    if LabelLayout.of(args.env_id).num_obstacles != 1 or args.num_obstacles != 1:  # .of refuses an unknown id
-        raise ValueError(f"DAgger learns one obstacle's position (the auxiliary head's label): --env-id {args.env_id} "
-                         f"with --num-obstacles {args.num_obstacles} has more; use a one-obstacle task")
+    if args.num_obstacles is not None and args.num_obstacles < 1:
+        raise ValueError(f"--num-obstacles must be >= 1 (the teacher goes around an obstacle), got {args.num_obstacles}")
+    label_layout(args)  # refuses an unknown --env-id
     if not 0.0 <= args.detour_height_weight <= 1.0:
         raise ValueError(f"--detour-height-weight must be in [0, 1], got {args.detour_height_weight}")
     if not 0.0 < args.detour_trigger < args.detour_clearance:
         raise ValueError(f"need 0 < --detour-trigger < --detour-clearance (the detour point lies beyond the distance "
                          f"that triggers it), got {args.detour_trigger} and {args.detour_clearance}")
     return args
+
+
+def label_layout(args: Args) -> LabelLayout:
+    """How the task's obstacle label is laid out: the teacher's input and the auxiliary head's output."""
+    layout = LabelLayout.of(args.env_id)
+    return layout if args.num_obstacles is None else dataclasses.replace(layout, num_obstacles=args.num_obstacles)
 
 
 def round_of(step: int, args: Args) -> int:
@@ -173,10 +181,10 @@ class DAgger:
 
     def __init__(self, observation_space: gym.Space, action_space: gym.Space, *, lr: float = 1e-3,
                  aux_weight: float = 10.0, device: torch.device | str = "cpu", lr_final: float | None = None,
-                 total_updates: int = 1):
+                 total_updates: int = 1, obstacle_dim: int = 3):
         self.device = torch.device(device)
         self.lr, self.lr_final, self.total_updates = lr, lr_final, max(1, total_updates)
-        self.net_kwargs = net_kwargs(observation_space, action_space)
+        self.net_kwargs = net_kwargs(observation_space, action_space, obstacle_dim=obstacle_dim)
         self.actor = Actor(**self.net_kwargs).to(self.device)
         self.model = self.actor.model
         self.optimizer = torch.optim.Adam(self.actor.parameters(), lr=lr)
@@ -197,14 +205,14 @@ class DAgger:
         progress = min(self.num_updates / self.total_updates, 1.0)
         return self.lr_final + 0.5 * (self.lr - self.lr_final) * (1.0 + math.cos(math.pi * progress))
 
-    def update(self, obs: Obs, expert_action: torch.Tensor, obstacle_pos: torch.Tensor) -> dict[str, float]:
+    def update(self, obs: Obs, expert_action: torch.Tensor, obstacle_label: torch.Tensor) -> dict[str, float]:
         for group in self.optimizer.param_groups:
             group["lr"] = self.learning_rate()
         action, obstacle = self.actor.act_and_predict(obs)
         action_loss = F.mse_loss(action, expert_action)
         loss, out = action_loss, {"action_loss": action_loss.item()}
         if self.model == "visual":
-            obstacle_loss = F.mse_loss(obstacle, obstacle_pos)
+            obstacle_loss = F.mse_loss(obstacle, obstacle_label)
             loss = loss + self.aux_weight * obstacle_loss
             out["obstacle_loss"] = obstacle_loss.item()
         self.optimizer.zero_grad()
@@ -224,17 +232,17 @@ class DAgger:
 
 
 # ------------------------------------------------------------------------------------------------ collection
-def expert_input(obs: Obs, obstacle_pos: torch.Tensor) -> torch.Tensor:
-    """The expert's scalar observation: the obstacle position and the 23 values (the scalar model's own obs)."""
-    return torch.cat([obstacle_pos, obs["state"]], dim=1) if isinstance(obs, dict) else obs
+def expert_input(obs: Obs, obstacle_label: torch.Tensor) -> torch.Tensor:
+    """The teacher's scalar observation: the obstacle label and the 23 values (the scalar model's own obs)."""
+    return torch.cat([obstacle_label, obs["state"]], dim=1) if isinstance(obs, dict) else obs
 
 
 def make_teacher(args: Args):
     """The labelling policy on the scalar observation: ``DetourPolicy`` or ``ExpertPolicy`` in tracking mode."""
     if args.teacher == "detour":
         return DetourPolicy(trigger=args.detour_trigger, clearance=args.detour_clearance, lift=args.detour_lift,
-                            height_weight=args.detour_height_weight)
-    return ExpertPolicy(track_tolerance=args.track_tolerance)
+                            height_weight=args.detour_height_weight, layout=label_layout(args))
+    return ExpertPolicy(track_tolerance=args.track_tolerance, layout=label_layout(args))
 
 
 def label_reset_scenes(envs, teacher, dataset: LabelledStates, scenes: int, seed: int) -> None:
@@ -242,30 +250,30 @@ def label_reset_scenes(envs, teacher, dataset: LabelledStates, scenes: int, seed
     n = envs.num_envs
     for start in range(0, scenes - scenes % n, n):
         obs, info = envs.reset(seed=seed + start)
-        dataset.add(obs, teacher(expert_input(obs, info["obstacle_pos"])), info["obstacle_pos"])
+        dataset.add(obs, teacher(expert_input(obs, info["obstacle_label"])), info["obstacle_label"])
 
 
-def collect_round(envs, obs: Obs, obstacle_pos: torch.Tensor, student: DAgger, teacher,
+def collect_round(envs, obs: Obs, obstacle_label: torch.Tensor, student: DAgger, teacher,
                   dataset: LabelledStates, steps: int, beta: float, noise: float, generator: torch.Generator,
                   stats: Means) -> tuple[Obs, torch.Tensor]:
     """``steps`` transitions under the mixture (teacher with probability ``beta``), every observation stored with the
-    teacher's action; returns the observation (and obstacle position) to continue from."""
+    teacher's action; returns the observation (and obstacle label) to continue from."""
     n = envs.num_envs
     for _ in range(steps // n):
-        label = teacher(expert_input(obs, obstacle_pos))
+        label = teacher(expert_input(obs, obstacle_label))
         action = label
         if beta < 1.0:
             student_action = student.act(obs, noise).cpu()
             use_expert = torch.rand(n, 1, generator=generator) < beta
             action = torch.where(use_expert, label, student_action)
             stats.add({"label_gap": (student_action - label).abs().mean().item()})
-        dataset.add(obs, label, obstacle_pos)
+        dataset.add(obs, label, obstacle_label)
         obs, _, terminated, truncated, info = envs.step(action)
         final = info["final_info"]
         for i in (terminated | truncated).nonzero().flatten().tolist():
             stats.add({"train_return": final["episode_return"][i], "train_success": final["success"][i]})
-        obstacle_pos = info["obstacle_pos"]
-    return obs, obstacle_pos
+        obstacle_label = info["obstacle_label"]
+    return obs, obstacle_label
 
 
 def make_envs(args: Args, num_envs: int, seed: int):
@@ -273,7 +281,8 @@ def make_envs(args: Args, num_envs: int, seed: int):
     from ms_visavoid.vector import make_vec_env
 
     return make_vec_env(num_envs, args.model, seed=seed, num_workers=args.num_workers,
-                        task_kwargs=dict(num_obstacles=args.num_obstacles), env_id=args.env_id)
+                        task_kwargs=None if args.num_obstacles is None else dict(num_obstacles=args.num_obstacles),
+                        env_id=args.env_id)
 
 
 # ------------------------------------------------------------------------------------------------ training loop
@@ -288,7 +297,7 @@ def train_loop(args: Args, student: DAgger, dataset: LabelledStates, rng: np.ran
         label_reset_scenes(envs, teacher, dataset, args.reset_scenes, args.seed + args.scene_seed_offset)
         print(f"labelled {dataset.size:,} reset scenes in {time.time() - start:.0f} s", flush=True)
     obs, info = envs.reset(seed=train_seed)
-    obstacle_pos = info["obstacle_pos"]
+    obstacle_label = info["obstacle_label"]
     while state.global_step < args.total_timesteps:
         r = round_of(state.global_step, args)
         steps = args.expert_steps if r == 0 else min(args.round_steps, args.total_timesteps - state.global_step)
@@ -298,7 +307,7 @@ def train_loop(args: Args, student: DAgger, dataset: LabelledStates, rng: np.ran
         beta = args.beta**r
         stats, round_start = Means(), time.time()
         torch.set_num_threads(1)
-        obs, obstacle_pos = collect_round(envs, obs, obstacle_pos, student, teacher, dataset, steps, beta, args.noise,
+        obs, obstacle_label = collect_round(envs, obs, obstacle_label, student, teacher, dataset, steps, beta, args.noise,
                                           generator, stats)
         collect_time = time.time() - round_start
         state.global_step += steps
@@ -344,8 +353,9 @@ def main(args: Args | None = None, env_fn=make_envs) -> dict[str, Any]:
             obs_space, act_space = envs.single_observation_space, envs.single_action_space
             rounds = round_of(args.total_timesteps - 1, args) + 1
             student = DAgger(obs_space, act_space, lr=args.lr, aux_weight=args.aux_weight, device=device,
-                             lr_final=args.lr_final, total_updates=args.updates * rounds)
-            dataset = LabelledStates(args.buffer_size, obs_space, act_space)
+                             lr_final=args.lr_final, total_updates=args.updates * rounds,
+                             obstacle_dim=label_layout(args).dim)
+            dataset = LabelledStates(args.buffer_size, obs_space, act_space, label_dim=label_layout(args).dim)
             gb = sum(v.nbytes for v in dataset.data.values()) / 1e9
             print(f"dagger {args.model}: actor {count_parameters(student.actor):,} params, dataset up to "
                   f"{args.buffer_size:,} states ({gb:.2f} GB); device {device}; run dir {run_dir}")

@@ -41,15 +41,17 @@ def space_model(observation_space: gym.Space) -> str:
     return "visual" if isinstance(observation_space, gym.spaces.Dict) else "scalar"
 
 
-def replay_fields(observation_space: gym.Space, action_space: gym.Space) -> dict[str, tuple[tuple[int, ...], type]]:
-    """Name -> (per-transition shape, dtype) of every replay array; images stay uint8."""
+def replay_fields(observation_space: gym.Space, action_space: gym.Space,
+                  label_dim: int = OBSTACLE_DIM) -> dict[str, tuple[tuple[int, ...], type]]:
+    """Name -> (per-transition shape, dtype) of every replay array; images stay uint8; the obstacle label has
+    ``label_dim`` values (the obstacle position by default)."""
     if isinstance(observation_space, gym.spaces.Dict):
         obs = {k: (tuple(space.shape), space.dtype) for k, space in observation_space.items()}
     else:
         obs = {"state": (tuple(observation_space.shape), np.float32)}
     fields = {f"{prefix}_{k}": spec for prefix in ("obs", "next_obs") for k, spec in obs.items()}
     fields.update(action=(tuple(action_space.shape), np.float32), reward=((), np.float32), done=((), np.bool_),
-                  obstacle_pos=((OBSTACLE_DIM,), np.float32), next_obstacle_pos=((OBSTACLE_DIM,), np.float32),
+                  obstacle_pos=((label_dim,), np.float32), next_obstacle_pos=((label_dim,), np.float32),
                   n_steps=((), np.uint8))
     return fields
 
@@ -146,11 +148,12 @@ class ReplayBuffer(_Ring):
 
 
 class LabelledStates(_Ring):
-    """DAgger's aggregate dataset: visited observations, each with the expert's action for it and the obstacle position
-    (the auxiliary head's label)."""
+    """DAgger's aggregate dataset: visited observations, each with the teacher's action for it and the obstacle label
+    (the auxiliary head's target, ``label_dim`` values: the obstacle position by default), stored as ``obstacle_pos``."""
 
-    def __init__(self, capacity: int, observation_space: gym.Space, action_space: gym.Space):
-        fields = {k: v for k, v in replay_fields(observation_space, action_space).items()
+    def __init__(self, capacity: int, observation_space: gym.Space, action_space: gym.Space,
+                 label_dim: int = OBSTACLE_DIM):
+        fields = {k: v for k, v in replay_fields(observation_space, action_space, label_dim).items()
                   if k.startswith("obs_") or k in ("action", "obstacle_pos")}
         super().__init__(capacity, space_model(observation_space), fields)
 
@@ -159,7 +162,7 @@ class LabelledStates(_Ring):
 
     def sample(self, batch_size: int, generator: np.random.Generator,
                device: torch.device | str = "cpu") -> tuple[Obs, torch.Tensor, torch.Tensor]:
-        """(observations, expert actions, obstacle positions) of ``batch_size`` rows drawn uniformly."""
+        """(observations, teacher actions, obstacle labels) of ``batch_size`` rows drawn uniformly."""
         t = self._draw(batch_size, generator, device)
         return self._join("obs", t), t["action"], t["obstacle_pos"]
 

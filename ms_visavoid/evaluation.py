@@ -105,6 +105,20 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def obstacle_position_error(prediction: torch.Tensor | None, info: dict) -> torch.Tensor | None:
+    """(N, K, 3): an auxiliary head's estimate minus each obstacle's true centre, where ``prediction`` is the task's
+    obstacle label (``info["obstacle_label"]``: K obstacles of F values each, the centre first); None where it is not
+    (no prediction, or another width)."""
+    label = info.get("obstacle_label", info.get("obstacle_pos"))
+    if prediction is None or label is None or prediction.shape != label.shape or "obstacle_pos" not in info:
+        return None
+    true = info["obstacle_pos"].cpu().double()
+    true = true[:, None] if true.ndim == 2 else true  # (N, K, 3)
+    k = true.shape[1]
+    estimate = prediction.cpu().double().reshape(len(true), k, -1)[..., :3]
+    return estimate - true
+
+
 @torch.no_grad()
 def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed: int | None = None) -> dict[str, Any]:
     """Play ``episodes`` episodes of ``policy`` on ``envs`` (reset with ``seed``; None: the env's own), each counted once.
@@ -113,8 +127,9 @@ def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed
     (0-based index), ``seed``, ``success``, ``fail``, ``timeout`` (truncated without success or failure),
     ``collision``, ``return``, ``length`` and, where the task reports them, the scene's ``target_pos`` and
     ``obstacle_pos`` (lists of 3, m); for a policy with ``predict_obstacle``, also ``obstacle_error``: the
-    mean over the episode's steps of the distance (m) between its estimate and the obstacle's centre, and
-    ``obstacle_error_xyz``: the mean absolute error (m) along x, y and z (z is the camera's depth axis); for image
+    mean over the episode's steps of the distance (m) between its estimate and the obstacle's centre (with several
+    obstacles, averaged over them), and ``obstacle_error_xyz``: the mean absolute error (m) along x, y and z (z is the
+    camera's depth axis); for image
     observations, also ``obstacle_pixels``: the obstacle's pixels in the image the policy acted on, averaged over
     the episode's steps, and ``obstacle_hidden``: the fraction of those steps where none showed (the sphere
     out of the picture or behind the arm). The policy should be deterministic (no exploration noise).
@@ -154,12 +169,11 @@ def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed
             terminated, truncated = terminated.cpu().bool(), truncated.cpu().bool()
             ended = (terminated | truncated).numpy()
             final = info["final_info"]
-            # scored where the prediction is one obstacle's position (a several-obstacle label is not scored yet)
-            scored = prediction is not None and "obstacle_pos" in final and prediction.shape == final["obstacle_pos"].shape
-            if scored:  # the obstacle does not move within an episode: the step's own is the one seen
-                error = (prediction.cpu() - final["obstacle_pos"].cpu()).double()
-                obstacle_errors += torch.linalg.norm(error, dim=-1)
-                axis_errors += error.abs()
+            error = obstacle_position_error(prediction, final)
+            scored = error is not None
+            if scored:  # the obstacles do not move within an episode: the step's own are the ones seen
+                obstacle_errors += torch.linalg.norm(error, dim=-1).mean(-1)
+                axis_errors += error.abs().mean(-2)
             if recorded is not None and recorded.any():
                 recorder.record_step(recorded, episode, info["final_observation"], action, reward, final, prediction,
                                      {"terminated": terminated, "truncated": truncated})

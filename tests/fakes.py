@@ -56,7 +56,7 @@ class FakeVecEnv:
         self.obstacle, self.pos = torch.zeros(n, 3), torch.zeros(n, 3)
         self.t, self.ret = torch.zeros(n, dtype=torch.int64), torch.zeros(n)
         self._new(torch.ones(n, dtype=torch.bool))
-        return self._obs(), {"obstacle_pos": self.obstacle.clone()}
+        return self._obs(), {"obstacle_pos": self.obstacle.clone(), "obstacle_label": self.obstacle.clone()}
 
     def step(self, action):
         assert action.shape == (self.num_envs, 6) and action.dtype == torch.float32
@@ -76,10 +76,12 @@ class FakeVecEnv:
             terminated = success = dist < 0.15
         truncated = (self.t >= self.max_steps) & ~terminated
         final_info = {"success": success, "fail": terminated & ~success, "obstacle_pos": self.obstacle.clone(),
+                      "obstacle_label": self.obstacle.clone(),
                       "episode_return": self.ret.clone(), "episode_length": self.t.clone()}
         final_obs = self._obs()
         self._new(terminated | truncated)
-        info = {"final_observation": final_obs, "final_info": final_info, "obstacle_pos": self.obstacle.clone()}
+        info = {"final_observation": final_obs, "final_info": final_info, "obstacle_pos": self.obstacle.clone(),
+                "obstacle_label": self.obstacle.clone()}
         return self._obs(), reward, terminated, truncated, info
 
     def close(self):

@@ -143,8 +143,25 @@ def test_bad_arguments_are_refused_with_what_to_change():
         dagger.resolve_args(dagger.Args(detour_height_weight=-1.0))
     with pytest.raises(ValueError, match="not a task of this package: use one of Gen3ReachAvoid-v1"):
         dagger.resolve_args(dagger.Args(env_id="PushCube-v1"))
-    with pytest.raises(ValueError, match="one obstacle's position.*Gen3ReachAvoidClutter-v1"):
-        dagger.resolve_args(dagger.Args(env_id="Gen3ReachAvoidClutter-v1"))
+    with pytest.raises(ValueError, match="--num-obstacles must be >= 1"):
+        dagger.resolve_args(dagger.Args(num_obstacles=0))
+
+
+def test_a_clutter_student_learns_every_obstacles_label_and_its_teacher_reads_them_all(tmp_path):
+    # Gen3ReachAvoidClutter-v1: three obstacles of 9 label values each (centre, half extents, shape one-hot)
+    args = dagger.Args(model="visual", env_id="Gen3ReachAvoidClutter-v1", num_envs=2, num_workers=0, expert_steps=8,
+                       round_steps=8, total_timesteps=16, updates=2, batch_size=4, eval_episodes=1, buffer_size=100,
+                       reset_scenes=2, torch_threads=1, run_dir=tmp_path / "clutter")
+    assert dagger.label_layout(args).dim == 27 and dagger.make_teacher(args).layout.num_obstacles == 3
+    out = dagger.main(args)
+    assert out["dataset_size"] == 18 and out["log"][-1]["obstacle_error"] > 0  # scored on all three centres
+    data = LabelledStates(100, *spaces("visual"), label_dim=27)
+    data.load(tmp_path / "clutter" / "replay.npz")
+    label = data.data["obstacle_pos"][:data.size]
+    assert label.shape == (18, 27) and np.all(label.reshape(18, 3, 9)[..., 6:].sum(-1) == 1)  # one shape each
+    policy = load_policy(tmp_path / "clutter" / "latest.pt")
+    obs = {"image": torch.zeros(3, 1, 64, 64, dtype=torch.uint8), "state": torch.zeros(3, 23)}
+    assert policy(obs).shape == (3, 6) and policy.predict_obstacle(obs).shape == (3, 27)
 
 
 def test_the_detour_teachers_margins_come_from_the_arguments():
