@@ -541,7 +541,7 @@ class Gen3ReachAvoidEnv(BaseEnv):
         visual = self.obs_mode_struct.visual
         if visual.position or visual.depth:
             return minimal
-        transforms = dict(minimal.texture_transforms, PositionSegmentation=lambda data: {"segmentation": data[..., [3]]})
+        transforms = dict(minimal.texture_transforms, PositionSegmentation=lambda data: {"segmentation": data[..., 3:4]})
         return dataclasses.replace(minimal, texture_transforms=transforms)
 
     @property
