@@ -6,7 +6,8 @@ each one solves that another does not.
 Every evaluation plays the same episodes for the same evaluation seed (episode seed 10^9 + 100,000 s + k), so two
 files that share seeds can be paired episode by episode. Prints, per file, how its episodes ended and the median
 length of its obstacle collisions and of its successes (when in an episode they happen), the mean height of the
-target and the obstacle for each outcome (where the scene is recorded) and, for a policy that
+target and the obstacle for each outcome (where the scene is recorded), the obstacle's mean offset from the straight
+start-target path (horizontal distance and height above it, where the scene has one obstacle) and, for a policy that
 estimates the obstacle, how far off its estimate was for each outcome, and for an image policy how often the obstacle
 was hidden from its camera, per outcome; then, for each pair,
 on the episodes both played: solved by both, by the first only, by the second only. ``--json`` writes the same.
@@ -24,6 +25,7 @@ import numpy as np
 import tyro
 
 from ms_visavoid.evaluation import PERCEPTION_KEYS, SCENE_KEYS, record_outcome
+from ms_visavoid.task import START_TCP
 
 
 @dataclass
@@ -40,6 +42,16 @@ def episodes(path: Path) -> dict[int, dict[str, Any]]:
     if "per_seed" not in result:
         raise ValueError(f"{path} is not an eval/evaluate.py result (no per_seed records)")
     return {r["seed"]: r for row in result["per_seed"] for r in row["records"]}
+
+
+def path_offset(target_pos, obstacle_pos) -> list[float]:
+    """[horizontal distance, height above] (m) of the obstacle centre from the closest point of the straight segment
+    from the start tool point (``START_TCP``) to the target."""
+    start, target, obstacle = (np.asarray(v, dtype=np.float64) for v in (START_TCP, target_pos, obstacle_pos))
+    segment = target - start
+    t = np.clip(np.dot(obstacle - start, segment) / np.dot(segment, segment), 0.0, 1.0)
+    offset = obstacle - (start + t * segment)
+    return [float(np.linalg.norm(offset[:2])), float(offset[2])]
 
 
 def profile(records: dict[int, dict[str, Any]]) -> dict[str, Any]:
@@ -64,6 +76,10 @@ def profile(records: dict[int, dict[str, Any]]) -> dict[str, Any]:
             out[f"mean_{key}_by_outcome"] = {
                 kind: np.mean([r[key] for r in records.values() if record_outcome(r) == kind], axis=0).tolist()
                 for kind in out["outcomes"]}
+    if all(np.shape(r.get("obstacle_pos")) == (3,) and "target_pos" in r for r in records.values()):
+        out["mean_path_offset_by_outcome"] = {
+            kind: np.mean([path_offset(r["target_pos"], r["obstacle_pos"]) for r in records.values()
+                           if record_outcome(r) == kind], axis=0).tolist() for kind in out["outcomes"]}
     return out
 
 
@@ -90,6 +106,9 @@ def main(args: Args) -> dict[str, Any]:
             print("  mean height (m) of the target, the obstacle: " + ", ".join(
                 f"{kind} {target[2]:.2f}, {p['mean_obstacle_pos_by_outcome'][kind][2]:.2f}"
                 for kind, target in p["mean_target_pos_by_outcome"].items()))
+        if "mean_path_offset_by_outcome" in p:
+            print("  obstacle from the start-target path (cm; horizontal, height above): " + ", ".join(
+                f"{kind} {100 * h:.1f}, {100 * z:.1f}" for kind, (h, z) in p["mean_path_offset_by_outcome"].items()))
         if "mean_obstacle_error_by_outcome" in p:
             axes = p.get("mean_obstacle_error_xyz_by_outcome", {})
             print("  obstacle estimate off by (cm; x, y, z): " + ", ".join(

@@ -9,6 +9,9 @@ obstacle position or a perturbed one (what a student that sees the obstacle only
     python eval/tune_detour.py --bands 0.05 --rot-gains 10 --lifts 0.5 --height-weights 0 --side-biases 0 0.1 0.2 \
         --noise 0.01 0.01 0.035 --average 16 --perception baselines/policies/dagger_visual_s0.pt \
         --json eval/results/tune_detour_side.json                                        # side near the path
+    python eval/tune_detour.py --bands 0.05 --rot-gains 10 --height-weights 0 --lifts 0.5 0.7 1.0 \
+        --margins 0.175,0.25 0.175,0.30 0.175,0.35 --noise 0.02 0.02 0.04 --average 16 --episodes 300 \
+        --json eval/results/tune_detour_imitable.json                                    # a mean that still succeeds
 
 The scenes are seeded from ``--first-seed`` (7 * 10^8), apart from training (0 .. ~10^7), the reset scenes of
 baselines/dagger.py (5 * 10^8 ..), the final evaluation (10^9 ..) and the in-training evaluations (1.5 * 10^9 ..), so
@@ -36,6 +39,7 @@ from pathlib import Path
 
 import torch
 
+from eval.compare import path_offset
 from ms_visavoid.evaluation import evaluate, git_commit
 from ms_visavoid.policies import DetourPolicy, ModularPolicy, load_policy
 from ms_visavoid.vector import make_vec_env
@@ -80,6 +84,17 @@ class AveragedOverNoise:
         many = obs.repeat(self.k, 1)
         many[:, :3] += torch.randn(len(many), 3, generator=self.generator, dtype=torch.float64) * self.sd
         return self.rule(many).reshape(self.k, len(obs), -1).mean(0)
+
+
+NEAR_PATH = 0.03
+"""An obstacle within this horizontal distance (m) of the straight start-target path: where the side of the detour
+flips, and where the visual students fail most (eval/compare.py's path offset)."""
+
+
+def near_path(records) -> dict:
+    """The episodes whose obstacle lies within ``NEAR_PATH`` of the start-target path: how many, and their success."""
+    near = [r["success"] for r in records if path_offset(r["target_pos"], r["obstacle_pos"])[0] < NEAR_PATH]
+    return {"near_path_episodes": len(near), "near_path_success_rate": sum(near) / len(near) if near else None}
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -137,6 +152,7 @@ def main(argv: list[str] | None = None) -> dict:
                    "obstacle_seen": ("exact" if seen is None else "perturbed" if isinstance(seen, tuple) else seen),
                    **{k: r[k] for k in ("success_rate", "collision_obstacle_rate", "collision_self_rate",
                                         "collision_workspace_rate", "timeout_rate", "episode_length")},
+                   **near_path(r["records"]),
                    "wall_time_s": time.time() - t}
             rows.append(row)
             spread = "/".join(f"{v * 100:g}" for v in args.noise) if args.noise else ""
@@ -148,7 +164,9 @@ def main(argv: list[str] | None = None) -> dict:
                   f"success {row['success_rate']:.1%} "
                   f"(obstacle {row['collision_obstacle_rate']:.1%}, "
                   f"self {row['collision_self_rate']:.1%}, workspace {row['collision_workspace_rate']:.1%}, "
-                  f"timeout {row['timeout_rate']:.1%}), length {row['episode_length']:.1f} "
+                  f"timeout {row['timeout_rate']:.1%}), length {row['episode_length']:.1f}; obstacle within "
+                  f"{NEAR_PATH * 100:g} cm of the path: {row['near_path_episodes']} episodes, success "
+                  f"{row['near_path_success_rate'] or 0:.1%} "
                   f"({row['wall_time_s']:.0f} s)", flush=True)
     finally:
         envs.close()
