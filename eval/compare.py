@@ -7,7 +7,8 @@ Every evaluation plays the same episodes for the same evaluation seed (episode s
 files that share seeds can be paired episode by episode. Prints, per file, how its episodes ended and the median
 length of its obstacle collisions and of its successes (when in an episode they happen), the mean height of the
 target and the obstacle for each outcome (where the scene is recorded), the obstacle's mean offset from the straight
-start-target path (horizontal distance and height above it, where the scene has one obstacle) and, for a policy that
+start-target path (horizontal distance and height above it, where the scene has one obstacle) and the success rate
+by that horizontal distance and, for a policy that
 estimates the obstacle, how far off its estimate was for each outcome, and for an image policy how often the obstacle
 was hidden from its camera, per outcome; then, for each pair,
 on the episodes both played: solved by both, by the first only, by the second only. ``--json`` writes the same.
@@ -44,6 +45,10 @@ def episodes(path: Path) -> dict[int, dict[str, Any]]:
     return {r["seed"]: r for row in result["per_seed"] for r in row["records"]}
 
 
+PATH_OFFSET_BINS = (0.0, 0.02, 0.04, 0.06, 0.1, 0.2, float("inf"))
+"""Bins (m) of the obstacle's horizontal distance from the start-target path for ``success_by_path_offset``."""
+
+
 def path_offset(target_pos, obstacle_pos) -> list[float]:
     """[horizontal distance, height above] (m) of the obstacle centre from the closest point of the straight segment
     from the start tool point (``START_TCP``) to the target."""
@@ -77,9 +82,15 @@ def profile(records: dict[int, dict[str, Any]]) -> dict[str, Any]:
                 kind: np.mean([r[key] for r in records.values() if record_outcome(r) == kind], axis=0).tolist()
                 for kind in out["outcomes"]}
     if all(np.shape(r.get("obstacle_pos")) == (3,) and "target_pos" in r for r in records.values()):
+        offsets = {seed: path_offset(r["target_pos"], r["obstacle_pos"]) for seed, r in records.items()}
         out["mean_path_offset_by_outcome"] = {
-            kind: np.mean([path_offset(r["target_pos"], r["obstacle_pos"]) for r in records.values()
-                           if record_outcome(r) == kind], axis=0).tolist() for kind in out["outcomes"]}
+            kind: np.mean([offsets[seed] for seed, r in records.items() if record_outcome(r) == kind], axis=0).tolist()
+            for kind in out["outcomes"]}
+        out["success_by_path_offset"] = []
+        for low, high in itertools.pairwise(PATH_OFFSET_BINS):
+            inside = [r["success"] for seed, r in records.items() if low <= offsets[seed][0] < high]
+            out["success_by_path_offset"].append({"from_m": low, "to_m": high, "episodes": len(inside),
+                                                  "success_rate": float(np.mean(inside)) if inside else None})
     return out
 
 
@@ -109,6 +120,10 @@ def main(args: Args) -> dict[str, Any]:
         if "mean_path_offset_by_outcome" in p:
             print("  obstacle from the start-target path (cm; horizontal, height above): " + ", ".join(
                 f"{kind} {100 * h:.1f}, {100 * z:.1f}" for kind, (h, z) in p["mean_path_offset_by_outcome"].items()))
+            print("  success by the obstacle's horizontal distance from the path (cm): " + ", ".join(
+                f"{100 * b['from_m']:g}-{100 * b['to_m']:g}: {b['episodes']} episodes, "
+                + (f"{100 * b['success_rate']:.1f}%" if b["success_rate"] is not None else "-")
+                for b in p["success_by_path_offset"]))
         if "mean_obstacle_error_by_outcome" in p:
             axes = p.get("mean_obstacle_error_xyz_by_outcome", {})
             print("  obstacle estimate off by (cm; x, y, z): " + ", ".join(

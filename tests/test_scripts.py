@@ -18,6 +18,7 @@ from eval import evaluate as cli
 from ms_visavoid.checkpoint import CHECKPOINT_FORMAT, atomic_save
 from ms_visavoid.checkpoint import export_policy as export_checkpoint
 from ms_visavoid.policies import load_policy
+from ms_visavoid.task import START_TCP
 from tests.fakes import spaces
 
 REPO = Path(__file__).resolve().parents[1]
@@ -201,6 +202,17 @@ def test_compare_pairs_episodes_by_seed(tmp_path):
     assert seen["mean_obstacle_hidden_by_outcome"] == pytest.approx({"collision_obstacle": 0.4, "success": 0.05})
     assert seen["mean_target_pos_by_outcome"]["collision_obstacle"] == pytest.approx([0.0, 0.0, 4.0])
     assert seen["mean_obstacle_pos_by_outcome"]["success"] == pytest.approx([0.0, 0.0, 0.05])
+    # the obstacle's offset from the straight path from the start tool point to the target, and success by it
+    start = np.array(START_TCP)
+    for record, (side, up) in zip(estimated["per_seed"][0]["records"], ((0.01, 0.0), (0.03, 0.05), (0.15, 0.0),
+                                                                         (0.5, -0.1)), strict=True):
+        record["target_pos"] = (start + [0.4, 0.0, 0.0]).tolist()  # the path runs along +x
+        record["obstacle_pos"] = (start + [0.2, side, up]).tolist()
+    (tmp_path / "p.json").write_text(json.dumps(estimated))
+    path = compare.main(compare.Args(results=[tmp_path / "p.json"]))["profiles"][str(tmp_path / "p.json")]
+    assert path["mean_path_offset_by_outcome"]["collision_obstacle"] == pytest.approx([0.09, 0.025])
+    bins = {(b["from_m"], b["to_m"]): (b["episodes"], b["success_rate"]) for b in path["success_by_path_offset"]}
+    assert bins[(0.0, 0.02)] == (1, 1.0) and bins[(0.02, 0.04)] == (1, 0.0) and bins[(0.04, 0.06)] == (0, None)
     with pytest.raises(ValueError, match="not an eval/evaluate.py result"):
         compare.episodes(tmp_path / "c.json")
 
