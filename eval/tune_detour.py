@@ -6,9 +6,6 @@ obstacle position or a perturbed one (what a student that sees the obstacle only
         --noise 0.02 0.02 0.045 --json eval/results/tune_detour_margins.json            # margins, exact and perturbed
     python eval/tune_detour.py --bands 0.05 --rot-gains 10 --lifts 0.7 0.5 --height-weights 1 0.5 0 \
         --perception baselines/policies/dagger_visual_s0.pt --json eval/results/tune_detour_height.json  # way around
-    python eval/tune_detour.py --bands 0.05 --rot-gains 10 --lifts 0.5 --height-weights 0 --side-biases 0 0.1 0.2 \
-        --noise 0.01 0.01 0.035 --average 16 --perception baselines/policies/dagger_visual_s0.pt \
-        --json eval/results/tune_detour_side.json                                        # side near the path
     python eval/tune_detour.py --bands 0.05 --rot-gains 10 --height-weights 0 --lifts 0.5 0.7 1.0 \
         --margins 0.175,0.25 0.175,0.30 0.175,0.35 --noise 0.02 0.02 0.04 --average 16 --episodes 300 \
         --json eval/results/tune_detour_imitable.json                                    # a mean that still succeeds
@@ -23,8 +20,8 @@ for a scene: the visual students' auxiliary heads are 4-6 cm off, mostly in heig
 step, the answer an MSE student of that accuracy converges to. ``--perception FILE.pt``: each setting also plays them
 on the visual observation with the obstacle position FILE's auxiliary head estimates from the image
 (``ModularPolicy``): the errors a visual student really makes, scene by scene. ``band`` = 0, ``rot_gain`` = 1 is the
-learning notes' switching rule; margins are ``trigger,clearance`` pairs (m); ``lift``, ``height_weight`` and
-``side_bias`` shape the detour direction (``DetourPolicy``).
+learning notes' switching rule; margins are ``trigger,clearance`` pairs (m); ``lift`` and ``height_weight`` shape the
+detour direction (``DetourPolicy``).
 """
 
 from __future__ import annotations
@@ -104,7 +101,6 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--margins", nargs="+", default=["0.175,0.25"], help="trigger,clearance pairs (m)")
     parser.add_argument("--lifts", type=float, nargs="+", default=[0.7])
     parser.add_argument("--height-weights", type=float, nargs="+", default=[1.0])
-    parser.add_argument("--side-biases", type=float, nargs="+", default=[0.0])
     parser.add_argument("--noise", type=float, nargs=3, default=None, metavar=("SX", "SY", "SZ"))
     parser.add_argument("--average", type=int, default=0, metavar="K",
                         help="with --noise, also play every setting's mean action over K noisy obstacle positions")
@@ -132,10 +128,10 @@ def main(argv: list[str] | None = None) -> dict:
                + (["estimate"] if perception else []))
     rows = []
     try:
-        for band, rot_gain, (trigger, clearance), lift, height_weight, side_bias, seen in itertools.product(
-                args.bands, args.rot_gains, margins, args.lifts, args.height_weights, args.side_biases, seen_as):
+        for band, rot_gain, (trigger, clearance), lift, height_weight, seen in itertools.product(
+                args.bands, args.rot_gains, margins, args.lifts, args.height_weights, seen_as):
             rule = DetourPolicy(trigger=trigger, clearance=clearance, band=band, rot_gain=rot_gain, lift=lift,
-                                height_weight=height_weight, side_bias=side_bias)
+                                height_weight=height_weight)
             t = time.time()
             if seen == "estimate":
                 r = evaluate(ModularPolicy(perception, rule), visual_envs, args.episodes, seed=args.first_seed)
@@ -146,7 +142,7 @@ def main(argv: list[str] | None = None) -> dict:
                 r = evaluate(rule if seen is None else PerturbedObstacle(rule, seen), envs, args.episodes,
                              seed=args.first_seed)
             row = {"band": band, "rot_gain": rot_gain, "trigger": trigger, "clearance": clearance, "lift": lift,
-                   "height_weight": height_weight, "side_bias": side_bias,
+                   "height_weight": height_weight,
                    "noise_sd": seen if isinstance(seen, tuple) else args.noise if seen == "averaged" else None,
                    "average": args.average if seen == "averaged" else None,
                    "obstacle_seen": ("exact" if seen is None else "perturbed" if isinstance(seen, tuple) else seen),
@@ -160,7 +156,7 @@ def main(argv: list[str] | None = None) -> dict:
                      else f"mean over {args.average} positions (sd {spread} cm)" if seen == "averaged"
                      else f"perturbed (sd {spread} cm)")
             print(f"band {band:.2f}, rot_gain {rot_gain:4.1f}, trigger {trigger:.3f}, clearance {clearance:.2f}, "
-                  f"lift {lift:.2f}, height_weight {height_weight:.2f}, side_bias {side_bias:.2f}, {label}: "
+                  f"lift {lift:.2f}, height_weight {height_weight:.2f}, {label}: "
                   f"success {row['success_rate']:.1%} "
                   f"(obstacle {row['collision_obstacle_rate']:.1%}, "
                   f"self {row['collision_self_rate']:.1%}, workspace {row['collision_workspace_rate']:.1%}, "

@@ -102,21 +102,16 @@ class DetourPolicy:
     towards the goal and turns the tool axis towards it, proportionally: the angle / (``rot_gain`` * 2 degrees) per
     axis, clipped to one rotation step (``rot_gain`` = 1: full steps as naive-align).
 
-    ``side_bias`` (m) adds that length, horizontal and to the left of the path (times the path's horizontal share: none
-    on a vertical path), to the centre-to-segment offset before
-    its direction is taken: the detour then goes left of an obstacle on the path and of one less than ``side_bias`` to
-    its left, and the side flips where the obstacle is ``side_bias`` left of the path rather than on it. A student that
-    sees the obstacle 1 cm off cannot tell the two ways apart where the side flips, and regresses their mean: straight
-    ahead, which runs into an obstacle on the path and passes one ``side_bias`` off it. 0 (the default) is the rule
-    above.
-
     ``height_weight`` scales the height (z) of the centre-to-segment direction before the detour direction is taken
     from it: 1 (the default) is the rule above; 0 takes the side from the horizontal offset alone (then lifted), so
     the way around does not flip between over and under with the obstacle's height relative to the path, which a
     top-down camera sees worst (a visual student's estimate is off 3-4 cm in height, 1-1.5 cm along x / y). On the
     tuning scenes, fed with a visual student's estimate (the continuous-rule ``dagger_visual_s0`` at commit ac53644),
-    ``height_weight=0, lift=0.5`` solves 98.0% where the default solves 85.0% (``eval/results/tune_detour_height.json``;
-    the visual DAgger recipe's teacher).
+    ``height_weight=0, lift=0.5`` solves 98.0% where the default solves 85.0% (``eval/results/tune_detour_height.json``).
+    Where the obstacle sits on the path its side flips, and a student that sees it 1-2 cm off regresses the mean of
+    both sides, the lift alone; ``clearance=0.35`` puts that mean high enough over the obstacle: the rule's mean action
+    over 2/2/4 cm of obstacle error solves 99.0% of the tuning scenes against 93.7% at 0.25
+    (``eval/results/tune_detour_imitable.json``; with ``height_weight=0, lift=0.5``, the visual DAgger recipe's teacher).
 
     Other obstacles (a variant's label, ``LabelLayout``): d is the segment's distance to the obstacle's surface plus
     the dissertation's radius (``SPHERE_RADIUS``; the task's d_obstacle convention: the sphere's d at the same
@@ -138,14 +133,13 @@ class DetourPolicy:
     """Detour directions tried with several obstacles (degrees about the segment, in order)."""
 
     def __init__(self, trigger: float = 0.175, clearance: float = 0.25, lift: float = 0.7, band: float = 0.05,
-                 rot_gain: float = 10.0, height_weight: float = 1.0, side_bias: float = 0.0,
+                 rot_gain: float = 10.0, height_weight: float = 1.0,
                  layout: LabelLayout | str | None = None):
-        if band < 0 or rot_gain <= 0 or not 0.0 <= height_weight <= 1.0 or side_bias < 0:
-            raise ValueError(f"DetourPolicy needs band >= 0, rot_gain > 0, 0 <= height_weight <= 1 and side_bias "
-                             f">= 0, got band={band}, rot_gain={rot_gain}, height_weight={height_weight}, "
-                             f"side_bias={side_bias}")
+        if band < 0 or rot_gain <= 0 or not 0.0 <= height_weight <= 1.0:
+            raise ValueError(f"DetourPolicy needs band >= 0, rot_gain > 0 and 0 <= height_weight <= 1, got "
+                             f"band={band}, rot_gain={rot_gain}, height_weight={height_weight}")
         self.model, self.trigger, self.clearance, self.lift = "scalar", trigger, clearance, lift
-        self.band, self.rot_gain, self.height_weight, self.side_bias = band, rot_gain, height_weight, side_bias
+        self.band, self.rot_gain, self.height_weight = band, rot_gain, height_weight
         self.layout = LabelLayout.of(layout) if isinstance(layout, str) else layout
 
     def __call__(self, obs) -> torch.Tensor:
@@ -177,9 +171,6 @@ class DetourPolicy:
         up[:, 2] = self.lift
         if self.height_weight != 1.0:  # the direction from the obstacle's offset in height, weighted
             away = away * away.new_tensor([1.0, 1.0, self.height_weight])
-        if self.side_bias > 0:  # to the path's left, whatever the obstacle's side (|left|: the path's horizontal share)
-            left = torch.stack([-along[:, 1], along[:, 0], torch.zeros_like(along[:, 0])], 1)
-            away = away + self.side_bias * left
         side = away / _norm(away) + up
         side = side - (side * along).sum(1, keepdim=True) * along
         side = side / _norm(side)

@@ -17,7 +17,7 @@ from eval import compare, plot
 from eval import evaluate as cli
 from ms_visavoid.checkpoint import CHECKPOINT_FORMAT, atomic_save
 from ms_visavoid.checkpoint import export_policy as export_checkpoint
-from ms_visavoid.policies import load_policy
+from ms_visavoid.policies import DetourPolicy, load_policy
 from ms_visavoid.task import START_TCP
 from tests.fakes import spaces
 
@@ -260,3 +260,20 @@ def test_tune_detour_plays_every_setting_on_the_true_and_the_estimated_obstacle(
     assert all(0.0 <= r["success_rate"] <= 1.0 and r["episode_length"] > 0 for r in rows)
     with pytest.raises(SystemExit):  # a scalar policy has no image to estimate from
         tune_detour.main(["--perception", "baselines/policies/dagger_scalar_s0.pt", "--episodes", "2"])
+    with pytest.raises(SystemExit):  # an average needs the spread to average over
+        tune_detour.main(["--average", "4", "--episodes", "2"])
+
+
+def test_the_mean_over_no_spread_is_the_rule_and_a_spread_blurs_the_way_around():
+    from eval.tune_detour import AveragedOverNoise
+
+    rule = DetourPolicy(height_weight=0.0, lift=0.5)
+    obs = torch.zeros(2, 26, dtype=torch.float64)
+    obs[:, 0:3] = torch.tensor([0.5, 0.01, 0.5])  # the obstacle 1 cm left of the path (row 0), 8 cm (row 1)
+    obs[1, 1] = 0.08
+    obs[:, 3:6], obs[:, 6:9] = torch.tensor([0.8, 0.0, 0.5]), torch.tensor([0.2, 0.0, 0.5])  # target, agent
+    obs[:, 9] = 1.0
+    torch.testing.assert_close(AveragedOverNoise(rule, (0.0, 0.0, 0.0), 8)(obs), rule(obs))
+    exact, blurred = rule(obs)[:, 1], AveragedOverNoise(rule, (0.02, 0.02, 0.04), 64)(obs)[:, 1]
+    # both go right (-y); 1 cm off the path, 2 cm of error leaves under half of that side in the mean, 8 cm off nearly all
+    assert exact[0] < -0.4 and blurred[0] > 0.5 * exact[0] and blurred[1] < 0.9 * exact[1]
