@@ -23,9 +23,9 @@ The rounds:
 - Round 0: the teacher drives for ``expert_steps`` transitions (all environments together).
 - Round r >= 1: at every step each environment executes the teacher's action with probability ``beta ** r``, else the
   student's (deterministic, plus N(0, ``noise``)), for ``round_steps`` transitions. Every visited observation is
-  stored with the teacher's action for it and the obstacle position, in one aggregate dataset (``LabelledStates``).
+  stored with the teacher's action for it and the obstacle label, in one aggregate dataset (``LabelledStates``).
 - After each round: ``updates`` Adam steps on batches of ``batch_size`` drawn uniformly from everything gathered;
-  loss = MSE(actor(obs), expert action) + ``aux_weight`` * MSE(Fc2(Fc1(image)), obstacle position) (visual model:
+  loss = MSE(actor(obs), expert action) + ``aux_weight`` * MSE(Fc2(Fc1(image)), obstacle label) (visual model:
   the auxiliary head of the dissertation, trained on the true position as in TD3's feature augmentation); the
   learning rate is ``lr``, or with ``lr_final`` falls on a cosine from ``lr`` to it over the run's steps.
 - Then an in-training evaluation on ``eval_episodes`` fixed episodes (seeds far from eval/evaluate.py's);
