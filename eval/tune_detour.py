@@ -115,6 +115,8 @@ def main(argv: list[str] | None = None) -> dict:
     margins = [tuple(float(v) for v in m.split(",")) for m in args.margins]
     if any(len(m) != 2 or not 0 < m[0] < m[1] for m in margins):
         parser.error(f"--margins takes trigger,clearance pairs with 0 < trigger < clearance, got {args.margins}")
+    if args.average and not args.noise:
+        parser.error("--average K needs --noise SX SY SZ (the spread it averages over)")
     perception = load_policy(args.perception) if args.perception else None
     if perception is not None and perception.model != "visual":
         parser.error(f"--perception needs a visual policy (its auxiliary head reads the image), got {args.perception}")
@@ -122,8 +124,6 @@ def main(argv: list[str] | None = None) -> dict:
     envs = make_vec_env(args.num_envs, "scalar", seed=args.first_seed, num_workers=args.num_workers)
     visual_envs = (make_vec_env(args.num_envs, "visual", seed=args.first_seed, num_workers=args.num_workers)
                    if perception else None)
-    if args.average and not args.noise:
-        parser.error("--average K needs --noise SX SY SZ (the spread it averages over)")
     seen_as = ([None] + ([tuple(args.noise)] if args.noise else []) + (["averaged"] if args.average else [])
                + (["estimate"] if perception else []))
     rows = []
