@@ -1,5 +1,6 @@
 """The trained policies in baselines/policies/ are what the README says: small, documented, and they replay the
-first episodes of their recorded evaluation (eval/results/*.json) on this machine. One model of each kind replays by
+first episodes of their recorded evaluation (eval/results/*.json, eval/results/variants/*.json for a variant's model) on
+this machine. One model of each kind replays by
 default; ``pytest -m slow`` replays all of them."""
 
 from __future__ import annotations
@@ -20,6 +21,9 @@ DEFAULT_REPLAYS = ("dagger_visual_s0.pt", "scalar_s0.pt")
 """One model of each kind replays in the default run (the demo's visual model, a scalar one); ``-m slow`` replays
 every shipped model."""
 REPLAYED_EPISODES = 3
+EVALUATIONS = [*sorted((REPO / "eval" / "results").glob("*.json")),
+               *sorted((REPO / "eval" / "results" / "variants").glob("*.json"))]
+"""Where a shipped model's evaluation is (superseded/ holds evaluations of models no longer shipped)."""
 
 
 def test_the_demo_policy_ships():
@@ -36,7 +40,7 @@ def test_shipped_policy_is_small_documented_and_replays_its_evaluation(path):
     card = path.with_suffix(".md").read_text()
     assert ("python baselines/td3.py" in card or "python baselines/dagger.py" in card) and "## Evaluation" in card
     policy = load_policy(path)
-    rows = [(result, r) for result in map(json.loads, map(Path.read_text, (REPO / "eval" / "results").glob("*.json")))
+    rows = [(result, r) for result in map(json.loads, map(Path.read_text, EVALUATIONS))
             for r in result.get("per_seed", []) if Path(r.get("policy", "")).name == path.name
             and not r["policy"].startswith("expert:")]  # the modular baseline's perception is not the model's own row
     assert len(rows) == 1, f"{path.name} should have exactly one evaluation in eval/results/*.json"
@@ -45,7 +49,8 @@ def test_shipped_policy_is_small_documented_and_replays_its_evaluation(path):
 
     # as many environments as the evaluation had: the policy then sees the same batches, and the CPU kernels (whose
     # rounding depends on the batch size) give the same actions to the last digit
-    envs = make_vec_env(result["num_envs"], policy.model, seed=row["first_episode_seed"], num_workers=0)
+    envs = make_vec_env(result["num_envs"], policy.model, seed=row["first_episode_seed"], num_workers=0,
+                        env_id=result.get("env_id", "Gen3ReachAvoid-v1"))
     try:
         replay = evaluate(policy, envs, REPLAYED_EPISODES, seed=row["first_episode_seed"])
     finally:
