@@ -4,7 +4,8 @@
 
 Measures, in one run (so the ratios are comparable on a shared, noisy machine):
 - Gen3ReachAvoid-v1 in one process, obs_mode "state" and the 64x64 "segmentation" camera;
-- the same through ``VisAvoidVecEnv`` with 2 worker processes (1, 2 and 4 environments per worker, the
+- the same through ``VisAvoidVecEnv`` with 2 worker processes (1, 2, 4, 8 and 12 environments per worker; training
+  runs 4 (dagger.py) and 12-13 (td3.py) per worker; the
   visual and the scalar model), and the resident memory of one worker;
 - ManiSkill's PushCube-v1 at the same settings (pd_ee_delta_pose, 64x64 camera) as a reference;
 - where the one-process step's time goes, in ms (render, physics, controller, task evaluation,
@@ -271,7 +272,7 @@ def main():
         env.close()
     memory["this process (after the one-process runs)"] = rss_mb(os.getpid())
     for model, obs_mode in (("scalar", "state_dict"), ("visual", "segmentation")):
-        for per_worker in (1, 2, 4):
+        for per_worker in (1, 2, 4, 8, 12):
             envs = make_vec_env(2 * per_worker, model, seed=0, num_workers=2)
             record(f"Gen3ReachAvoid-v1, 2 workers x {per_worker} envs, {obs_mode}", run_vec(envs, args.steps))
             memory[f"one worker, {per_worker} {obs_mode} env(s)"] = rss_mb(envs.workers[0][1].pid)
