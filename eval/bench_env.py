@@ -4,9 +4,9 @@
 
 Measures, in one run (so the ratios are comparable on a shared, noisy machine):
 - Gen3ReachAvoid-v1 in one process, obs_mode "state" and the 64x64 "segmentation" camera;
-- the same through ``VisAvoidVecEnv`` with 2 worker processes (1, 2, 4, 8 and 12 environments per worker; training
-  runs 4 (dagger.py) and 12-13 (td3.py) per worker; the
-  visual and the scalar model), and the resident memory of one worker;
+- the same through ``VisAvoidVecEnv`` with 2 worker processes, the visual and the scalar model, 1, 2, 4, 8 and 12
+  environments per worker (training runs 4 a worker in dagger.py, 12-13 in td3.py), and the resident memory of one
+  worker;
 - ManiSkill's PushCube-v1 at the same settings (pd_ee_delta_pose, 64x64 camera) as a reference;
 - where the one-process step's time goes, in ms (render, physics, controller, task evaluation,
   observation, resets, other), timed around ManiSkill's and the task's methods (no profiler overhead);

@@ -1,7 +1,6 @@
 """The trained policies in baselines/policies/ are what the README says: small, documented, and they replay the
-first episodes of their recorded evaluation (eval/results/*.json, eval/results/variants/*.json for a variant's model) on
-this machine. One model of each kind replays by
-default; ``pytest -m slow`` replays all of them."""
+first episodes of their recorded evaluation (eval/results/*.json, eval/results/variants/*.json for a variant's model)
+on this machine. One model of each kind replays by default; ``pytest -m slow`` replays all of them."""
 
 from __future__ import annotations
 
@@ -13,6 +12,7 @@ import pytest
 
 from ms_visavoid.evaluation import evaluate
 from ms_visavoid.policies import load_policy
+from ms_visavoid.task import TASK_ID
 from ms_visavoid.vector import make_vec_env
 
 REPO = Path(__file__).resolve().parents[1]
@@ -43,14 +43,15 @@ def test_shipped_policy_is_small_documented_and_replays_its_evaluation(path):
     rows = [(result, r) for result in map(json.loads, map(Path.read_text, EVALUATIONS))
             for r in result.get("per_seed", []) if Path(r.get("policy", "")).name == path.name
             and not r["policy"].startswith("expert:")]  # the modular baseline's perception is not the model's own row
-    assert len(rows) == 1, f"{path.name} should have exactly one evaluation in eval/results/*.json"
+    assert len(rows) == 1, (f"{path.name} should have exactly one evaluation in eval/results/*.json or "
+                             "eval/results/variants/*.json")
     result, row = rows[0]
     assert f"| {row['episodes']} | {100 * row['success_rate']:.1f} |" in card  # the card quotes that evaluation
 
     # as many environments as the evaluation had: the policy then sees the same batches, and the CPU kernels (whose
     # rounding depends on the batch size) give the same actions to the last digit
     envs = make_vec_env(result["num_envs"], policy.model, seed=row["first_episode_seed"], num_workers=0,
-                        env_id=result.get("env_id", "Gen3ReachAvoid-v1"))
+                        env_id=result.get("env_id", TASK_ID))
     try:
         replay = evaluate(policy, envs, REPLAYED_EPISODES, seed=row["first_episode_seed"])
     finally:
