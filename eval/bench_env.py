@@ -1,19 +1,25 @@
 """Environment throughput on this machine: steps/s with random actions, where a step's time goes, the render floor.
 
-    python eval/bench_env.py [--steps 1000] [--json eval/results/bench_env.json] [--parts-only] [--baseline DIR]
+    python eval/bench_env.py [--steps 1000] [--repeats 3] [--json eval/results/bench_env.json] [--parts-only]
+                             [--baseline DIR]
 
 Measures, in one run (so the ratios are comparable on a shared, noisy machine):
 - Gen3ReachAvoid-v1 in one process, obs_mode "state" and the 64x64 "segmentation" camera;
 - the same through ``VisAvoidVecEnv`` with 2 worker processes, the visual and the scalar model, 1, 2, 4, 8 and 12
   environments per worker (training runs 4 a worker in dagger.py, 12-13 in td3.py), and the resident memory of one
   worker;
+- the camera configurations once more with the other ``LP_NUM_THREADS`` (lavapipe's rasteriser threads: the
+  project's ``ms_visavoid.vector.RASTERIZER_THREADS`` against the alternative);
 - ManiSkill's PushCube-v1 at the same settings (pd_ee_delta_pose, 64x64 camera) as a reference;
-- where the one-process step's time goes, in ms (render, physics, controller, task evaluation,
+- where the one-process camera step's time goes, in ms (render, physics, controller, task evaluation,
   observation, resets, other), timed around ManiSkill's and the task's methods (no profiler overhead);
 - the render floor: a bare SAPIEN scene of the same primitives with one 64x64 camera, frames/s.
-Episode resets are inside the timed loops: they are part of what a training run pays.
-``--parts-only`` runs only the breakdown and the floor; ``--baseline DIR`` (a source tree of an earlier
-version) also measures that version's breakdown in the same run, printed and saved beside this one's.
+Every throughput configuration is sampled ``--repeats`` times, round-robin, each sample in a fresh process: the
+figure is the median, and the range beside it says how much the machine moved during the run (the same
+configuration has measured a third apart minutes apart here). Episode resets are inside the timed loops: they are
+part of what a training run pays. ``--parts-only`` runs only the breakdown and the floor; ``--baseline DIR`` (a
+source tree of an earlier version) also measures that version's breakdown in the same run, printed and saved
+beside this one's.
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ import sys
 import tempfile
 import time
 from collections import defaultdict
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import gymnasium as gym
@@ -35,8 +42,13 @@ import numpy as np
 import torch
 
 import ms_visavoid  # noqa: F401
-from ms_visavoid.vector import make_vec_env
+from ms_visavoid.evaluation import git_commit
+from ms_visavoid.vector import RASTERIZER_THREADS, VisAvoidVecEnv
 from ms_visavoid.wrappers import VisAvoidObservation
+
+
+OTHER_RASTERIZER_THREADS = 1 if RASTERIZER_THREADS == 0 else 0
+"""The ``LP_NUM_THREADS`` that the camera configurations are also measured with, for comparison."""
 
 
 def run_single(env, steps: int, seed: int = 0) -> float:
@@ -237,16 +249,87 @@ def print_parts(parts: dict[str, float], floor: float, baseline: dict[str, float
           "the floor", flush=True)
 
 
+def measure(spec: dict, steps: int) -> dict:
+    """One configuration of ``CONFIGS`` in this process: steps/s, and the resident memory of a worker (2 workers)."""
+    torch.set_num_threads(1)
+    if spec["kind"] == "single":
+        kwargs = dict(control_mode="pd_ee_delta_pose", render_backend="cpu") if spec["task"] == "PushCube-v1" else {}
+        if spec["task"] == "PushCube-v1" and spec["obs_mode"] != "state":
+            kwargs["sensor_configs"] = dict(width=64, height=64)
+        env = gym.make(spec["task"], obs_mode=spec["obs_mode"], **kwargs)
+        try:
+            return dict(rate=run_single(env, steps))
+        finally:
+            env.close()
+    if spec["kind"] == "async":
+        return dict(rate=run_push_cube_async(steps))
+    envs = VisAvoidVecEnv(2 * spec["per_worker"], spec["model"], seed=0, num_workers=2,
+                          rasterizer_threads=spec["rasterizer_threads"])
+    try:
+        return dict(rate=run_vec(envs, steps), rss_mb=rss_mb(envs.workers[0][1].pid))
+    finally:
+        envs.close()
+
+
+def in_fresh_process(spec: dict, steps: int) -> dict:
+    """``measure`` in a new spawn process with ``LP_NUM_THREADS`` = the spec's rasterizer threads (None: lavapipe's
+    default, one thread per core), so every sample starts alike and the setting reaches SAPIEN before it loads."""
+    saved = os.environ.pop("LP_NUM_THREADS", None)
+    if spec.get("lp_num_threads") is not None:
+        os.environ["LP_NUM_THREADS"] = str(spec["lp_num_threads"])
+    try:
+        with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as pool:
+            return pool.submit(measure, spec, steps).result()
+    finally:
+        os.environ.pop("LP_NUM_THREADS", None)
+        if saved is not None:
+            os.environ["LP_NUM_THREADS"] = saved
+
+
+def configs() -> list[dict]:
+    """What one repeat measures: Gen3ReachAvoid-v1 in one process and through ``VisAvoidVecEnv`` on 2 workers, with
+    the rasteriser threads the project's workers use (``RASTERIZER_THREADS``) and, for comparison, the other setting
+    (and in one process lavapipe's default); PushCube-v1."""
+    out = []
+    for obs_mode in ("state", "segmentation"):
+        out.append(dict(name=f"Gen3ReachAvoid-v1, 1 process, {obs_mode}", kind="single", task="Gen3ReachAvoid-v1",
+                        obs_mode=obs_mode, lp_num_threads=RASTERIZER_THREADS))
+    out.append(dict(name=f"Gen3ReachAvoid-v1, 1 process, segmentation, LP_NUM_THREADS={OTHER_RASTERIZER_THREADS}",
+                    kind="single", task="Gen3ReachAvoid-v1", obs_mode="segmentation",
+                    lp_num_threads=OTHER_RASTERIZER_THREADS))
+    out.append(dict(name="Gen3ReachAvoid-v1, 1 process, segmentation, LP_NUM_THREADS unset (lavapipe's default)",
+                    kind="single", task="Gen3ReachAvoid-v1", obs_mode="segmentation", lp_num_threads=None))
+    for model, obs_mode in (("scalar", "state_dict"), ("visual", "segmentation")):
+        for per_worker in (1, 2, 4, 8, 12):
+            out.append(dict(name=f"Gen3ReachAvoid-v1, 2 workers x {per_worker} envs, {obs_mode}", kind="vec",
+                            model=model, per_worker=per_worker, rasterizer_threads=RASTERIZER_THREADS))
+    out.append(dict(name=f"Gen3ReachAvoid-v1, 2 workers x 8 envs, segmentation, LP_NUM_THREADS="
+                         f"{OTHER_RASTERIZER_THREADS}", kind="vec", model="visual", per_worker=8,
+                    rasterizer_threads=OTHER_RASTERIZER_THREADS))
+    for obs_mode in ("state", "segmentation"):
+        out.append(dict(name=f"PushCube-v1, 1 process, {obs_mode}", kind="single", task="PushCube-v1",
+                        obs_mode=obs_mode, lp_num_threads=None, slow=True))  # as the issue's reference figures
+    out.append(dict(name="PushCube-v1, 2 workers x 1 env (AsyncVectorEnv), segmentation", kind="async", slow=True))
+    return out
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=1000, help="timed steps per configuration")
+    parser.add_argument("--steps", type=int, default=1000, help="timed steps per configuration and repeat "
+                                                                "(PushCube-v1, about 15x slower: a fifth of them)")
+    parser.add_argument("--repeats", type=int, default=3,
+                        help="samples of every configuration, taken round-robin (each in a fresh process); the "
+                             "median is the figure, the range says how noisy the machine was")
     parser.add_argument("--json", type=Path, default=Path("eval/results/bench_env.json"))
     parser.add_argument("--parts-only", action="store_true", help="only the step's breakdown and the render floor")
     parser.add_argument("--baseline", type=Path, default=None,
                         help="a source tree of an earlier version (git archive <commit> | tar -x -C DIR): its step "
                              "breakdown, measured in the same run, is printed and saved beside this one's")
     args = parser.parse_args()
+    if args.steps < 50 or args.repeats < 1:
+        parser.error(f"--steps must be >= 50 and --repeats >= 1, got {args.steps} and {args.repeats}")
     torch.set_num_threads(1)
+    os.environ.setdefault("LP_NUM_THREADS", str(RASTERIZER_THREADS))  # the breakdown's and the floor's renderer
     before = baseline_parts(args.baseline, min(args.steps, 1000)) if args.baseline else None
     parts = step_parts(min(args.steps, 1000))
     floor = render_floor(args.steps)
@@ -259,46 +342,42 @@ def main():
         args.json.write_text(json.dumps(dict(step_ms=step_ms, render_floor=render_floor_json), indent=2) + "\n")
         return
 
-    results: dict[str, float] = {}
-    memory: dict[str, float | None] = {"this process (after the one-process runs)": None}
+    specs = configs()
+    samples: dict[str, list[float]] = {spec["name"]: [] for spec in specs}
+    memory: dict[str, list[float]] = defaultdict(list)
+    for repeat in range(args.repeats):
+        print(f"\nrepeat {repeat + 1} of {args.repeats}", flush=True)
+        for spec in specs:
+            result = in_fresh_process(spec, max(50, args.steps // 5) if spec.get("slow") else args.steps)
+            samples[spec["name"]].append(result["rate"])
+            if result.get("rss_mb") is not None:
+                memory[f"one worker, {spec['per_worker']} {spec['model']} env(s)"].append(result["rss_mb"])
+            print(f"  {spec['name']:<80s} {result['rate']:8.1f} steps/s", flush=True)
 
-    def record(name, value):
-        results[name] = round(value, 1)
-        print(f"{name:<66s} {value:8.1f} steps/s", flush=True)
-
-    for obs_mode in ("state", "segmentation"):
-        env = gym.make("Gen3ReachAvoid-v1", obs_mode=obs_mode)
-        record(f"Gen3ReachAvoid-v1, 1 process, {obs_mode}", run_single(env, args.steps))
-        env.close()
-    memory["this process (after the one-process runs)"] = rss_mb(os.getpid())
-    for model, obs_mode in (("scalar", "state_dict"), ("visual", "segmentation")):
-        for per_worker in (1, 2, 4, 8, 12):
-            envs = make_vec_env(2 * per_worker, model, seed=0, num_workers=2)
-            record(f"Gen3ReachAvoid-v1, 2 workers x {per_worker} envs, {obs_mode}", run_vec(envs, args.steps))
-            memory[f"one worker, {per_worker} {obs_mode} env(s)"] = rss_mb(envs.workers[0][1].pid)
-            envs.close()
-    for obs_mode in ("state", "segmentation"):
-        kwargs = dict(sensor_configs=dict(width=64, height=64)) if obs_mode != "state" else {}
-        env = gym.make("PushCube-v1", obs_mode=obs_mode, control_mode="pd_ee_delta_pose", render_backend="cpu", **kwargs)
-        record(f"PushCube-v1, 1 process, {obs_mode}", run_single(env, args.steps))
-        env.close()
-    record("PushCube-v1, 2 workers x 1 env (AsyncVectorEnv), segmentation", run_push_cube_async(args.steps))
-
-    print("\nResident memory (MB):")
+    summary = {name: dict(median=round(float(np.median(v)), 1), min=round(min(v), 1), max=round(max(v), 1),
+                          samples=[round(x, 1) for x in v]) for name, v in samples.items()}
+    push_cube = summary["PushCube-v1, 1 process, segmentation"]["median"]
+    print(f"\nSteps/s, median of {args.repeats} (min - max), and in units of PushCube-v1's one-process camera step:")
+    for name, s in summary.items():
+        print(f"  {name:<80s} {s['median']:8.1f} ({s['min']:.1f} - {s['max']:.1f})  {s['median'] / push_cube:5.1f}x")
+    print("\nResident memory of one worker (MB, median):")
     for k, v in memory.items():
-        print(f"  {k:<55s} {v:7.0f}" if v is not None else f"  {k:<55s}     n/a")
+        print(f"  {k:<55s} {np.median(v):7.0f}")
     print_parts(parts, floor, before)
     out = dict(
-        steps_per_s=results,
+        steps_per_s={name: s["median"] for name, s in summary.items()},
+        steps_per_s_samples=summary,
+        repeats=args.repeats,
         step_ms=step_ms,
         step_ms_baseline=before,
         baseline=str(args.baseline) if args.baseline else None,
         render_floor=render_floor_json,
-        rss_mb={k: None if v is None else round(v) for k, v in memory.items()},
+        rss_mb={k: round(float(np.median(v))) for k, v in memory.items()},
         machine=dict(cpus=os.cpu_count(), processor=platform.processor() or platform.machine(),
                      python=platform.python_version(), torch=torch.__version__,
-                     lp_num_threads=os.environ.get("LP_NUM_THREADS")),
-        command=" ".join(sys.argv),
+                     lp_num_threads=os.environ.get("LP_NUM_THREADS"), rasterizer_threads=RASTERIZER_THREADS),
+        git_commit=git_commit(),
+        command=" ".join(["python", "eval/bench_env.py", *sys.argv[1:]]),
     )
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(out, indent=2) + "\n")

@@ -50,7 +50,8 @@ DISSERTATION = {
 @dataclass
 class Args:
     policy: str = "naive"
-    """random, naive, naive-align, detour and expert (both privileged), expert:VISUAL.pt (the expert on that visual
+    """random, naive, naive-align, detour and expert (both privileged), detour:NAME=VALUE,... (the detour rule with
+    other settings, e.g. detour:clearance=0.35,lift=0.5,height_weight=0), expert:VISUAL.pt (the expert on that visual
     model's obstacle estimate), or a checkpoint (.pt) written by baselines/td3.py or dagger.py; a path with {seed} in it
     names one model per seed (seed s evaluates the model trained with seed s, as Table 3)"""
     episodes: int = 100
@@ -189,6 +190,9 @@ def run(args: Args, argv: list[str] | None = None) -> dict[str, Any]:
         if args.model == "visual":
             raise ValueError("--policy expert reads the scalar observation (the obstacle position); use --model auto or "
                              "scalar, or --policy expert:VISUAL.pt for the expert on a visual model's estimate")
+    elif args.policy.startswith("detour:"):  # privileged too, with other settings: fail here on bad ones
+        load_policy(args.policy, env_id=args.env_id)
+        model = "scalar"
     elif args.policy in POLICY_NAMES:
         model = ("visual" if recording else "scalar") if args.model == "auto" else args.model
     else:
@@ -213,7 +217,7 @@ def run(args: Args, argv: list[str] | None = None) -> dict[str, Any]:
                         env_id=args.env_id)
     try:
         for seed in args.seeds:
-            if args.policy in POLICY_NAMES:
+            if args.policy in POLICY_NAMES or args.policy.startswith("detour:"):
                 policy = load_policy(args.policy, model=model, seed=seed, env_id=args.env_id)
             else:
                 policy = checkpoints[seed if per_seed_models else args.seeds[0]]

@@ -240,10 +240,33 @@ class ModularPolicy:
         return self.expert(torch.cat([estimate, torch.as_tensor(obs["state"]).cpu()], dim=1))
 
 
+DETOUR_SETTINGS = ("trigger", "clearance", "lift", "band", "rot_gain", "height_weight")
+"""The ``DetourPolicy`` arguments that "detour:NAME=VALUE,..." may set."""
+
+
+def detour_settings(text: str) -> dict[str, float]:
+    """"clearance=0.35,lift=0.5" -> {"clearance": 0.35, "lift": 0.5}, with a clear error for anything else."""
+    settings = {}
+    for item in filter(None, text.split(",")):
+        name, sep, value = item.partition("=")
+        name = name.strip()
+        if not sep or name not in DETOUR_SETTINGS:
+            raise ValueError(f"detour:{text}: {item!r} is not NAME=VALUE with NAME one of {', '.join(DETOUR_SETTINGS)}")
+        try:
+            settings[name] = float(value)
+        except ValueError:
+            raise ValueError(f"detour:{text}: the value of {name} must be a number, got {value!r}") from None
+    if not settings:
+        raise ValueError(f"detour:{text}: give at least one NAME=VALUE (NAME one of {', '.join(DETOUR_SETTINGS)})")
+    return settings
+
+
 def load_policy(spec: str | Path, model: str = "visual", seed: int = 0, device: torch.device | str = "cpu",
                 env_id: str | None = None):
     """A policy by name or file: "random" (seeded with ``seed``), "naive", "naive-align", "detour" and "expert" (privileged:
-    the scalar observation), "expert:FILE.pt" (the expert on FILE's obstacle estimate: ``ModularPolicy``), or a .pt
+    the scalar observation), "detour:NAME=VALUE,..." (the detour rule with other settings, e.g. the visual DAgger
+    recipe's teacher "detour:clearance=0.35,lift=0.5,height_weight=0"), "expert:FILE.pt" (the expert on FILE's
+    obstacle estimate: ``ModularPolicy``), or a .pt
     written by baselines/td3.py (a shipped policy, best.pt or latest.pt; it brings its own model).
 
     ``model`` is the observation random and naive read ("visual" or "scalar"; their actions do not depend on it).
@@ -257,6 +280,8 @@ def load_policy(spec: str | Path, model: str = "visual", seed: int = 0, device: 
         return NaivePolicy(model, align=spec == "naive-align")
     if spec == "detour":
         return DetourPolicy(layout=layout)
+    if str(spec).startswith("detour:"):
+        return DetourPolicy(layout=layout, **detour_settings(str(spec)[len("detour:"):]))
     if spec == "expert":
         return ExpertPolicy(layout=layout)
     if str(spec).startswith("expert:"):

@@ -44,6 +44,12 @@ from ms_visavoid.shared_batch import SharedBatch
 from ms_visavoid.task import INFO_KEYS, TASK_ID
 
 
+RASTERIZER_THREADS = 0
+"""``LP_NUM_THREADS`` of a CPU worker: lavapipe's rasteriser threads (0: it rasterises in the calling thread). By default
+lavapipe starts one per core in every process and the workers fight over the cores; a 64x64 frame is too small to
+share out, so the hand-over to a thread only adds latency (eval/bench_env.py measures 0 against 1)."""
+
+
 def use_gpu(sim_backend: str) -> bool:
     return sim_backend in ("physx_cuda", "gpu", "cuda") or (sim_backend == "auto" and torch.cuda.is_available())
 
@@ -233,7 +239,7 @@ class VisAvoidVecEnv(gym.vector.VectorEnv):
 
     def __init__(self, num_envs: int, model: str, seed: int = 0, num_workers: int = 0,
                  task_kwargs: dict | None = None, sim_backend: str = "auto", worker_threads: int = 1,
-                 env_id: str = TASK_ID):
+                 env_id: str = TASK_ID, rasterizer_threads: int = RASTERIZER_THREADS):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         if num_workers < 0:
@@ -253,10 +259,9 @@ class VisAvoidVecEnv(gym.vector.VectorEnv):
         else:
             self.device = torch.device("cpu")
             ctx = mp.get_context("spawn")
-            # One rasteriser thread per worker: lavapipe otherwise starts one per core in every
-            # process and the workers fight over the cores. Set before the child imports SAPIEN.
+            # RASTERIZER_THREADS, set before the child imports SAPIEN.
             saved = os.environ.get("LP_NUM_THREADS")
-            os.environ["LP_NUM_THREADS"] = str(worker_threads)
+            os.environ["LP_NUM_THREADS"] = str(rasterizer_threads)
             counts = np.diff(np.linspace(0, num_envs, min(num_workers, num_envs) + 1).round().astype(int))
             for count in counts:
                 parent, child = ctx.Pipe()

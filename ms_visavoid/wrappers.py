@@ -25,6 +25,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from ms_visavoid.arrays import namespace
 from ms_visavoid.robot import ARM_LINKS
 
 STATE_JOINTS = [0, 1, 3, 4, 5, 6]
@@ -47,21 +48,27 @@ def single_observation_space(model: str, camera_size: int = 64, num_views: int =
     raise ValueError(f"model must be 'visual' or 'scalar', got {model!r}.")
 
 
-def canonical_quaternion(q: torch.Tensor) -> torch.Tensor:
-    """q and -q are one rotation: pick the one with w >= 0."""
-    return torch.where(q[:, :1] < 0, -q, q)
+def canonical_quaternion(q):
+    """q and -q are one rotation: pick the one with w >= 0; numpy or torch."""
+    return namespace(q).where(q[:, :1] < 0, -q, q)
 
 
 def agent_state(obs: dict) -> torch.Tensor:
-    """The 23 values shared by both models, from a ManiSkill ``state_dict``/``segmentation`` observation."""
+    """The 23 values shared by both models, from a ManiSkill ``state_dict``/``segmentation`` observation.
+
+    Tensors on the CPU are read as numpy (one scene: a torch operation on a (1, 4) tensor costs several times a
+    numpy one; ``ms_visavoid.arrays``), the same float32 arithmetic."""
     extra = obs["extra"]
-    agent, tcp = extra["agent_pose"], extra["tcp_pose"]
-    qpos = obs["agent"]["qpos"][:, STATE_JOINTS] / np.pi
-    return torch.cat(
-        [extra["target_pos"], agent[:, :3], canonical_quaternion(agent[:, 3:]), qpos,
+    parts = extra["target_pos"], extra["agent_pose"], extra["tcp_pose"], obs["agent"]["qpos"]
+    cpu = parts[0].device.type == "cpu"
+    target, agent, tcp, qpos = (p.numpy() for p in parts) if cpu else parts
+    xp = namespace(target)
+    state = xp.concatenate(
+        [target, agent[:, :3], canonical_quaternion(agent[:, 3:]), qpos[:, STATE_JOINTS] / np.pi,
          tcp[:, :3], canonical_quaternion(tcp[:, 3:])],
-        dim=1,
-    ).float()
+        axis=1,
+    )
+    return torch.from_numpy(state.astype(np.float32, copy=False)) if cpu else state.float()
 
 
 class VisAvoidObservation(gym.ObservationWrapper):
@@ -86,6 +93,7 @@ class VisAvoidObservation(gym.ObservationWrapper):
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, base.num_envs)
         if model == "visual":
             self.grey = self._grey_lookup(base)
+            self.grey_numpy = self.grey.cpu().numpy()
             base.sensor_params_in_obs = False  # not read here (see Gen3ReachAvoidEnv.sensor_params_in_obs)
 
     @staticmethod
@@ -110,8 +118,8 @@ class VisAvoidObservation(gym.ObservationWrapper):
                 obstacle = torch.zeros(len(state), self.obstacle_dim, device=state.device)
             return torch.cat([obstacle[:, : self.obstacle_dim].float(), state], dim=1)
         data = obs["sensor_data"]
-        if len(self.cameras) == 1:
-            seg = data[self.cameras[0]]["segmentation"][..., 0].long()
-            return dict(image=self.grey[seg].unsqueeze(1), state=state)
-        seg = torch.stack([data[name]["segmentation"][..., 0] for name in self.cameras], dim=1).long()
-        return dict(image=self.grey[seg], state=state)
+        views = [data[name]["segmentation"][..., 0] for name in self.cameras]  # (N, H, W) each
+        if views[0].device.type == "cpu":  # numpy's lookup: a fraction of torch's on one 64x64 frame
+            return dict(image=torch.from_numpy(self.grey_numpy[np.stack([v.numpy() for v in views], axis=1)]),
+                        state=state)
+        return dict(image=self.grey[torch.stack(views, dim=1).long()], state=state)

@@ -33,6 +33,15 @@ def test_load_policy_names_checkpoints_and_errors(tmp_path):
     assert policy.model == "visual" and policy(obs).shape == (2, 6) and policy.predict_obstacle(obs).shape == (2, 3)
 
     assert isinstance(load_policy("detour"), DetourPolicy) and load_policy("detour").model == "scalar"
+    teacher = load_policy("detour:clearance=0.35,lift=0.5,height_weight=0", env_id="Gen3ReachAvoidClutter-v1")
+    assert (teacher.clearance, teacher.lift, teacher.height_weight, teacher.trigger) == (0.35, 0.5, 0.0, 0.175)
+    assert teacher.layout.num_obstacles == 3
+    with pytest.raises(ValueError, match="'clearence=0.3' is not NAME=VALUE with NAME one of trigger, clearance"):
+        load_policy("detour:clearence=0.3")
+    with pytest.raises(ValueError, match="the value of lift must be a number, got 'high'"):
+        load_policy("detour:lift=high")
+    with pytest.raises(ValueError, match="at least one NAME=VALUE"):
+        load_policy("detour:")
     with pytest.raises(ValueError, match="unknown policy 'nave'"):
         load_policy("nave")
     with pytest.raises(FileNotFoundError, match="missing.pt"):
