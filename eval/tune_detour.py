@@ -88,10 +88,20 @@ NEAR_PATH = 0.03
 flips, and where the visual students fail most (eval/compare.py's path offset)."""
 
 
+BESIDE_PATH = (0.06, 0.2)
+"""Obstacles this far (m) from the start-target path: inside the rule's trigger band (its detour weight moves from 1
+to 0 across it), where the 0.35 m students fail scenes that their teacher solves (docs/results.md)."""
+
+
 def near_path(records) -> dict:
-    """The episodes whose obstacle lies within ``NEAR_PATH`` of the start-target path: how many, and their success."""
-    near = [r["success"] for r in records if path_offset(r["target_pos"], r["obstacle_pos"])[0] < NEAR_PATH]
-    return {"near_path_episodes": len(near), "near_path_success_rate": sum(near) / len(near) if near else None}
+    """The episodes whose obstacle lies within ``NEAR_PATH`` of the start-target path, and those ``BESIDE_PATH`` from
+    it: how many, and their success."""
+    offsets = [path_offset(r["target_pos"], r["obstacle_pos"])[0] for r in records]
+    near = [r["success"] for r, d in zip(records, offsets, strict=True) if d < NEAR_PATH]
+    beside = [r["success"] for r, d in zip(records, offsets, strict=True) if BESIDE_PATH[0] <= d < BESIDE_PATH[1]]
+    return {"near_path_episodes": len(near), "near_path_success_rate": sum(near) / len(near) if near else None,
+            "beside_path_episodes": len(beside),
+            "beside_path_success_rate": sum(beside) / len(beside) if beside else None}
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -162,7 +172,8 @@ def main(argv: list[str] | None = None) -> dict:
                   f"self {row['collision_self_rate']:.1%}, workspace {row['collision_workspace_rate']:.1%}, "
                   f"timeout {row['timeout_rate']:.1%}), length {row['episode_length']:.1f}; obstacle within "
                   f"{NEAR_PATH * 100:g} cm of the path: {row['near_path_episodes']} episodes, success "
-                  f"{row['near_path_success_rate'] or 0:.1%} "
+                  f"{row['near_path_success_rate'] or 0:.1%}; {BESIDE_PATH[0] * 100:g}-{BESIDE_PATH[1] * 100:g} cm: "
+                  f"{row['beside_path_episodes']} episodes, success {row['beside_path_success_rate'] or 0:.1%} "
                   f"({row['wall_time_s']:.0f} s)", flush=True)
     finally:
         envs.close()
