@@ -89,8 +89,9 @@ flips, and where the visual students fail most (eval/compare.py's path offset)."
 
 
 BESIDE_PATH = (0.06, 0.2)
-"""Obstacles this far (m) from the start-target path: inside the rule's trigger band (its detour weight moves from 1
-to 0 across it), where the 0.35 m students fail scenes that their teacher solves (docs/results.md)."""
+"""Obstacles this far (m) from the start-target path: up to about the rule's trigger distance (0.175 m from the centre,
+its detour weight falling from 1 to 0 over +-``band``), where the 0.35 m students fail scenes that their teacher solves
+(docs/results.md)."""
 
 
 def near_path(records) -> dict:
