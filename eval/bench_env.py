@@ -42,9 +42,12 @@ import numpy as np
 import torch
 
 import ms_visavoid  # noqa: F401
+from ms_visavoid import vector
 from ms_visavoid.evaluation import git_commit
-from ms_visavoid.vector import RASTERIZER_THREADS, VisAvoidVecEnv
+from ms_visavoid.vector import VisAvoidVecEnv
 from ms_visavoid.wrappers import VisAvoidObservation
+
+RASTERIZER_THREADS = getattr(vector, "RASTERIZER_THREADS", 1)  # an older tree (--baseline) had 1 and no constant
 
 
 OTHER_RASTERIZER_THREADS = 1 if RASTERIZER_THREADS == 0 else 0
