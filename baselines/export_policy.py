@@ -27,6 +27,7 @@ import tyro
 from baselines import dagger, td3
 from baselines.run_dir import args_to_dict
 from ms_visavoid.checkpoint import export_policy
+from ms_visavoid.task import TASK_ID
 
 
 @dataclass
@@ -112,7 +113,7 @@ def model_card(policy: dict[str, Any], out: Path, args: Args) -> str:
         settings = (f"| replay ratio, batch, learning rates | {saved['replay_ratio']}, {saved['batch_size']}, actor "
                     f"{saved['actor_lr']:g}, critic {saved['critic_lr']:g} |")
     episodes = evals[0].get("episodes", saved.get("eval_episodes")) if evals else saved.get("eval_episodes")
-    lines = [f"# {name}: {algo} {saved['model']} policy for Gen3ReachAvoid-v1", "",
+    lines = [f"# {name}: {algo} {saved['model']} policy for {saved.get('env_id', TASK_ID)}", "",
              f"Actor of `{policy['source']}` (training seed {saved['seed']}), exported by `baselines/export_policy.py`. "
              f"Load with `ms_visavoid.policies.load_policy('{out.with_suffix('.pt')}')` or pass the path to "
              "`eval/evaluate.py --policy`.", "",
