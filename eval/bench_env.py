@@ -8,15 +8,16 @@ Measures, in one run (so the ratios are comparable on a shared, noisy machine):
 - the same through ``VisAvoidVecEnv`` with 2 worker processes, the visual and the scalar model, 1, 2, 4, 8 and 12
   environments per worker (training runs 4 a worker in dagger.py, 12-13 in td3.py), and the resident memory of one
   worker;
-- the camera configurations once more with the other ``LP_NUM_THREADS`` (lavapipe's rasteriser threads: the
-  project's ``ms_visavoid.vector.RASTERIZER_THREADS`` against the alternative);
+- the one-process and the 2 x 8 camera configurations once more with the other ``LP_NUM_THREADS`` (lavapipe's
+  rasteriser threads: the workers' ``ms_visavoid.vector.RASTERIZER_THREADS`` against the alternative), and in one
+  process with lavapipe's default;
 - ManiSkill's PushCube-v1 at the same settings (pd_ee_delta_pose, 64x64 camera) as a reference;
 - where the one-process camera step's time goes, in ms (render, physics, controller, task evaluation,
   observation, resets, other), timed around ManiSkill's and the task's methods (no profiler overhead);
 - the render floor: a bare SAPIEN scene of the same primitives with one 64x64 camera, frames/s.
 Every throughput configuration is sampled ``--repeats`` times, round-robin, each sample in a fresh process: the
-figure is the median, and the range beside it says how much the machine moved during the run (the same
-configuration has measured a third apart minutes apart here). Episode resets are inside the timed loops: they are
+figure is the median, and the range beside it says how much the machine moved during the run (one configuration
+has measured 234.9 and 361.9 steps/s minutes apart here). Episode resets are inside the timed loops: they are
 part of what a training run pays. ``--parts-only`` runs only the breakdown and the floor; ``--baseline DIR`` (a
 source tree of an earlier version) also measures that version's breakdown in the same run, printed and saved
 beside this one's.
@@ -253,7 +254,7 @@ def print_parts(parts: dict[str, float], floor: float, baseline: dict[str, float
 
 
 def measure(spec: dict, steps: int) -> dict:
-    """One configuration of ``CONFIGS`` in this process: steps/s, and the resident memory of a worker (2 workers)."""
+    """One configuration of ``configs()`` in this process: steps/s, and the resident memory of a worker (2 workers)."""
     torch.set_num_threads(1)
     if spec["kind"] == "single":
         kwargs = dict(control_mode="pd_ee_delta_pose", render_backend="cpu") if spec["task"] == "PushCube-v1" else {}
@@ -332,6 +333,7 @@ def main():
     if args.steps < 50 or args.repeats < 1:
         parser.error(f"--steps must be >= 50 and --repeats >= 1, got {args.steps} and {args.repeats}")
     torch.set_num_threads(1)
+    commit = git_commit()
     os.environ.setdefault("LP_NUM_THREADS", str(RASTERIZER_THREADS))  # the breakdown's and the floor's renderer
     before = baseline_parts(args.baseline, min(args.steps, 1000)) if args.baseline else None
     parts = step_parts(min(args.steps, 1000))
@@ -379,7 +381,7 @@ def main():
         machine=dict(cpus=os.cpu_count(), processor=platform.processor() or platform.machine(),
                      python=platform.python_version(), torch=torch.__version__,
                      lp_num_threads=os.environ.get("LP_NUM_THREADS"), rasterizer_threads=RASTERIZER_THREADS),
-        git_commit=git_commit(),
+        git_commit=commit,
         command=" ".join(["python", "eval/bench_env.py", *sys.argv[1:]]),
     )
     args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -255,7 +255,9 @@ def detour_settings(text: str) -> dict[str, float]:
         try:
             settings[name] = float(value)
         except ValueError:
-            raise ValueError(f"detour:{text}: the value of {name} must be a number, got {value!r}") from None
+            settings[name] = math.nan
+        if not math.isfinite(settings[name]):
+            raise ValueError(f"detour:{text}: the value of {name} must be a finite number, got {value!r}")
     if not settings:
         raise ValueError(f"detour:{text}: give at least one NAME=VALUE (NAME one of {', '.join(DETOUR_SETTINGS)})")
     return settings

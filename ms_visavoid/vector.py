@@ -47,7 +47,8 @@ from ms_visavoid.task import INFO_KEYS, TASK_ID
 RASTERIZER_THREADS = 0
 """``LP_NUM_THREADS`` of a CPU worker: lavapipe's rasteriser threads (0: it rasterises in the calling thread). By default
 lavapipe starts one per core in every process and the workers fight over the cores; a 64x64 frame is too small to
-share out, so the hand-over to a thread only adds latency (eval/bench_env.py measures 0 against 1)."""
+share out, so the hand-over to a thread only adds latency: 2 workers x 8 camera environments ran at 565.4 steps/s
+against 421.5 with one thread each (medians, eval/bench_env.py; docs/results.md's Benchmarks)."""
 
 
 def use_gpu(sim_backend: str) -> bool:

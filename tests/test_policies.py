@@ -38,8 +38,10 @@ def test_load_policy_names_checkpoints_and_errors(tmp_path):
     assert teacher.layout.num_obstacles == 3
     with pytest.raises(ValueError, match="'clearence=0.3' is not NAME=VALUE with NAME one of trigger, clearance"):
         load_policy("detour:clearence=0.3")
-    with pytest.raises(ValueError, match="the value of lift must be a number, got 'high'"):
+    with pytest.raises(ValueError, match="the value of lift must be a finite number, got 'high'"):
         load_policy("detour:lift=high")
+    with pytest.raises(ValueError, match="the value of clearance must be a finite number, got 'nan'"):
+        load_policy("detour:clearance=nan")
     with pytest.raises(ValueError, match="at least one NAME=VALUE"):
         load_policy("detour:")
     with pytest.raises(ValueError, match="unknown policy 'nave'"):
