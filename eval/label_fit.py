@@ -29,7 +29,7 @@ def label_fit(run: Path, last: int, checkpoint: str) -> dict:
         actions = torch.cat([actor({k: v[i:i + 1024] for k, v in obs.items()} if actor.model == "visual"
                                    else obs["state"][i:i + 1024]) for i in range(0, len(labels), 1024)])
     mse = ((actions - labels) ** 2).mean(0)
-    return {"run": str(run), "states": len(labels), "mse": dict(zip(DIMS, mse.tolist())),
+    return {"run": str(run), "states": len(labels), "mse": dict(zip(DIMS, mse.tolist(), strict=True)),
             "rotation_at_bound": (labels[:, 3:].abs() > 0.99).float().mean().item()}
 
 
