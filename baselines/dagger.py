@@ -126,7 +126,7 @@ class Args:
     env_id: str = TASK_ID
     """the task: Gen3ReachAvoid-v1 or a registered variant (ms_visavoid.task.VARIANTS): Gen3ReachAvoidTwoCam-v1 (the
     visual student sees the top and the side camera), Gen3ReachAvoidClutter-v1 (its auxiliary head and the teacher read
-    the label of all three obstacles)"""
+    the label of all three obstacles), Gen3ReachAvoidClutterTwoCam-v1 (both)"""
     num_obstacles: int | None = None
     """obstacles per scene (None: the task's own)"""
     device: str = "auto"

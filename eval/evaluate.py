@@ -78,7 +78,7 @@ class Args:
     """worker processes stepping the environments; default 0 when recording, else 2"""
     env_id: str = TASK_ID
     """the task: Gen3ReachAvoid-v1 (the dissertation's) or a registered variant (Gen3ReachAvoidClutter-v1,
-    Gen3ReachAvoidTwoCam-v1)"""
+    Gen3ReachAvoidTwoCam-v1, Gen3ReachAvoidClutterTwoCam-v1)"""
     model: Literal["auto", "visual", "scalar"] = "auto"
     """observation for random / naive (their actions do not depend on it): auto = visual when recording
     (the camera image), else scalar (no rendering, faster); a checkpoint always uses its own model"""

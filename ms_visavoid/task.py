@@ -48,6 +48,7 @@ from ms_visavoid.wrappers import STATE_DIM
 TASK_ID = "Gen3ReachAvoid-v1"
 CLUTTER_TASK_ID = "Gen3ReachAvoidClutter-v1"
 TWO_CAMERA_TASK_ID = "Gen3ReachAvoidTwoCam-v1"
+CLUTTER_TWO_CAMERA_TASK_ID = "Gen3ReachAvoidClutterTwoCam-v1"
 CAMERAS = {"top": "policy_camera", "side": "side_camera"}
 """``camera_views`` entry -> ManiSkill sensor name (``obs["sensor_data"][name]``)."""
 PARKED_Z = -10.0
@@ -228,6 +229,7 @@ class Gen3ReachAvoidEnv(BaseEnv):
     | ``Gen3ReachAvoidClutter-v1`` | ``num_obstacles=3``, ``obstacle_shapes=("sphere", "box", "capsule")``, |
     | | ``obstacle_size_range=(0.05, 0.1)`` |
     | ``Gen3ReachAvoidTwoCam-v1`` | ``camera_views=("top", "side")`` |
+    | ``Gen3ReachAvoidClutterTwoCam-v1`` | the clutter variant's arguments and ``camera_views=("top", "side")`` |
 
     *Shapes, sizes and how they are drawn.* Every obstacle is axis-aligned: a box does not turn, a
     capsule stands upright (its axis along z). Its size is ``half_extents``, the half sizes of its
@@ -1003,6 +1005,7 @@ VARIANTS = {
 }
 """Registered task id -> its arguments beyond ``Gen3ReachAvoid-v1``'s defaults (ManiSkill's ``register_env`` keyword
 arguments: ``gym.make(id, ...)`` takes the same arguments, and these as its defaults)."""
+VARIANTS[CLUTTER_TWO_CAMERA_TASK_ID] = dict(VARIANTS[CLUTTER_TASK_ID], **VARIANTS[TWO_CAMERA_TASK_ID])
 for _env_id, _defaults in VARIANTS.items():
     if _env_id != TASK_ID:
         register_env(_env_id, max_episode_steps=250, **_defaults)(Gen3ReachAvoidEnv)
