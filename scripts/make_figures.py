@@ -10,7 +10,7 @@ import numpy as np
 from PIL import Image
 
 import ms_visavoid  # noqa: F401
-from ms_visavoid.task import CAMERAS, CLUTTER_TASK_ID, TWO_CAMERA_TASK_ID
+from ms_visavoid.task import CAMERAS, CLUTTER_TASK_ID, CLUTTER_TWO_CAMERA_TASK_ID, TWO_CAMERA_TASK_ID
 from ms_visavoid.wrappers import VisAvoidObservation
 
 OUT = Path(__file__).resolve().parents[1] / "docs"
@@ -30,7 +30,8 @@ def main(seed: int = 1):
     Image.fromarray(side).save(OUT / "policy_camera.png")
     print(f"wrote {OUT / 'scene.png'} and {OUT / 'policy_camera.png'} (seed {seed}; target {info['target_pos'][0].tolist()})")
     env.close()
-    for env_id, name in ((CLUTTER_TASK_ID, "clutter"), (TWO_CAMERA_TASK_ID, "twocam")):
+    for env_id, name in ((CLUTTER_TASK_ID, "clutter"), (TWO_CAMERA_TASK_ID, "twocam"),
+                         (CLUTTER_TWO_CAMERA_TASK_ID, "clutter_twocam")):
         variant(env_id, OUT / f"variant_{name}.png", seed)
 
 

@@ -57,7 +57,7 @@ def test_every_shipped_policy_loads_with_the_dissertation_actor():
     from ms_visavoid.networks import count_parameters
 
     expected = {("visual", 1, 3): 315_961, ("visual", 2, 3): 316_217, ("visual", 1, 27): 319_057,
-                ("scalar", None, 3): 74_246}
+                ("visual", 2, 27): 319_313, ("scalar", None, 3): 74_246}
     for path in sorted((REPO / "baselines" / "policies").glob("*.pt")):
         policy = load_policy(path)
         views = policy.actor.image_shape[0] if policy.model == "visual" else None

@@ -10,8 +10,8 @@ import torch
 import ms_visavoid  # noqa: F401
 from ms_visavoid.collision import OBSTACLE_SHAPES, point_obstacle_distance, point_segment_distance, segment_obstacle_distance
 from ms_visavoid.policies import NaivePolicy
-from ms_visavoid.task import (CAMERAS, CLUTTER_TASK_ID, START_TCP, TASK_ID, TWO_CAMERA_TASK_ID, VARIANTS,
-                              Gen3ReachAvoidEnv, LabelLayout)
+from ms_visavoid.task import (CAMERAS, CLUTTER_TASK_ID, CLUTTER_TWO_CAMERA_TASK_ID, START_TCP, TASK_ID,
+                              TWO_CAMERA_TASK_ID, VARIANTS, Gen3ReachAvoidEnv, LabelLayout)
 from ms_visavoid.wrappers import GREY, VisAvoidObservation
 from tests.test_collision import surface_points
 
@@ -47,6 +47,7 @@ def test_variants_are_registered_beside_the_original():
     assert VARIANTS[CLUTTER_TASK_ID]["num_obstacles"] == 3
     assert set(VARIANTS[CLUTTER_TASK_ID]["obstacle_shapes"]) == set(OBSTACLE_SHAPES)
     assert VARIANTS[TWO_CAMERA_TASK_ID] == dict(camera_views=("top", "side"))
+    assert VARIANTS[CLUTTER_TWO_CAMERA_TASK_ID] == {**VARIANTS[CLUTTER_TASK_ID], "camera_views": ("top", "side")}
 
 
 @pytest.mark.parametrize("kwargs,match", [(dict(obstacle_shapes=("sphere", "cone")), "obstacle_shapes"),
@@ -59,10 +60,11 @@ def test_bad_shape_size_or_camera_arguments_fail_clearly(kwargs, match):
         gym.make(TASK_ID, obs_mode="state", **kwargs)
 
 
-@pytest.mark.parametrize("env_id,obs_mode", [(i, m) for i in (CLUTTER_TASK_ID, TWO_CAMERA_TASK_ID)
+@pytest.mark.parametrize("env_id,obs_mode", [(i, m) for i in (CLUTTER_TASK_ID, TWO_CAMERA_TASK_ID, CLUTTER_TWO_CAMERA_TASK_ID)
                                              for m in ("state", "state_dict", "segmentation")])
 def test_each_variant_in_every_observation_mode(env_id, obs_mode, clutter_cameras):
-    k, label, views = (K, D, 1) if env_id == CLUTTER_TASK_ID else (1, 3, 2)
+    obstacles_label_views = {CLUTTER_TASK_ID: (K, D, 1), TWO_CAMERA_TASK_ID: (1, 3, 2), CLUTTER_TWO_CAMERA_TASK_ID: (K, D, 2)}
+    k, label, views = obstacles_label_views[env_id]
     env = gym.make(env_id, obs_mode=obs_mode)
     try:
         wrapped = {"state_dict": "scalar", "segmentation": "visual"}.get(obs_mode)
