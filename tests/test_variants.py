@@ -345,3 +345,17 @@ def test_workers_carry_a_variant_as_in_process():
     assert space_a == space_b and space_a.shape == (D + 23,)
     for x, y in zip(a, b, strict=True):
         torch.testing.assert_close(x, y)
+
+
+def test_the_two_camera_clutter_variant_plays_the_clutter_scenes(clutter):
+    """Its cameras draw nothing from the scene's random numbers: a seed gives the clutter variant's scene, so the
+    privileged baselines (random, naive, detour, expert) of one are the other's."""
+    both = gym.make(CLUTTER_TWO_CAMERA_TASK_ID, obs_mode="state_dict")
+    try:
+        for seed in (0, 7, 1_000_000_000):
+            _, ours = both.reset(seed=seed, options=dict(reconfigure=True))
+            _, theirs = clutter.reset(seed=seed, options=dict(reconfigure=True))
+            for key in ("obstacle_label", "obstacle_half_extents", "target_pos"):
+                torch.testing.assert_close(ours[key], theirs[key], rtol=0, atol=0)
+    finally:
+        both.close()
