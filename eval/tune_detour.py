@@ -94,7 +94,7 @@ its detour weight falling from 1 to 0 over +-``band``), where the 0.35 m student
 (docs/results.md)."""
 
 
-def near_path(records) -> dict:
+def by_path_offset(records) -> dict:
     """The episodes whose obstacle lies within ``NEAR_PATH`` of the start-target path, and those ``BESIDE_PATH`` from
     it: how many, and their success."""
     offsets = [path_offset(r["target_pos"], r["obstacle_pos"])[0] for r in records]
@@ -159,7 +159,7 @@ def main(argv: list[str] | None = None) -> dict:
                    "obstacle_seen": ("exact" if seen is None else "perturbed" if isinstance(seen, tuple) else seen),
                    **{k: r[k] for k in ("success_rate", "collision_obstacle_rate", "collision_self_rate",
                                         "collision_workspace_rate", "timeout_rate", "episode_length")},
-                   **near_path(r["records"]),
+                   **by_path_offset(r["records"]),
                    "wall_time_s": time.time() - t}
             rows.append(row)
             spread = "/".join(f"{v * 100:g}" for v in args.noise) if args.noise else ""

@@ -347,10 +347,11 @@ def test_workers_carry_a_variant_as_in_process():
         torch.testing.assert_close(x, y)
 
 
-def test_the_two_camera_clutter_variant_plays_the_clutter_scenes(clutter):
+def test_the_two_camera_clutter_variant_plays_the_clutter_scenes(clutter, clutter_cameras):
     """Its cameras draw nothing from the scene's random numbers: a seed gives the clutter variant's scene, so the
-    privileged baselines (random, naive, detour, expert) of one are the other's."""
-    both = gym.make(CLUTTER_TWO_CAMERA_TASK_ID, obs_mode="state_dict")
+    privileged baselines (random, naive, detour, expert) of one are the other's, and the students of both play the same
+    episodes. (``clutter_cameras`` keeps the renderer started.)"""
+    both = gym.make(CLUTTER_TWO_CAMERA_TASK_ID, obs_mode="segmentation")
     try:
         for seed in (0, 7, 1_000_000_000):
             _, ours = both.reset(seed=seed, options=dict(reconfigure=True))
