@@ -27,7 +27,8 @@ The rounds:
 - After each round: ``updates`` Adam steps on batches of ``batch_size`` drawn uniformly from everything gathered;
   loss = MSE(actor(obs), expert action) + ``aux_weight`` * MSE(Fc2(Fc1(image)), obstacle label) (visual model:
   the auxiliary head of the dissertation, trained on the true position as in TD3's feature augmentation); the
-  learning rate is ``lr``, or with ``lr_final`` falls on a cosine from ``lr`` to it over the run's steps.
+  learning rate is ``lr``, or with ``lr_final`` falls on a cosine from ``lr`` to it over the run's steps. With
+  ``detour_focus`` the action MSE weighs the states where the detour teacher goes around more (``focus_weights``).
 - Then an in-training evaluation on ``eval_episodes`` fixed episodes (seeds far from eval/evaluate.py's);
   best.pt keeps the best mean return, latest.pt and replay.npz (the dataset) are written after every round.
 
@@ -107,6 +108,10 @@ class Args:
     (every round's --updates, as many rounds as --total-timesteps makes)"""
     aux_weight: float = 10.0
     """weight of the auxiliary obstacle-position MSE beside the action MSE (visual model)"""
+    detour_focus: float = 0.0
+    """teacher detour: the action MSE weighs each state 1 + detour_focus * the teacher's detour weight there (0: going
+    straight, 1: to its detour point; DetourPolicy.detour_weight), the weights scaled to mean 1 in each batch (0: every
+    state alike): more of the fit where the student has to go around"""
     num_envs: int = 8
     """parallel training environments"""
     num_workers: int = 2
@@ -151,6 +156,9 @@ def resolve_args(args: Args) -> Args:
                              f"({args.num_envs}): rounds end on whole steps of every environment")
     if not 0.0 <= args.beta <= 1.0 or args.noise < 0 or args.track_tolerance < 0 or args.aux_weight < 0:
         raise ValueError(f"need 0 <= beta <= 1 and noise, track_tolerance, aux_weight >= 0: {args}")
+    if args.detour_focus < 0 or (args.detour_focus > 0 and args.teacher != "detour"):
+        raise ValueError(f"--detour-focus must be >= 0 and needs --teacher detour (it weighs states by that rule's "
+                         f"detour weight), got {args.detour_focus} with --teacher {args.teacher}")
     if args.lr <= 0 or (args.lr_final is not None and not 0 < args.lr_final <= args.lr):
         raise ValueError(f"need --lr > 0 and 0 < --lr-final <= --lr, got {args.lr} and {args.lr_final}")
     if args.num_obstacles is not None and args.num_obstacles < 1:
@@ -205,11 +213,16 @@ class DAgger:
         progress = min(self.num_updates / self.total_updates, 1.0)
         return self.lr_final + 0.5 * (self.lr - self.lr_final) * (1.0 + math.cos(math.pi * progress))
 
-    def update(self, obs: Obs, expert_action: torch.Tensor, obstacle_label: torch.Tensor) -> dict[str, float]:
+    def update(self, obs: Obs, expert_action: torch.Tensor, obstacle_label: torch.Tensor,
+               weight: torch.Tensor | None = None) -> dict[str, float]:
+        """One Adam step; ``weight`` (N, 1), if given, weighs each state's action error (mean 1 keeps the scale)."""
         for group in self.optimizer.param_groups:
             group["lr"] = self.learning_rate()
         action, obstacle = self.actor.act_and_predict(obs)
-        action_loss = F.mse_loss(action, expert_action)
+        if weight is None:
+            action_loss = F.mse_loss(action, expert_action)
+        else:
+            action_loss = (weight.to(action) * (action - expert_action).square()).mean()
         loss, out = action_loss, {"action_loss": action_loss.item()}
         if self.model == "visual":
             obstacle_loss = F.mse_loss(obstacle, obstacle_label)
@@ -243,6 +256,12 @@ def make_teacher(args: Args):
         return DetourPolicy(trigger=args.detour_trigger, clearance=args.detour_clearance, lift=args.detour_lift,
                             height_weight=args.detour_height_weight, layout=label_layout(args))
     return ExpertPolicy(track_tolerance=args.track_tolerance, layout=label_layout(args))
+
+
+def focus_weights(teacher: DetourPolicy, obs: Obs, obstacle_label: torch.Tensor, focus: float) -> torch.Tensor:
+    """(N, 1): 1 + ``focus`` * the teacher's detour weight in each state, scaled to mean 1 (--detour-focus)."""
+    weight = 1.0 + focus * teacher.detour_weight(expert_input(obs, obstacle_label).cpu())
+    return weight / weight.mean()
 
 
 def label_reset_scenes(envs, teacher, dataset: LabelledStates, scenes: int, seed: int) -> None:
@@ -314,7 +333,9 @@ def train_loop(args: Args, student: DAgger, dataset: LabelledStates, rng: np.ran
         torch.set_num_threads(args.torch_threads)
         learn_start = time.time()
         for _ in range(args.updates):
-            stats.add(student.update(*dataset.sample(args.batch_size, rng, student.device)))
+            obs_batch, action_batch, label_batch = dataset.sample(args.batch_size, rng, student.device)
+            weight = focus_weights(teacher, obs_batch, label_batch, args.detour_focus) if args.detour_focus else None
+            stats.add(student.update(obs_batch, action_batch, label_batch, weight))
         learn_time = time.time() - learn_start
         state.wall_time = wall0 + time.time() - start
         log_line(log_path, {"kind": "train", "step": state.global_step, "wall_time": state.wall_time, "round": r,

@@ -143,6 +143,16 @@ class DetourPolicy:
         self.layout = LabelLayout.of(layout) if isinstance(layout, str) else layout
 
     def __call__(self, obs) -> torch.Tensor:
+        goal, _, agent_pos, agent_quat = self._goal(obs)
+        return _step_towards(goal, agent_pos, agent_quat, align=True, rot_gain=self.rot_gain)
+
+    def detour_weight(self, obs) -> torch.Tensor:
+        """(N, 1) in [0, 1]: how far the rule's goal has moved from the target to its detour point in each state (0:
+        straight to the target, 1: to the detour point; between the two within ``band`` of ``trigger``)."""
+        return self._goal(obs)[1].float()
+
+    def _goal(self, obs) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The goal (N, 3), its detour weight (N, 1), the agent's position and quaternion."""
         obs = torch.as_tensor(obs["state"] if isinstance(obs, dict) else obs, dtype=torch.float64)
         layout = LabelLayout.resolve(obs.shape[-1], self.layout, "DetourPolicy")
         d = layout.dim
@@ -179,8 +189,7 @@ class DetourPolicy:
         else:
             grow = obstacle_extent(obstacles.shape[:, 0], obstacles.half[:, 0], side)[:, None] - SPHERE_RADIUS  # sphere: 0
             detour = centre_j + (self.clearance + grow) * side
-        goal = weight * detour + (1 - weight) * target
-        return _step_towards(goal, agent_pos, agent_quat, align=True, rot_gain=self.rot_gain)
+        return weight * detour + (1 - weight) * target, weight, agent_pos, agent_quat
 
     def _free_detour(self, side, along, obstacles, j) -> torch.Tensor:
         """(N, 3): the detour point around obstacle ``j`` (N, 1) in the first of ``TURNS`` (side turned about the

@@ -178,3 +178,33 @@ def test_the_detour_teachers_margins_come_from_the_arguments():
     obs[0, 9:13] = torch.tensor([0.0, 1.0, 0.0, 0.0])
     default = dagger.make_teacher(dagger.resolve_args(dagger.Args()))
     assert default(obs)[0, 2].abs() < 1e-6 and teacher(obs)[0, 2] > 0.2  # straight on; up over the obstacle
+
+
+def test_detour_focus_weighs_the_states_where_the_teacher_goes_around():
+    agent, target = [0.0, -0.3, 0.6], [0.0, 0.3, 0.6]
+    centres = torch.tensor([[0.5, 0.0, 0.6], [0.15, 0.0, 0.6], [0.0, 0.0, 0.6]])  # far, in the band, on the line
+    state = torch.zeros(3, 23)
+    state[:, 0:3], state[:, 3:6], state[:, 6] = torch.tensor(target), torch.tensor(agent), 1.0
+    obs = {"image": torch.zeros(3, 1, 64, 64, dtype=torch.uint8), "state": state}
+    teacher = dagger.make_teacher(dagger.resolve_args(dagger.Args(detour_focus=3.0)))
+    detour = teacher.detour_weight(dagger.expert_input(obs, centres))[:, 0]
+    assert detour[0] == 0.0 and 0.0 < detour[1] < 1.0 and detour[2] == 1.0
+    weight = dagger.focus_weights(teacher, obs, centres, 3.0)
+    assert weight.shape == (3, 1) and weight.mean().item() == pytest.approx(1.0)
+    assert weight[0] < weight[1] < weight[2] and (weight[2] / weight[0]).item() == pytest.approx(4.0)
+    assert torch.allclose(dagger.focus_weights(teacher, obs, centres, 0.0), torch.ones(3, 1))
+    # weights of 1 give the plain MSE; a weight that zeroes a state removes its error from the loss
+    obs_space, act_space = spaces("visual")
+    student = dagger.DAgger(obs_space, act_space)
+    with torch.no_grad():
+        action = student.actor(obs)
+    expert = action.clone()
+    expert[0] += 0.5
+    plain = dagger.DAgger(obs_space, act_space)
+    plain.actor.load_state_dict(student.actor.state_dict())
+    assert plain.update(obs, expert, centres)["action_loss"] == pytest.approx(
+        student.update(obs, expert, centres, torch.ones(3, 1))["action_loss"])
+    zeroed = student.update(obs, expert, centres, torch.tensor([[0.0], [1.5], [1.5]]))["action_loss"]
+    assert zeroed < 0.01 * plain.update(obs, expert, centres)["action_loss"]
+    with pytest.raises(ValueError, match="--detour-focus must be >= 0 and needs --teacher detour"):
+        dagger.resolve_args(dagger.Args(detour_focus=1.0, teacher="expert"))
