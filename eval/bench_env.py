@@ -4,7 +4,9 @@
                              [--baseline DIR]
 
 Measures, in one run (so the ratios are comparable on a shared, noisy machine):
-- Gen3ReachAvoid-v1 in one process, obs_mode "state" and the 64x64 "segmentation" camera;
+- Gen3ReachAvoid-v1 in one process, obs_mode "state" and the 64x64 "segmentation" camera (ManiSkill's observation
+  dict, camera matrices included, as ``gym.make`` gives it; and through ``VisAvoidObservation``, the visual model's
+  image + 23 values, as evaluate.py and a trained policy step it);
 - the same through ``VisAvoidVecEnv`` with 2 worker processes, the visual and the scalar model, 1, 2, 4, 8 and 12
   environments per worker (training runs 4 a worker in dagger.py, 12-13 in td3.py), and the resident memory of one
   worker;
@@ -261,6 +263,8 @@ def measure(spec: dict, steps: int) -> dict:
         if spec["task"] == "PushCube-v1" and spec["obs_mode"] != "state":
             kwargs["sensor_configs"] = dict(width=64, height=64)
         env = gym.make(spec["task"], obs_mode=spec["obs_mode"], **kwargs)
+        if spec.get("model"):  # the project's observation, as evaluate.py and a trained policy see it
+            env = VisAvoidObservation(env, spec["model"])
         try:
             return dict(rate=run_single(env, steps))
         finally:
@@ -298,6 +302,9 @@ def configs() -> list[dict]:
     for obs_mode in ("state", "segmentation"):
         out.append(dict(name=f"Gen3ReachAvoid-v1, 1 process, {obs_mode}", kind="single", task="Gen3ReachAvoid-v1",
                         obs_mode=obs_mode, lp_num_threads=RASTERIZER_THREADS))
+    out.append(dict(name="Gen3ReachAvoid-v1, 1 process, segmentation, the visual observation (VisAvoidObservation)",
+                    kind="single", task="Gen3ReachAvoid-v1", obs_mode="segmentation", model="visual",
+                    lp_num_threads=RASTERIZER_THREADS))
     out.append(dict(name=f"Gen3ReachAvoid-v1, 1 process, segmentation, LP_NUM_THREADS={OTHER_RASTERIZER_THREADS}",
                     kind="single", task="Gen3ReachAvoid-v1", obs_mode="segmentation",
                     lp_num_threads=OTHER_RASTERIZER_THREADS))
