@@ -46,9 +46,10 @@ from ms_visavoid.task import INFO_KEYS, TASK_ID
 
 RASTERIZER_THREADS = 0
 """``LP_NUM_THREADS`` of a CPU worker: lavapipe's rasteriser threads (0: it rasterises in the calling thread). By default
-lavapipe starts one per core in every process and the workers fight over the cores; a 64x64 frame is too small to
-share out, so the hand-over to a thread only adds latency: 2 workers x 8 camera environments ran at 565.4 steps/s
-against 421.5 with one thread each (medians, eval/bench_env.py; docs/results.md's Benchmarks)."""
+lavapipe starts one per core in every process and the workers fight over the cores. A 64x64 frame is too small to
+share out, and handing it to a thread can only add latency: 2 workers x 8 camera environments ran at 565.4 steps/s
+against 421.5 with one thread each in one run, level in another (655.5 against 672.0; medians, eval/bench_env.py;
+docs/results.md's Benchmarks)."""
 
 
 def use_gpu(sim_backend: str) -> bool:
