@@ -193,18 +193,22 @@ def test_detour_focus_weighs_the_states_where_the_teacher_goes_around():
     assert weight.shape == (3, 1) and weight.mean().item() == pytest.approx(1.0)
     assert weight[0] < weight[1] < weight[2] and (weight[2] / weight[0]).item() == pytest.approx(4.0)
     assert torch.allclose(dagger.focus_weights(teacher, obs, centres, 0.0), torch.ones(3, 1))
-    # weights of 1 give the plain MSE; a weight that zeroes a state removes its error from the loss
+    # weights of 1 give the plain MSE; a weight of 0 removes that state's error (each loss from the same actor)
+    torch.manual_seed(0)
     obs_space, act_space = spaces("visual")
     student = dagger.DAgger(obs_space, act_space)
     with torch.no_grad():
-        action = student.actor(obs)
-    expert = action.clone()
-    expert[0] += 0.5
-    plain = dagger.DAgger(obs_space, act_space)
-    plain.actor.load_state_dict(student.actor.state_dict())
-    assert plain.update(obs, expert, centres)["action_loss"] == pytest.approx(
-        student.update(obs, expert, centres, torch.ones(3, 1))["action_loss"])
-    zeroed = student.update(obs, expert, centres, torch.tensor([[0.0], [1.5], [1.5]]))["action_loss"]
-    assert zeroed < 0.01 * plain.update(obs, expert, centres)["action_loss"]
+        expert = student.actor(obs).clone()
+    expert[0] += 0.5  # only the first state's teacher action differs from the actor's
+
+    def loss(weight):
+        copy = dagger.DAgger(obs_space, act_space)
+        copy.actor.load_state_dict(student.actor.state_dict())
+        return copy.update(obs, expert, centres, weight)["action_loss"]
+
+    assert loss(None) == pytest.approx(0.25 / 3, rel=1e-4)  # 0.5^2 on one of three states, averaged
+    assert loss(torch.ones(3, 1)) == pytest.approx(loss(None), rel=1e-6)
+    assert loss(torch.tensor([[3.0], [0.0], [0.0]])) == pytest.approx(3 * loss(None), rel=1e-5)
+    assert loss(torch.tensor([[0.0], [1.5], [1.5]])) == pytest.approx(0.0, abs=1e-10)
     with pytest.raises(ValueError, match="--detour-focus must be >= 0 and needs --teacher detour"):
         dagger.resolve_args(dagger.Args(detour_focus=1.0, teacher="expert"))
