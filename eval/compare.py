@@ -11,7 +11,10 @@ start-target path (horizontal distance and height above it, where the scene has 
 by that horizontal distance and, for a policy that
 estimates the obstacle, how far off its estimate was for each outcome, and for an image policy how often the obstacle
 was hidden from its camera, per outcome; then, for each pair,
-on the episodes both played: solved by both, by the first only, by the second only. ``--json`` writes the same.
+on the episodes both played: solved by both, by the first only, by the second only, and the exact McNemar test
+of the two success rates (two-sided binomial test on the episodes solved by one only: the chance of a split at
+least that uneven if the two policies were equally good), over all shared episodes and per evaluation seed.
+``--json`` writes the same.
 """
 
 from __future__ import annotations
@@ -24,7 +27,9 @@ from typing import Annotated, Any
 
 import numpy as np
 import tyro
+from scipy.stats import binomtest
 
+from eval.evaluate import EVAL_SEED_BASE, SEED_STRIDE
 from ms_visavoid.evaluation import PERCEPTION_KEYS, SCENE_KEYS, record_outcome
 from ms_visavoid.task import START_TCP
 
@@ -94,14 +99,32 @@ def profile(records: dict[int, dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def paired(a: dict[int, dict[str, Any]], b: dict[int, dict[str, Any]]) -> dict[str, int]:
-    """Successes on the episodes both files played."""
+def mcnemar_p(first_only: int, second_only: int) -> float:
+    """Exact McNemar p-value: two-sided binomial test of the discordant episodes against an even split."""
+    n = first_only + second_only
+    return 1.0 if n == 0 else float(binomtest(first_only, n, 0.5).pvalue)
+
+
+def evaluation_seed(episode_seed: int) -> int:
+    """The eval/evaluate.py seed whose episodes include this episode seed."""
+    return (episode_seed - EVAL_SEED_BASE) // SEED_STRIDE
+
+
+def paired(a: dict[int, dict[str, Any]], b: dict[int, dict[str, Any]]) -> dict[str, Any]:
+    """Successes on the episodes both files played, with McNemar's test, over all of them and per evaluation seed."""
+
+    def counts(shared: list[int]) -> dict[str, Any]:
+        first_only = sum(a[s]["success"] and not b[s]["success"] for s in shared)
+        second_only = sum(b[s]["success"] and not a[s]["success"] for s in shared)
+        return {"shared_episodes": len(shared),
+                "both": sum(a[s]["success"] and b[s]["success"] for s in shared),
+                "first_only": first_only, "second_only": second_only,
+                "neither": sum(not a[s]["success"] and not b[s]["success"] for s in shared),
+                "mcnemar_p": mcnemar_p(first_only, second_only)}
+
     shared = sorted(a.keys() & b.keys())
-    return {"shared_episodes": len(shared),
-            "both": sum(a[s]["success"] and b[s]["success"] for s in shared),
-            "first_only": sum(a[s]["success"] and not b[s]["success"] for s in shared),
-            "second_only": sum(b[s]["success"] and not a[s]["success"] for s in shared),
-            "neither": sum(not a[s]["success"] and not b[s]["success"] for s in shared)}
+    by_seed = {ev: [s for s in shared if evaluation_seed(s) == ev] for ev in sorted({evaluation_seed(s) for s in shared})}
+    return {**counts(shared), "by_evaluation_seed": {str(ev): counts(seeds) for ev, seeds in by_seed.items()}}
 
 
 def main(args: Args) -> dict[str, Any]:
@@ -134,7 +157,12 @@ def main(args: Args) -> dict[str, Any]:
                 f"{kind} {100 * h:.0f}" for kind, h in p["mean_obstacle_hidden_by_outcome"].items()))
     for pair in out["pairs"]:
         print(f"{pair['first']} vs {pair['second']}: {pair['shared_episodes']} shared episodes, solved by both "
-              f"{pair['both']}, first only {pair['first_only']}, second only {pair['second_only']}")
+              f"{pair['both']}, first only {pair['first_only']}, second only {pair['second_only']} "
+              f"(McNemar p {pair['mcnemar_p']:.3f})")
+        if len(pair["by_evaluation_seed"]) > 1:
+            print("  by evaluation seed: " + ", ".join(
+                f"{ev}: {c['first_only']} / {c['second_only']} (p {c['mcnemar_p']:.2f})"
+                for ev, c in pair["by_evaluation_seed"].items()))
     if args.json_path is not None:
         args.json_path.write_text(json.dumps(out, indent=1) + "\n")
     return out

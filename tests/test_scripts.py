@@ -184,6 +184,20 @@ def test_compare_pairs_episodes_by_seed(tmp_path):
     assert out["profiles"][str(tmp_path / "b.json")]["outcomes"] == {"success": 3, "timeout": 1}
     pair = out["pairs"][0]
     assert (pair["shared_episodes"], pair["both"], pair["first_only"], pair["second_only"], pair["neither"]) == (3, 1, 0, 1, 1)
+    assert pair["mcnemar_p"] == 1.0  # one discordant episode: no evidence either way
+    # McNemar's exact test per evaluation seed (episode seeds 10^9 + 100,000 s + k): seed 0 splits 6 / 0, seed 1 1 / 1
+    base = 1_000_000_000
+    first = {base + k: (True, None, 40) for k in range(8)} | {base + 100_000: (False, "obstacle", 20),
+                                                             base + 100_001: (True, None, 40)}
+    second = {base + k: (k >= 6, None if k >= 6 else "obstacle", 40) for k in range(8)} | {
+        base + 100_000: (True, None, 40), base + 100_001: (False, "obstacle", 20)}
+    for name, outcomes in (("f", first), ("s", second)):
+        (tmp_path / f"{name}.json").write_text(json.dumps(result(outcomes)))
+    pair = compare.main(compare.Args(results=[tmp_path / "f.json", tmp_path / "s.json"]))["pairs"][0]
+    assert (pair["first_only"], pair["second_only"]) == (7, 1)
+    assert pair["mcnemar_p"] == pytest.approx(2 * (1 + 8) / 2 ** 8)  # P(<= 1 of 8) + P(>= 7 of 8)
+    assert {ev: (c["first_only"], c["second_only"], c["mcnemar_p"]) for ev, c in pair["by_evaluation_seed"].items()} == {
+        "0": (6, 0, pytest.approx(2 / 2 ** 6)), "1": (1, 1, 1.0)}
     assert json.loads((tmp_path / "c.json").read_text()) == out
     # with obstacle estimates: their mean error for each outcome
     estimated = result(a)
