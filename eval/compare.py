@@ -122,9 +122,9 @@ def paired(a: dict[int, dict[str, Any]], b: dict[int, dict[str, Any]]) -> dict[s
                 "neither": sum(not a[s]["success"] and not b[s]["success"] for s in shared),
                 "mcnemar_p": mcnemar_p(first_only, second_only)}
 
-    shared = sorted(a.keys() & b.keys())
-    by_seed = {ev: [s for s in shared if evaluation_seed(s) == ev] for ev in sorted({evaluation_seed(s) for s in shared})}
-    return {**counts(shared), "by_evaluation_seed": {str(ev): counts(seeds) for ev, seeds in by_seed.items()}}
+    shared = sorted(a.keys() & b.keys())  # sorted, so each evaluation seed's episodes are consecutive
+    return {**counts(shared), "by_evaluation_seed": {str(ev): counts(list(seeds))
+                                                     for ev, seeds in itertools.groupby(shared, key=evaluation_seed)}}
 
 
 def main(args: Args) -> dict[str, Any]:
