@@ -31,6 +31,9 @@ The rounds:
   ``detour_focus`` the action MSE weighs the states where the detour teacher goes around more (``focus_weights``).
 - Then an in-training evaluation on ``eval_episodes`` fixed episodes (seeds far from eval/evaluate.py's);
   best.pt keeps the best mean return, latest.pt and replay.npz (the dataset) are written after every round.
+- With ``final_updates`` > 0, after the last round: a final fit of that many Adam steps on the whole dataset, the
+  learning rate falling on a cosine from ``lr`` to ``final_lr``, evaluated and checkpointed like a round
+  (``"final_fit": true`` in its log lines).
 
 Resume: ``--resume`` continues after the last completed round with the saved arguments (a larger
 ``--total-timesteps`` may be given); the round in flight at a kill is collected again.
@@ -106,6 +109,11 @@ class Args:
     lr_final: float | None = None
     """None: a constant --lr; else the learning rate falls from --lr to this on a cosine over the run's Adam steps
     (every round's --updates, as many rounds as --total-timesteps makes)"""
+    final_updates: int = 0
+    """Adam steps of a final fit after the last round, on the whole aggregate dataset, the learning rate falling on a
+    cosine from --lr to --final-lr (0: none); evaluated like a round, so best.pt keeps it only if it scores best"""
+    final_lr: float = 1e-5
+    """the learning rate at the end of the final fit (--final-updates)"""
     aux_weight: float = 10.0
     """weight of the auxiliary obstacle-position MSE beside the action MSE (visual model)"""
     detour_focus: float = 0.0
@@ -148,6 +156,9 @@ def resolve_args(args: Args) -> Args:
                  "eval_episodes", "buffer_size"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.final_updates < 0 or not 0 < args.final_lr <= args.lr:
+        raise ValueError(f"need --final-updates >= 0 and 0 < --final-lr <= --lr, got {args.final_updates} and "
+                         f"{args.final_lr} (--lr {args.lr})")
     if args.reset_scenes < 0:
         raise ValueError(f"--reset-scenes must be >= 0, got {args.reset_scenes}")
     for name in ("expert_steps", "round_steps"):
@@ -184,6 +195,11 @@ def round_of(step: int, args: Args) -> int:
 
 
 # ------------------------------------------------------------------------------------------------ the learner
+def cosine(start: float, end: float, progress: float) -> float:
+    """From ``start`` at progress 0 to ``end`` at progress 1 (and after) on half a cosine."""
+    return end + 0.5 * (start - end) * (1.0 + math.cos(math.pi * min(progress, 1.0)))
+
+
 class DAgger:
     """The student actor, its optimiser and ``update``: one supervised step on labelled states."""
 
@@ -207,17 +223,17 @@ class DAgger:
         return action
 
     def learning_rate(self) -> float:
-        """The learning rate of the next Adam step: --lr, or on the cosine from --lr to --lr-final."""
+        """The learning rate of the next round's Adam step: --lr, or on the cosine from --lr to --lr-final."""
         if self.lr_final is None:
             return self.lr
-        progress = min(self.num_updates / self.total_updates, 1.0)
-        return self.lr_final + 0.5 * (self.lr - self.lr_final) * (1.0 + math.cos(math.pi * progress))
+        return cosine(self.lr, self.lr_final, self.num_updates / self.total_updates)
 
     def update(self, obs: Obs, expert_action: torch.Tensor, obstacle_label: torch.Tensor,
-               weight: torch.Tensor | None = None) -> dict[str, float]:
-        """One Adam step; ``weight`` (N, 1), if given, weighs each state's action error (mean 1 keeps the scale)."""
+               weight: torch.Tensor | None = None, lr: float | None = None) -> dict[str, float]:
+        """One Adam step at ``lr`` (None: ``learning_rate()``); ``weight`` (N, 1), if given, weighs each state's
+        action error (mean 1 keeps the scale)."""
         for group in self.optimizer.param_groups:
-            group["lr"] = self.learning_rate()
+            group["lr"] = self.learning_rate() if lr is None else lr
         action, obstacle = self.actor.act_and_predict(obs)
         if weight is None:
             action_loss = F.mse_loss(action, expert_action)
@@ -307,7 +323,7 @@ def make_envs(args: Args, num_envs: int, seed: int):
 # ------------------------------------------------------------------------------------------------ training loop
 def train_loop(args: Args, student: DAgger, dataset: LabelledStates, rng: np.random.Generator, state: TrainState,
                envs, eval_envs, train_seed: int) -> None:
-    run_dir, log_path = args.run_dir, args.run_dir / "log.jsonl"
+    log_path = args.run_dir / "log.jsonl"
     teacher = make_teacher(args)
     generator = torch.Generator().manual_seed(train_seed)
     start, wall0 = time.time(), state.wall_time
@@ -333,9 +349,7 @@ def train_loop(args: Args, student: DAgger, dataset: LabelledStates, rng: np.ran
         torch.set_num_threads(args.torch_threads)
         learn_start = time.time()
         for _ in range(args.updates):
-            obs_batch, action_batch, label_batch = dataset.sample(args.batch_size, rng, student.device)
-            weight = focus_weights(teacher, obs_batch, label_batch, args.detour_focus) if args.detour_focus else None
-            stats.add(student.update(obs_batch, action_batch, label_batch, weight))
+            stats.add(fit_step(args, student, teacher, dataset, rng))
         learn_time = time.time() - learn_start
         state.wall_time = wall0 + time.time() - start
         log_line(log_path, {"kind": "train", "step": state.global_step, "wall_time": state.wall_time, "round": r,
@@ -343,23 +357,60 @@ def train_loop(args: Args, student: DAgger, dataset: LabelledStates, rng: np.ran
                             "lr": student.learning_rate(),
                             "collect_time": collect_time, "learn_time": learn_time, "sps": steps / collect_time,
                             **stats.pop()})
-        torch.set_num_threads(1)
-        result = evaluate_policy(Policy(student.actor, student.device), eval_envs, args.eval_episodes,
-                                 seed=args.seed + args.eval_seed_offset)
-        state.wall_time = wall0 + time.time() - start
-        record = {"kind": "eval", "step": state.global_step, "wall_time": state.wall_time, "time": time.time(),
-                  "round": r, **result}
-        state.eval_history.append(record)
-        state.last_eval_step = state.global_step
-        log_line(log_path, record)
-        if result["episodic_reward"] > state.best_return:
-            state.best_return = result["episodic_reward"]
-            save_best(run_dir, args, student, state, rng)
-        save_latest(run_dir, args, student, state, dataset, rng)
+        result = evaluate_and_save(args, student, dataset, rng, state, eval_envs, r, start, wall0)
         error = f", obstacle error {result['obstacle_error'] * 100:.1f} cm" if student.model == "visual" else ""
         print(f"round {r} (beta {beta:.3f}): step {state.global_step:,}, dataset {dataset.size:,}, "
               f"success {result['success_rate']:.0%}{error}, return {result['episodic_reward']:.2f}; "
               f"collect {collect_time:.0f} s, learn {learn_time:.0f} s, {state.wall_time / 60:.1f} min", flush=True)
+    if args.final_updates and not (state.eval_history and state.eval_history[-1].get("final_fit")):
+        final_fit(args, student, teacher, dataset, rng, state, eval_envs, start, wall0)
+
+
+def fit_step(args: Args, student: DAgger, teacher, dataset: LabelledStates, rng: np.random.Generator,
+             lr: float | None = None) -> dict[str, float]:
+    """One Adam step on a batch drawn uniformly from the aggregate dataset (weighted with --detour-focus)."""
+    obs_batch, action_batch, label_batch = dataset.sample(args.batch_size, rng, student.device)
+    weight = focus_weights(teacher, obs_batch, label_batch, args.detour_focus) if args.detour_focus else None
+    return student.update(obs_batch, action_batch, label_batch, weight, lr=lr)
+
+
+def evaluate_and_save(args: Args, student: DAgger, dataset: LabelledStates, rng: np.random.Generator,
+                      state: TrainState, eval_envs, r: int, start: float, wall0: float, **extra) -> dict[str, Any]:
+    """The in-training evaluation after a round (or the final fit), logged; best.pt if it scores best, latest.pt."""
+    torch.set_num_threads(1)
+    result = evaluate_policy(Policy(student.actor, student.device), eval_envs, args.eval_episodes,
+                             seed=args.seed + args.eval_seed_offset)
+    state.wall_time = wall0 + time.time() - start
+    record = {"kind": "eval", "step": state.global_step, "wall_time": state.wall_time, "time": time.time(),
+              "round": r, **extra, **result}
+    state.eval_history.append(record)
+    state.last_eval_step = state.global_step
+    log_line(args.run_dir / "log.jsonl", record)
+    if result["episodic_reward"] > state.best_return:
+        state.best_return = result["episodic_reward"]
+        save_best(args.run_dir, args, student, state, rng)
+    save_latest(args.run_dir, args, student, state, dataset, rng)
+    return result
+
+
+def final_fit(args: Args, student: DAgger, teacher, dataset: LabelledStates, rng: np.random.Generator,
+              state: TrainState, eval_envs, start: float, wall0: float) -> None:
+    """--final-updates Adam steps on everything gathered, the learning rate on a cosine from --lr to --final-lr
+    (a fit to convergence of the last dataset, which the rounds' constant rate leaves short), then evaluated."""
+    torch.set_num_threads(args.torch_threads)
+    stats, learn_start, r = Means(), time.time(), round_of(state.global_step - 1, args) + 1
+    for i in range(args.final_updates):
+        stats.add(fit_step(args, student, teacher, dataset, rng, lr=cosine(args.lr, args.final_lr, i / args.final_updates)))
+    learn_time = time.time() - learn_start
+    state.wall_time = wall0 + time.time() - start
+    log_line(args.run_dir / "log.jsonl", {"kind": "train", "step": state.global_step, "wall_time": state.wall_time,
+                                          "round": r, "final_fit": True, "dataset": dataset.size,
+                                          "num_updates": student.num_updates, "lr": args.final_lr,
+                                          "learn_time": learn_time, **stats.pop()})
+    result = evaluate_and_save(args, student, dataset, rng, state, eval_envs, r, start, wall0, final_fit=True)
+    error = f", obstacle error {result['obstacle_error'] * 100:.1f} cm" if student.model == "visual" else ""
+    print(f"final fit ({args.final_updates:,} Adam steps): success {result['success_rate']:.0%}{error}, return "
+          f"{result['episodic_reward']:.2f}; learn {learn_time:.0f} s, {state.wall_time / 60:.1f} min", flush=True)
 
 
 def main(args: Args | None = None, env_fn=make_envs) -> dict[str, Any]:

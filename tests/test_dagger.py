@@ -145,6 +145,34 @@ def test_bad_arguments_are_refused_with_what_to_change():
         dagger.resolve_args(dagger.Args(env_id="PushCube-v1"))
     with pytest.raises(ValueError, match="--num-obstacles must be >= 1"):
         dagger.resolve_args(dagger.Args(num_obstacles=0))
+    with pytest.raises(ValueError, match="0 < --final-lr <= --lr"):
+        dagger.resolve_args(dagger.Args(final_updates=100, final_lr=0.01))
+    with pytest.raises(ValueError, match="--final-updates >= 0"):
+        dagger.resolve_args(dagger.Args(final_updates=-1))
+
+
+def test_the_final_fit_runs_once_after_the_last_round_and_is_evaluated_like_one(tmp_path, monkeypatch):
+    run = tmp_path / "run"
+    common = dict(model="scalar", seed=0, num_envs=2, num_workers=0, expert_steps=32, round_steps=16, updates=5,
+                  batch_size=16, eval_episodes=1, buffer_size=1000, run_dir=run, torch_threads=1, reset_scenes=0,
+                  final_updates=7, final_lr=1e-5)
+    rates = []
+    update = dagger.DAgger.update
+    monkeypatch.setattr(dagger.DAgger, "update", lambda self, *a, lr=None, **k: (rates.append(lr), update(self, *a, lr=lr, **k))[1])
+    first = dagger.main(dagger.Args(total_timesteps=48, **common))
+    assert first["num_updates"] == 2 * 5 + 7
+    # the rounds at the constant --lr, the final fit from --lr down the cosine to (one step short of) --final-lr
+    assert rates[:10] == [None] * 10 and rates[10] == pytest.approx(1e-3) and rates[-1] == pytest.approx(
+        dagger.cosine(1e-3, 1e-5, 6 / 7)) and rates[10:] == sorted(rates[10:], reverse=True)
+    log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+    assert [(r["kind"], r["round"], r.get("final_fit", False)) for r in log] == [
+        ("train", 0, False), ("eval", 0, False), ("train", 1, False), ("eval", 1, False), ("train", 2, True),
+        ("eval", 2, True)]
+    assert log[-2]["num_updates"] == 17 and log[-2]["action_loss"] > 0
+    # a finished run resumed with the same steps does not fit again; one given more steps fits again after them
+    assert dagger.main(dagger.Args(total_timesteps=48, resume=True, **common))["num_updates"] == 17
+    again = dagger.main(dagger.Args(total_timesteps=64, resume=True, **common))
+    assert again["num_updates"] == 17 + 5 + 7 and again["eval_history"][-1]["final_fit"]
 
 
 def test_a_clutter_student_learns_every_obstacles_label_and_its_teacher_reads_them_all(tmp_path):
