@@ -132,8 +132,8 @@ def model_card(policy: dict[str, Any], out: Path, args: Args) -> str:
     lines += ["", f"In-training evaluations ({episodes} fixed episodes, seeds 1.5e9 + training seed + ..., "
               "disjoint from the final evaluation; best.pt is the best mean return):", "",
               "| step | success (%) | return | length |", "|---|---|---|---|"]
-    lines += [f"| {r['step']:,} | {100 * r['success_rate']:.0f} | {r['episodic_reward']:.2f} | {r['episode_length']:.1f} |"
-              for r in evals]
+    lines += [f"| {r['step']:,}{' (final fit)' if r.get('final_fit') else ''} | {100 * r['success_rate']:.0f} | "
+              f"{r['episodic_reward']:.2f} | {r['episode_length']:.1f} |" for r in evals]
     lines.append("")
     if args.eval is not None:
         result, row = eval_row(args.eval, saved["seed"], out.with_suffix(".pt"))

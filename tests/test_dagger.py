@@ -173,6 +173,10 @@ def test_the_final_fit_runs_once_after_the_last_round_and_is_evaluated_like_one(
     assert dagger.main(dagger.Args(total_timesteps=48, resume=True, **common))["num_updates"] == 17
     again = dagger.main(dagger.Args(total_timesteps=64, resume=True, **common))
     assert again["num_updates"] == 17 + 5 + 7 and again["eval_history"][-1]["final_fit"]
+    # the model card tells the final fit's evaluation from the last round's at the same step
+    export_cli.main([str(run / "latest.pt"), str(tmp_path / "card")])
+    rows = [line for line in (tmp_path / "card.md").read_text().splitlines() if line.startswith("| 64")]
+    assert rows[0].startswith("| 64 |") and rows[1].startswith("| 64 (final fit) |") and len(rows) == 2
 
 
 def test_a_clutter_student_learns_every_obstacles_label_and_its_teacher_reads_them_all(tmp_path):
