@@ -158,7 +158,12 @@ def test_the_final_fit_runs_once_after_the_last_round_and_is_evaluated_like_one(
                   final_updates=7, final_lr=1e-5)
     rates = []
     update = dagger.DAgger.update
-    monkeypatch.setattr(dagger.DAgger, "update", lambda self, *a, lr=None, **k: (rates.append(lr), update(self, *a, lr=lr, **k))[1])
+
+    def recording_update(self, *args, lr=None, **kwargs):
+        rates.append(lr)
+        return update(self, *args, lr=lr, **kwargs)
+
+    monkeypatch.setattr(dagger.DAgger, "update", recording_update)
     first = dagger.main(dagger.Args(total_timesteps=48, **common))
     assert first["num_updates"] == 2 * 5 + 7
     # the rounds at the constant --lr, the final fit from --lr down the cosine to (one step short of) --final-lr

@@ -17,7 +17,7 @@ from ms_visavoid.vector import make_vec_env
 
 REPO = Path(__file__).resolve().parents[1]
 POLICIES = sorted((REPO / "baselines" / "policies").glob("*.pt"))
-DEFAULT_REPLAYS = ("dagger_visual_s0.pt", "scalar_s0.pt")
+DEFAULT_REPLAYS = ("dagger_visual_s1.pt", "scalar_s0.pt")
 """One model of each kind replays in the default run (the demo's visual model, a scalar one); ``-m slow`` replays
 every shipped model."""
 REPLAYED_EPISODES = 3
