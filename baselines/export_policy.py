@@ -3,8 +3,8 @@ its model card (.md).
 
     python baselines/export_policy.py runs/visual_s0/best.pt baselines/policies/visual_s0
     python eval/evaluate.py --policy 'baselines/policies/visual_s{seed}.pt' --seeds 0 1 2 --episodes 100 \
-        --json eval/results/visual.json --md eval/results/visual.md
-    python baselines/export_policy.py runs/visual_s0/best.pt baselines/policies/visual_s0 --eval eval/results/visual.json
+        --json results/visual.json --md results/visual.md
+    python baselines/export_policy.py runs/visual_s0/best.pt baselines/policies/visual_s0 --eval results/visual.json
 
 The card holds what a user needs to trust or redo the model: the training command (rebuilt from the checkpoint's
 arguments), the commit and machine of every training segment (start and each resume), steps, updates, wall time,

@@ -1,6 +1,6 @@
 """Environment throughput on this machine: steps/s with random actions, where a step's time goes, the render floor.
 
-    python eval/bench_env.py [--steps 1000] [--repeats 3] [--json eval/results/bench_env.json] [--parts-only]
+    python eval/bench_env.py [--steps 1000] [--repeats 3] [--json results/bench_env.json] [--parts-only]
                              [--baseline DIR]
 
 Measures, in one run (so the ratios are comparable on a shared, noisy machine):
@@ -331,7 +331,7 @@ def main():
     parser.add_argument("--repeats", type=int, default=3,
                         help="samples of every configuration, taken round-robin (each in a fresh process); the "
                              "median is the figure, the range says how noisy the machine was")
-    parser.add_argument("--json", type=Path, default=Path("eval/results/bench_env.json"))
+    parser.add_argument("--json", type=Path, default=Path("results/bench_env.json"))
     parser.add_argument("--parts-only", action="store_true", help="only the step's breakdown and the render floor")
     parser.add_argument("--baseline", type=Path, default=None,
                         help="a source tree of an earlier version (git archive <commit> | tar -x -C DIR): its step "

@@ -1,6 +1,6 @@
 """The expert's cost per step, planning included: the time of its calls against the environment's step.
 
-    python eval/bench_expert.py [--episodes 100] [--num-envs 10] [--json eval/results/bench_expert.json]
+    python eval/bench_expert.py [--episodes 100] [--num-envs 10] [--json results/bench_expert.json]
 
 Plays ``--episodes`` evaluation-style episodes (seeds 10^9 + 0 ..) on in-process environments (one process, so the
 two clocks do not overlap) and times every call of the policy and every batched environment step. Prints and saves
@@ -30,7 +30,7 @@ class Args:
     """a policy that reads the scalar observation"""
     episodes: int = 100
     num_envs: int = 10
-    json: Path = Path("eval/results/bench_expert.json")
+    json: Path = Path("results/bench_expert.json")
 
 
 class Timed:

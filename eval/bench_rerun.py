@@ -1,6 +1,6 @@
 """What Rerun recording costs evaluation: the naive policy on one in-process env, with and without an EpisodeRecorder.
 
-    python eval/bench_rerun.py --episodes 20 --repeats 3 --json eval/results/bench_rerun.json
+    python eval/bench_rerun.py --episodes 20 --repeats 3 --json results/bench_rerun.json
 
 Runs alternate (plain, recorded, plain, ...) after a warm-up, so drifting load on a shared machine hits both;
 the overhead is median(recorded) / median(plain) - 1, the recorded time including the recorder's start and close.
@@ -34,7 +34,7 @@ class Args:
     """the episodes are seeded seed .. seed + episodes - 1"""
     rgb_episodes: int = 0
     """if > 0, also time recording with the render camera on this many episodes"""
-    json: Path = Path("eval/results/bench_rerun.json")
+    json: Path = Path("results/bench_rerun.json")
     """where to write the figures"""
 
 

@@ -1,6 +1,6 @@
 """TD3 throughput on this machine: collection steps/s and gradient updates/s, and which one bounds training.
 
-    python eval/bench_td3.py [--json eval/results/bench_td3.json]
+    python eval/bench_td3.py [--json results/bench_td3.json]
 
 Measures in one run: (1) collection with the actor in the loop (25 environments in 2 CPU worker
 processes, as `baselines/td3.py` defaults), per model; (2) gradient updates/s of the full TD3 step
@@ -97,7 +97,7 @@ def main():
     parser.add_argument("--num-workers", type=int, default=2)
     parser.add_argument("--batch-sizes", type=int, nargs="*", default=[256, 512],
                         help="further batch sizes whose update rate is measured (beside 128)")
-    parser.add_argument("--json", type=Path, default=ROOT / "eval" / "results" / "bench_td3.json")
+    parser.add_argument("--json", type=Path, default=ROOT / "results" / "bench_td3.json")
     args = parser.parse_args()
     out = {"command": " ".join(sys.argv), "torch_threads": torch.get_num_threads(), "models": {}}
     for model in ("scalar", "visual"):

@@ -1,7 +1,7 @@
 """Compare policies episode by episode from eval/evaluate.py JSON files: where each one fails, and which episodes
 each one solves that another does not.
 
-    python eval/compare.py eval/results/visual.json eval/results/scalar.json eval/results/naive.json
+    python eval/compare.py results/visual.json results/scalar.json results/naive.json
 
 Every evaluation plays the same episodes for the same evaluation seed (episode seed 10^9 + 100,000 s + k), so two
 files that share seeds can be paired episode by episode. Prints, per file, how its episodes ended and the median

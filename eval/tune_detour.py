@@ -1,14 +1,14 @@
 """Choose the detour rule's settings on tuning scenes: success of ``DetourPolicy`` per setting, given the true
 obstacle position or a perturbed one (what a student that sees the obstacle only in an image works from).
 
-    python eval/tune_detour.py --json eval/results/tune_detour.json                      # smoothing: band x rot_gain
+    python eval/tune_detour.py --json results/tune_detour.json                      # smoothing: band x rot_gain
     python eval/tune_detour.py --bands 0.05 --rot-gains 10 --margins 0.175,0.25 0.22,0.30 0.25,0.32 \
-        --noise 0.02 0.02 0.045 --json eval/results/tune_detour_margins.json            # margins, exact and perturbed
+        --noise 0.02 0.02 0.045 --json results/tune_detour_margins.json            # margins, exact and perturbed
     python eval/tune_detour.py --bands 0.05 --rot-gains 10 --lifts 0.7 0.5 --height-weights 1 0.5 0 \
-        --perception baselines/policies/dagger_visual_s0.pt --json eval/results/tune_detour_height.json  # way around
+        --perception baselines/policies/dagger_visual_s0.pt --json results/tune_detour_height.json  # way around
     python eval/tune_detour.py --bands 0.05 --rot-gains 10 --height-weights 0 --lifts 0.5 0.7 1.0 \
         --margins 0.175,0.25 0.175,0.30 0.175,0.35 --noise 0.02 0.02 0.04 --average 16 --episodes 300 \
-        --json eval/results/tune_detour_imitable.json                                    # a mean that still succeeds
+        --json results/tune_detour_imitable.json                                    # a mean that still succeeds
 
 The scenes are seeded from ``--first-seed`` (7 * 10^8), apart from training (0 .. ~10^7), the reset scenes of
 baselines/dagger.py (5 * 10^8 ..), the final evaluation (10^9 ..) and the in-training evaluations (1.5 * 10^9 ..), so

@@ -107,11 +107,11 @@ class DetourPolicy:
     the way around does not flip between over and under with the obstacle's height relative to the path, which a
     top-down camera sees worst (a visual student's estimate is off 3-4 cm in height, 1-1.5 cm along x / y). On the
     tuning scenes, fed with a visual student's estimate (the continuous-rule ``dagger_visual_s0`` at commit ac53644),
-    ``height_weight=0, lift=0.5`` solves 98.0% where the default solves 85.0% (``eval/results/tune_detour_height.json``).
+    ``height_weight=0, lift=0.5`` solves 98.0% where the default solves 85.0% (``results/tune_detour_height.json``).
     Where the obstacle sits on the path its side flips, and a student that sees it 1-2 cm off regresses the mean of
     both sides, the lift alone; ``clearance=0.35`` puts that mean high enough over the obstacle: the rule's mean action
     over 2/2/4 cm of obstacle error solves 99.0% of the tuning scenes against 93.7% at 0.25
-    (``eval/results/tune_detour_imitable.json``; with ``height_weight=0, lift=0.5``, the visual DAgger recipe's teacher).
+    (``results/tune_detour_imitable.json``; with ``height_weight=0, lift=0.5``, the visual DAgger recipe's teacher).
 
     Other obstacles (a variant's label, ``LabelLayout``): d is the segment's distance to the obstacle's surface plus
     the dissertation's radius (``SPHERE_RADIUS``; the task's d_obstacle convention: the sphere's d at the same

@@ -5,7 +5,7 @@
 #   bash scripts/ship_policies.sh MODEL RUN_PREFIX SEED [SEED ...] [-- EXPORT_ARGS ...]
 #   bash scripts/ship_policies.sh scalar runs/scalar_fast_s 0 1 2      # runs/scalar_fast_s0/best.pt, ...
 #
-# Writes baselines/policies/{MODEL}_s{SEED}.pt and .md, eval/results/{MODEL}.json and .md. Arguments after -- go
+# Writes baselines/policies/{MODEL}_s{SEED}.pt and .md, results/{MODEL}.json and .md. Arguments after -- go
 # to every baselines/export_policy.py call (e.g. --commit for runs that predate td3.py recording it, --note).
 # EPISODES (default 100) sets the episodes per seed.
 set -euo pipefail
@@ -21,8 +21,8 @@ for seed in "${seeds[@]}"; do
   $py baselines/export_policy.py "${prefix}${seed}/best.pt" "baselines/policies/${model}_s${seed}" "${extra[@]}"
 done
 $py eval/evaluate.py --policy "baselines/policies/${model}_s{seed}.pt" --episodes "${EPISODES:-100}" \
-  --seeds "${seeds[@]}" --json "eval/results/${model}.json" --md "eval/results/${model}.md"
+  --seeds "${seeds[@]}" --json "results/${model}.json" --md "results/${model}.md"
 for seed in "${seeds[@]}"; do
   $py baselines/export_policy.py "${prefix}${seed}/best.pt" "baselines/policies/${model}_s${seed}" \
-    --eval "eval/results/${model}.json" "${extra[@]}"
+    --eval "results/${model}.json" "${extra[@]}"
 done

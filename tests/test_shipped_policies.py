@@ -1,5 +1,5 @@
 """The trained policies in baselines/policies/ are what the README says: small, documented, and they replay the
-first episodes of their recorded evaluation (eval/results/*.json, eval/results/variants/*.json for a variant's model)
+first episodes of their recorded evaluation (results/*.json, results/variants/*.json for a variant's model)
 on this machine. One model of each kind replays by default; ``pytest -m slow`` replays all of them."""
 
 from __future__ import annotations
@@ -21,8 +21,8 @@ DEFAULT_REPLAYS = ("dagger_visual_s1.pt", "scalar_s0.pt")
 """One model of each kind replays in the default run (the demo's visual model, a scalar one); ``-m slow`` replays
 every shipped model."""
 REPLAYED_EPISODES = 3
-EVALUATIONS = [*sorted((REPO / "eval" / "results").glob("*.json")),
-               *sorted((REPO / "eval" / "results" / "variants").glob("*.json"))]
+EVALUATIONS = [*sorted((REPO / "results").glob("*.json")),
+               *sorted((REPO / "results" / "variants").glob("*.json"))]
 """Where a shipped model's evaluation is (superseded/ holds evaluations of models no longer shipped)."""
 
 
@@ -43,8 +43,8 @@ def test_shipped_policy_is_small_documented_and_replays_its_evaluation(path):
     rows = [(result, r) for result in map(json.loads, map(Path.read_text, EVALUATIONS))
             for r in result.get("per_seed", []) if Path(r.get("policy", "")).name == path.name
             and not r["policy"].startswith("expert:")]  # the modular baseline's perception is not the model's own row
-    assert len(rows) == 1, (f"{path.name} should have exactly one evaluation in eval/results/*.json or "
-                             "eval/results/variants/*.json")
+    assert len(rows) == 1, (f"{path.name} should have exactly one evaluation in results/*.json or "
+                             "results/variants/*.json")
     result, row = rows[0]
     assert f"| {row['episodes']} | {100 * row['success_rate']:.1f} |" in card  # the card quotes that evaluation
 
