@@ -2,7 +2,7 @@
 
 Read top to bottom: arguments, the learner (one supervised step), collecting a round, the training loop.
 
-The student is the dissertation's actor (``ms_visavoid.networks.Actor``; visual: 315,961 parameters, the 64x64
+The student is the dissertation's actor (``ms_visavoid.policies.networks.Actor``; visual: 315,961 parameters, the 64x64
 segmentation image and the 23 values; scalar: 74,246 on the 26 values), the same class and checkpoint format as
 ``baselines/td3.py``, so it loads, evaluates and ships like every policy. At test time it sees only its observation.
 While training, every state it visits is labelled by a teacher that reads the true obstacle position
@@ -12,7 +12,7 @@ and shape): DAgger (Ross, Gordon and Bagnell, AISTATS 2011). Two teachers (``--t
 - ``detour`` (default): ``ms_visavoid.policies.DetourPolicy``, a closed-loop rule whose action is a continuous
   function of the observed state alone (one detour waypoint beside the obstacle), so equal states get equal labels
   and near states near ones (the switching version's bang-bang labels left its students under it: docs/results.md).
-- ``expert``: ``ms_visavoid.expert.ExpertPolicy``, the whole-arm planner, in tracking mode (``track_tolerance``): an
+- ``expert``: ``ms_visavoid.policies.expert.ExpertPolicy``, the whole-arm planner, in tracking mode (``track_tolerance``): an
   agent that left the plan cached for its episode by at most that much is steered back onto it, a larger departure is
   replanned. Its labels depend on that plan, not only on the state.
 
@@ -59,13 +59,22 @@ import torch
 import torch.nn.functional as F
 
 from baselines.replay import LabelledStates
-from baselines.run_dir import (Means, TrainState, begin_run, log_line, parse_resumable, read_log, save_best,
-                               save_latest, start_state)
+from baselines.run_dir import (
+    Means,
+    TrainState,
+    begin_run,
+    log_line,
+    parse_resumable,
+    read_log,
+    save_best,
+    save_latest,
+    start_state,
+)
 from baselines.td3 import evaluate_policy
-from ms_visavoid.expert import ExpertPolicy
-from ms_visavoid.networks import Actor, Obs, count_parameters, net_kwargs, obs_to
 from ms_visavoid.policies import DetourPolicy, Policy
-from ms_visavoid.task import TASK_ID, LabelLayout
+from ms_visavoid.policies.expert import ExpertPolicy
+from ms_visavoid.policies.networks import Actor, Obs, count_parameters, net_kwargs, obs_to
+from ms_visavoid.spec import TASK_ID, LabelLayout
 
 
 @dataclass
@@ -137,7 +146,7 @@ class Args:
     buffer_size: int = 200_000
     """capacity of the aggregate dataset in states (the oldest are dropped beyond it)"""
     env_id: str = TASK_ID
-    """the task: Gen3ReachAvoid-v1 or a registered variant (ms_visavoid.task.VARIANTS): Gen3ReachAvoidTwoCam-v1 (the
+    """the task: Gen3ReachAvoid-v1 or a registered variant (ms_visavoid.spec.VARIANTS): Gen3ReachAvoidTwoCam-v1 (the
     visual student sees the top and the side camera), Gen3ReachAvoidClutter-v1 (its auxiliary head and the teacher read
     the label of all three obstacles), Gen3ReachAvoidClutterTwoCam-v1 (both)"""
     num_obstacles: int | None = None

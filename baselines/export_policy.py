@@ -26,8 +26,8 @@ import tyro
 
 from baselines import dagger, td3
 from baselines.run_dir import args_to_dict
-from ms_visavoid.checkpoint import export_policy
-from ms_visavoid.task import TASK_ID
+from ms_visavoid.policies.checkpoint import export_policy
+from ms_visavoid.spec import TASK_ID
 
 
 @dataclass

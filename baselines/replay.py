@@ -19,7 +19,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from ms_visavoid.networks import OBSTACLE_DIM, Obs
+from ms_visavoid.policies.networks import OBSTACLE_DIM, Obs
 
 
 class Batch(NamedTuple):

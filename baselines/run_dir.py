@@ -27,8 +27,8 @@ import numpy as np
 import torch
 import tyro
 
-from ms_visavoid.checkpoint import CHECKPOINT_FORMAT, atomic_save, load_checkpoint
-from ms_visavoid.evaluation import git_commit
+from ms_visavoid.policies.checkpoint import CHECKPOINT_FORMAT, atomic_save, load_checkpoint
+from ms_visavoid.tools.evaluation import git_commit
 
 
 @dataclass

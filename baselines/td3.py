@@ -1,7 +1,7 @@
 """TD3 with feature augmentation for Gen3ReachAvoid-v1: the dissertation's agent (CleanRL style).
 
 Read top to bottom: arguments, the TD3 update, collecting a step, the training loop. The networks are
-``ms_visavoid.networks`` (sized from the environments' spaces), the replay buffer and n-step returns
+``ms_visavoid.policies.networks`` (sized from the environments' spaces), the replay buffer and n-step returns
 ``baselines.replay``, checkpoints / resume / provenance / log ``baselines.run_dir``.
 
 - TD3 (Fujimoto et al., 2018): twin critics and the clipped double-Q target r + gamma (1 - done) min(Q1', Q2');
@@ -19,7 +19,7 @@ Deliberate differences from the original code (fpadula/visualcollisionarm):
 
 - time limits bootstrap (``--bootstrap-on-truncation``, on by default); the original marks them terminal;
 - Adam 1e-4 for actor and critic (the dissertation's table); the original code's configs used 3e-4;
-- evaluation scores a fixed set of episodes (``ms_visavoid.evaluation.evaluate``), not the first ones to finish.
+- evaluation scores a fixed set of episodes (``ms_visavoid.tools.evaluation.evaluate``), not the first ones to finish.
 
 Resume: ``--resume`` loads latest.pt and replay.npz and continues with the saved hyper-parameters, except those
 given again on the command line (e.g. a larger ``--total-timesteps``). The environments are reset, so the episodes
@@ -49,11 +49,20 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from baselines.replay import Batch, NStepReturns, ReplayBuffer, replace_rows, replay_memory_bytes
-from baselines.run_dir import (Means, TrainState, begin_run, log_line, parse_resumable, read_log, save_best,
-                               save_latest, start_state)
-from ms_visavoid.evaluation import PERCEPTION_KEYS, evaluate
-from ms_visavoid.networks import Actor, Critic, Obs, count_parameters, net_kwargs, obs_to
+from baselines.run_dir import (
+    Means,
+    TrainState,
+    begin_run,
+    log_line,
+    parse_resumable,
+    read_log,
+    save_best,
+    save_latest,
+    start_state,
+)
 from ms_visavoid.policies import Policy
+from ms_visavoid.policies.networks import Actor, Critic, Obs, count_parameters, net_kwargs, obs_to
+from ms_visavoid.tools.evaluation import PERCEPTION_KEYS, evaluate
 
 MODELS = ("visual", "scalar")
 
@@ -263,7 +272,7 @@ class TD3:
 
 
 def evaluate_policy(policy_fn: Callable[[Obs], torch.Tensor], envs: Any, episodes: int, seed: int | None = None) -> dict:
-    """``ms_visavoid.evaluation.evaluate`` (the project's one evaluation path: exactly ``episodes`` fixed episodes,
+    """``ms_visavoid.tools.evaluation.evaluate`` (the project's one evaluation path: exactly ``episodes`` fixed episodes,
     seeded ``seed .. seed + episodes - 1``) without the per-episode records: what goes into log.jsonl."""
     result = evaluate(policy_fn, envs, episodes, seed=seed)
     keys = ("success_rate", "episodic_reward", "episodic_reward_std", "episode_length", "fail_rate", "timeout_rate",

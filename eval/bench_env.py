@@ -46,9 +46,9 @@ import torch
 
 import ms_visavoid  # noqa: F401
 from ms_visavoid import vector
-from ms_visavoid.evaluation import git_commit
+from ms_visavoid.task.wrappers import VisAvoidObservation
+from ms_visavoid.tools.evaluation import git_commit
 from ms_visavoid.vector import VisAvoidVecEnv
-from ms_visavoid.wrappers import VisAvoidObservation
 
 RASTERIZER_THREADS = getattr(vector, "RASTERIZER_THREADS", 1)  # an older tree (--baseline) had 1 and no constant
 

@@ -19,8 +19,8 @@ import numpy as np
 import torch
 import tyro
 
-from ms_visavoid.evaluation import evaluate
 from ms_visavoid.policies import load_policy
+from ms_visavoid.tools.evaluation import evaluate
 from ms_visavoid.vector import make_vec_env
 
 

@@ -23,7 +23,6 @@ from pathlib import Path
 import tyro
 
 
-
 @dataclass
 class Args:
     episodes: int = 20
@@ -39,8 +38,8 @@ class Args:
 
 
 def timed(policy, envs, episodes: int, seed: int, path: Path | None = None, rgb: bool = False) -> tuple[float, dict]:
-    from ms_visavoid.evaluation import evaluate
-    from ms_visavoid.viz import EpisodeRecorder
+    from ms_visavoid.tools.evaluation import evaluate
+    from ms_visavoid.tools.viz import EpisodeRecorder
 
     t0 = time.perf_counter()
     if path is None:

@@ -27,8 +27,8 @@ import torch
 
 from baselines import dagger, td3
 from baselines.replay import LabelledStates, ReplayBuffer
+from ms_visavoid.spec import single_observation_space
 from ms_visavoid.vector import make_vec_env
-from ms_visavoid.wrappers import single_observation_space
 
 ROOT = Path(__file__).resolve().parents[1]
 ACTION_SPACE = gym.spaces.Box(-1.0, 1.0, (6,), np.float32)

@@ -30,8 +30,8 @@ import tyro
 from scipy.stats import binomtest
 
 from eval.evaluate import EVAL_SEED_BASE, SEED_STRIDE
-from ms_visavoid.evaluation import PERCEPTION_KEYS, SCENE_KEYS, record_outcome
-from ms_visavoid.task import START_TCP
+from ms_visavoid.robot.constants import START_TCP
+from ms_visavoid.tools.evaluation import PERCEPTION_KEYS, SCENE_KEYS, record_outcome
 
 
 @dataclass
@@ -69,7 +69,7 @@ def profile(records: dict[int, dict[str, Any]]) -> dict[str, Any]:
     positions for each outcome (where recorded); for a policy with an obstacle
     estimate, its mean error (m, and per axis where recorded) for each outcome; for image observations, the mean
     obstacle pixels and fraction of steps the obstacle was hidden, for each outcome (``mean_{key}_by_outcome`` for
-    each of ms_visavoid.evaluation's SCENE_KEYS and PERCEPTION_KEYS the records have)."""
+    each of ms_visavoid.tools.evaluation's SCENE_KEYS and PERCEPTION_KEYS the records have)."""
     counts: dict[str, int] = {}
     for r in records.values():
         counts[record_outcome(r)] = counts.get(record_outcome(r), 0) + 1

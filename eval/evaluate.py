@@ -6,7 +6,7 @@
 
 Seed ``s`` plays the episodes seeded ``EVAL_SEED_BASE + s * 100_000 + (0 .. episodes - 1)`` (disjoint across seeds,
 and from the seeds training uses: training draws from 0 .. ~10^7, in-training evaluation from 1.5 * 10^9), each
-exactly once, through ``ms_visavoid.evaluation.evaluate``. Overall figures are the mean and std (ddof=0) over seeds
+exactly once, through ``ms_visavoid.tools.evaluation.evaluate``. Overall figures are the mean and std (ddof=0) over seeds
 of the per-seed figures; rates in the JSON are fractions, in the Markdown percentages. Works offline.
 """
 
@@ -22,9 +22,9 @@ from typing import Annotated, Any, Literal
 
 import tyro
 
-from ms_visavoid.evaluation import PERCEPTION_KEYS, evaluate, git_commit, mean_std, record_outcome
 from ms_visavoid.policies import POLICY_NAMES, load_policy
-from ms_visavoid.task import TASK_ID, VARIANTS, LabelLayout
+from ms_visavoid.spec import TASK_ID, VARIANTS, LabelLayout
+from ms_visavoid.tools.evaluation import PERCEPTION_KEYS, evaluate, git_commit, mean_std, record_outcome
 from ms_visavoid.vector import make_vec_env
 
 SEED_STRIDE = 100_000
@@ -207,7 +207,7 @@ def run(args: Args, argv: list[str] | None = None) -> dict[str, Any]:
     num_envs = max(1, min(args.num_envs, args.episodes))
     recorder = None
     if recording:
-        from ms_visavoid.viz import EpisodeRecorder
+        from ms_visavoid.tools.viz import EpisodeRecorder
 
         recorder = EpisodeRecorder(args.rerun, max_episodes=args.rerun_episodes, rgb=args.rerun_rgb,
                                    outcomes=args.rerun_outcomes,

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ms_visavoid.checkpoint import load_actor
+from ms_visavoid.policies.checkpoint import load_actor
 
 DIMS = ("dx", "dy", "dz", "droll", "dpitch", "dyaw")
 

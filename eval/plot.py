@@ -28,7 +28,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import tyro  # noqa: E402
 
-from ms_visavoid.checkpoint import load_checkpoint  # noqa: E402
+from ms_visavoid.policies.checkpoint import load_checkpoint  # noqa: E402
 
 PANELS = [("success_rate", "success rate (%)", 100.0), ("episodic_reward", "episodic reward", 1.0),
           ("episode_length", "episode length", 1.0)]

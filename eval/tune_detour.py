@@ -13,7 +13,7 @@ obstacle position or a perturbed one (what a student that sees the obstacle only
 The scenes are seeded from ``--first-seed`` (7 * 10^8), apart from training (0 .. ~10^7), the reset scenes of
 baselines/dagger.py (5 * 10^8 ..), the final evaluation (10^9 ..) and the in-training evaluations (1.5 * 10^9 ..), so
 nothing is tuned on the scenes a result is reported on. Every setting plays the same ``--episodes`` scenes through
-``ms_visavoid.evaluation.evaluate``. ``--noise SX SY SZ``: each setting also plays them with the obstacle position the
+``ms_visavoid.tools.evaluation.evaluate``. ``--noise SX SY SZ``: each setting also plays them with the obstacle position the
 rule reads offset by a bias drawn per episode from N(0, diag(SX, SY, SZ)^2) (m), like a perception error that is fixed
 for a scene: the visual students' auxiliary heads are 4-6 cm off, mostly in height. ``--average K`` (with
 ``--noise``): each setting also plays the mean of its actions over K obstacle positions drawn with that spread every
@@ -37,8 +37,8 @@ from pathlib import Path
 import torch
 
 from eval.compare import path_offset
-from ms_visavoid.evaluation import evaluate, git_commit
 from ms_visavoid.policies import DetourPolicy, ModularPolicy, load_policy
+from ms_visavoid.tools.evaluation import evaluate, git_commit
 from ms_visavoid.vector import make_vec_env
 
 

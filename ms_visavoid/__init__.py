@@ -1,11 +1,24 @@
 """ms_visavoid: visual obstacle avoidance for a Kinova Gen3 arm, as a ManiSkill3 task.
 
-``import ms_visavoid`` registers the robot ``kinova_gen3`` and the task ``Gen3ReachAvoid-v1``;
-``gym.make("ms_visavoid:Gen3ReachAvoid-v1")`` imports this package first, so it works without it.
+``import ms_visavoid`` registers the robot ``kinova_gen3`` and every task of ``ms_visavoid.spec.VARIANTS``
+(``Gen3ReachAvoid-v1`` and its variants); ``gym.make("ms_visavoid:Gen3ReachAvoid-v1")`` imports this package first, so
+it works without it.
+
+The package, by folder (each imports only the ones above it in this list, and ``geometry`` / ``arrays``):
+
+- ``spec``: what a task is and observes, without a simulator: the task arguments and registered variants, the
+  23-value agent state by name, the obstacle label's layout, encoding and parsing;
+- ``robot``: the Gen3's constants, its numpy kinematic model, and the ManiSkill agent with its agent-pose controller;
+- ``task``: the ManiSkill task (hooks, scene, collision checks, reward) and the dissertation's observation wrapper;
+- ``vector``: many tasks in worker processes as one batch (the CPU path), or one GPU batch;
+- ``policies``: the networks, checkpoints, the rules, the privileged expert, and ``load_policy`` for every policy;
+- ``tools``: evaluation, Rerun review, demonstrations in ManiSkill's format, and their replay.
 """
 
-from ms_visavoid.robot import KinovaGen3
-from ms_visavoid.task import TASK_ID, Gen3ReachAvoidEnv
+from ms_visavoid.robot.agent import KinovaGen3
+from ms_visavoid.spec import TASK_ID, VARIANTS
+from ms_visavoid.task.env import Gen3ReachAvoidEnv
+from ms_visavoid.task.wrappers import VisAvoidObservation
 
-__all__ = ["KinovaGen3", "Gen3ReachAvoidEnv", "TASK_ID"]
+__all__ = ["KinovaGen3", "Gen3ReachAvoidEnv", "TASK_ID", "VARIANTS", "VisAvoidObservation"]
 __version__ = "0.1.0"

@@ -10,8 +10,8 @@ import numpy as np
 from PIL import Image
 
 import ms_visavoid  # noqa: F401
-from ms_visavoid.task import CAMERAS, CLUTTER_TASK_ID, CLUTTER_TWO_CAMERA_TASK_ID, TWO_CAMERA_TASK_ID
-from ms_visavoid.wrappers import VisAvoidObservation
+from ms_visavoid.spec import CAMERAS, CLUTTER_TASK_ID, CLUTTER_TWO_CAMERA_TASK_ID, TWO_CAMERA_TASK_ID
+from ms_visavoid.task.wrappers import VisAvoidObservation
 
 OUT = Path(__file__).resolve().parents[1] / "docs"
 

@@ -26,8 +26,9 @@ import torch
 
 import ms_visavoid  # noqa: F401  (registers the task)
 from ms_visavoid.policies import NaivePolicy
-from ms_visavoid.task import INFO_KEYS, TASK_ID
-from ms_visavoid.wrappers import VisAvoidObservation
+from ms_visavoid.spec import TASK_ID
+from ms_visavoid.task import INFO_KEYS
+from ms_visavoid.task.wrappers import VisAvoidObservation
 
 REFERENCE_PATH = Path(__file__).resolve().parents[1] / "tests" / "data" / "reference_rollout.npz"
 CONFIGS = {"state": ("state", None), "scalar": ("state_dict", "scalar"), "visual": ("segmentation", "visual")}

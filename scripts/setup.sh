@@ -31,7 +31,7 @@ fi
 echo "[setup] installing ms_visavoid with the dev extra (editable)"
 "$PY" -m pip install -q -e ".[dev]"
 
-probe() { "$PY" -W ignore::RuntimeWarning -m ms_visavoid.render_check --quiet 2>/dev/null; }
+probe() { "$PY" -W ignore::RuntimeWarning -m ms_visavoid.task.render_check --quiet 2>/dev/null; }
 
 if probe; then
   echo "[setup] SAPIEN renderer works"
@@ -87,6 +87,6 @@ esac
 if probe; then
   echo "[setup] SAPIEN renderer works (Mesa lavapipe)"
 else
-  echo "[setup] ERROR: the renderer still fails after installing Mesa; see: $PY -m ms_visavoid.render_check" >&2
+  echo "[setup] ERROR: the renderer still fails after installing Mesa; see: $PY -m ms_visavoid.task.render_check" >&2
   exit 1
 fi

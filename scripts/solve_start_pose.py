@@ -10,7 +10,7 @@ import pytorch_kinematics as pk
 import torch
 from scipy.optimize import least_squares
 
-from ms_visavoid.robot import TCP_LINK, URDF_PATH
+from ms_visavoid.robot.constants import TCP_LINK, URDF_PATH
 
 START_TCP = np.array([-0.029, -0.015, 0.473])
 

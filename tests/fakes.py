@@ -8,8 +8,8 @@ import torch
 
 from baselines.replay import Batch, ReplayBuffer
 from baselines.td3 import TD3
-from ms_visavoid.networks import Actor, Critic, net_kwargs
-from ms_visavoid.wrappers import single_observation_space
+from ms_visavoid.policies.networks import Actor, Critic, net_kwargs
+from ms_visavoid.spec import single_observation_space
 
 ACTION_SPACE = gym.spaces.Box(-1.0, 1.0, (6,), np.float32)
 

@@ -1,7 +1,6 @@
-"""ms_visavoid.checkpoint and the loader: checkpoints round-trip, damaged files fail clearly, policies predict."""
+"""ms_visavoid.policies.checkpoint and the loader: checkpoints round-trip, damaged files fail clearly, policies predict."""
 
 from __future__ import annotations
-
 
 import numpy as np
 import pytest
@@ -10,8 +9,8 @@ import torch
 from baselines import td3
 from baselines.run_dir import TrainState, checkpoint_payload
 from baselines.td3 import TD3
-from ms_visavoid.checkpoint import atomic_save, load_checkpoint
 from ms_visavoid.policies import load_policy
+from ms_visavoid.policies.checkpoint import atomic_save, load_checkpoint
 from tests.fakes import make_batch, params, same, spaces, tiny_agent
 
 

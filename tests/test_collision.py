@@ -1,4 +1,4 @@
-"""ms_visavoid.collision's obstacle distances against densely sampled surfaces, in numpy and torch."""
+"""ms_visavoid.geometry's obstacle distances against densely sampled surfaces, in numpy and torch."""
 
 from __future__ import annotations
 
@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from ms_visavoid.collision import (
-    OBSTACLE_SHAPES,
+from ms_visavoid.geometry import (
     obstacle_core,
     point_obstacle_distance,
     point_segment_distance,
@@ -15,6 +14,7 @@ from ms_visavoid.collision import (
     segment_obstacle_distance,
     segment_segment_distance,
 )
+from ms_visavoid.spec import OBSTACLE_SHAPES
 
 SPHERE, BOX, CAPSULE = (OBSTACLE_SHAPES.index(name) for name in ("sphere", "box", "capsule"))
 

@@ -9,8 +9,8 @@ import torch
 from baselines import dagger
 from baselines import export_policy as export_cli
 from baselines.replay import LabelledStates
-from ms_visavoid.expert import ExpertPolicy
 from ms_visavoid.policies import load_policy
+from ms_visavoid.policies.expert import ExpertPolicy
 from tests.fakes import spaces
 
 

@@ -1,4 +1,4 @@
-"""ms_visavoid.demos: demonstrations in ManiSkill's format, replayed into the segmentation camera by ManiSkill's own
+"""ms_visavoid.tools.demos: demonstrations in ManiSkill's format, replayed into the segmentation camera by ManiSkill's own
 replay tool through the documented command, with the same outcomes."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import sys
 import h5py
 import numpy as np
 
-from ms_visavoid.demos import Args, record
+from ms_visavoid.tools.demos import Args, record
 
 
 def test_record_then_replay_into_segmentation_keeps_the_outcomes(tmp_path):
@@ -24,7 +24,7 @@ def test_record_then_replay_into_segmentation_keeps_the_outcomes(tmp_path):
         assert all(a.dtype == np.float32 and a.shape[1] == 6 and np.abs(a).max() <= 1 for a in actions)
         assert "env_states" in f["traj_0"]
 
-    replay = subprocess.run([sys.executable, "-m", "ms_visavoid.replay_trajectory", "--traj-path",
+    replay = subprocess.run([sys.executable, "-m", "ms_visavoid.tools.replay_trajectory", "--traj-path",
                              str(tmp_path / "expert.h5"), "--use-env-states", "-o", "segmentation", "--save-traj"],
                             capture_output=True, text=True, timeout=600)
     assert replay.returncode == 0, replay.stderr[-3000:]

@@ -1,4 +1,4 @@
-"""ms_visavoid.evaluation, the one evaluation path: the count rule, determinism, and what each record holds."""
+"""ms_visavoid.tools.evaluation, the one evaluation path: the count rule, determinism, and what each record holds."""
 
 from __future__ import annotations
 
@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import torch
 
-from ms_visavoid.evaluation import episode_quotas, evaluate
 from ms_visavoid.policies import NaivePolicy, load_policy
+from ms_visavoid.spec import GREY
+from ms_visavoid.tools.evaluation import episode_quotas, evaluate
 from ms_visavoid.vector import make_vec_env
-from ms_visavoid.wrappers import GREY
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -194,7 +194,7 @@ def test_random_evaluation_is_deterministic_per_seed(scalar_envs):
 
 
 def test_git_commit_names_the_code_and_says_when_it_was_edited(tmp_path):
-    from ms_visavoid.evaluation import git_commit
+    from ms_visavoid.tools.evaluation import git_commit
 
     assert git_commit(tmp_path) == "unknown"  # not a repository
     run = lambda *a: subprocess.run(["git", *a], cwd=tmp_path, check=True, capture_output=True)  # noqa: E731

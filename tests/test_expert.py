@@ -1,4 +1,4 @@
-"""The privileged whole-arm expert (ms_visavoid.expert): detours where the straight line collides, rotation
+"""The privileged whole-arm expert (ms_visavoid.policies.expert): detours where the straight line collides, rotation
 where it is needed, determinism, labels from arbitrary states, and its kinematic model against SAPIEN."""
 
 import math
@@ -9,10 +9,11 @@ import pytest
 import torch
 
 import ms_visavoid  # noqa: F401
-from ms_visavoid.collision import point_segment_distance
-from ms_visavoid.expert import ExpertPolicy, Gen3Model
+from ms_visavoid.geometry import point_segment_distance
 from ms_visavoid.policies import NaivePolicy, RandomPolicy
-from ms_visavoid.wrappers import VisAvoidObservation
+from ms_visavoid.policies.expert import ExpertPolicy
+from ms_visavoid.robot.kinematics import Gen3Model
+from ms_visavoid.task.wrappers import VisAvoidObservation
 
 # Scenes (target, obstacle centre; m, base frame) drawn from the task's own sampler (seeds 40000-40029),
 # where the naive straight line hits the obstacle.
@@ -148,8 +149,8 @@ def test_expert_goes_around_a_box_or_capsule_where_naive_collides(clutter_env, s
 def test_kinematic_model_checks_every_obstacle_with_the_exact_shape_distance():
     """Gen3Model.clearances on several obstacles of each shape: the least of collision.py's exact distances (spheres
     alone take the point-segment path, to the same numbers)."""
-    from ms_visavoid.collision import point_obstacle_distance, segment_obstacle_distance
-    from ms_visavoid.task import Obstacles
+    from ms_visavoid.geometry import point_obstacle_distance, segment_obstacle_distance
+    from ms_visavoid.spec import Obstacles
 
     kin = Gen3Model()
     rng = np.random.default_rng(1)

@@ -13,7 +13,7 @@ REPO = Path(__file__).resolve().parents[1]
 PLAY = """
 import json, sys
 import ms_visavoid, baselines
-from ms_visavoid.evaluation import evaluate
+from ms_visavoid.tools.evaluation import evaluate
 from ms_visavoid.policies import load_policy
 from ms_visavoid.vector import make_vec_env
 

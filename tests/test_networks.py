@@ -1,11 +1,10 @@
-"""ms_visavoid.networks: the dissertation's sizes, shapes and image scaling."""
+"""ms_visavoid.policies.networks: the dissertation's sizes, shapes and image scaling."""
 
 from __future__ import annotations
 
-
 import torch
 
-from ms_visavoid.networks import Actor, Critic, count_parameters, legacy_net_kwargs, net_kwargs
+from ms_visavoid.policies.networks import Actor, Critic, count_parameters, legacy_net_kwargs, net_kwargs
 from tests.fakes import make_actor, make_batch, make_critic, spaces
 
 
@@ -60,7 +59,7 @@ def test_networks_are_sized_from_the_spaces_and_old_checkpoints_keep_their_sizes
 def test_conv1_as_a_patch_product_equals_the_convolution_forward_and_backward():
     import torch.nn.functional as F
 
-    from ms_visavoid.networks import ObstacleEncoder
+    from ms_visavoid.policies.networks import ObstacleEncoder
 
     torch.manual_seed(0)
     encoder = ObstacleEncoder()
@@ -76,7 +75,7 @@ def test_conv1_as_a_patch_product_equals_the_convolution_forward_and_backward():
 def test_the_variants_networks_are_sized_from_their_spaces():
     """Two camera views widen Conv1 (the two-camera visual actor: 316,217 parameters); the clutter task's label (three
     obstacles of 9 values) widens the auxiliary head, and is the scalar model's leading 27 values."""
-    from ms_visavoid.wrappers import single_observation_space
+    from ms_visavoid.spec import single_observation_space
 
     action_space = spaces("visual")[1]
     two_cam = net_kwargs(single_observation_space("visual", num_views=2), action_space)

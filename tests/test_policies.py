@@ -10,8 +10,8 @@ import torch
 
 from baselines import td3
 from baselines.run_dir import TrainState, checkpoint_payload
-from ms_visavoid.checkpoint import atomic_save
 from ms_visavoid.policies import DetourPolicy, NaivePolicy, RandomPolicy, load_policy
+from ms_visavoid.policies.checkpoint import atomic_save
 from tests.fakes import spaces
 
 REPO = Path(__file__).resolve().parents[1]
@@ -54,7 +54,7 @@ def test_every_shipped_policy_loads_with_the_dissertation_actor():
     """Old files (sizes stored as the model's name) and new ones load through the one loader, with the sizes of the
     dissertation's actor (a two-camera variant's: one more input channel of its first convolution, 256 weights; the
     clutter variant's: an auxiliary head of 27 outputs instead of 3, 24 x 129 more)."""
-    from ms_visavoid.networks import count_parameters
+    from ms_visavoid.policies.networks import count_parameters
 
     expected = {("visual", 1, 3): 315_961, ("visual", 2, 3): 316_217, ("visual", 1, 27): 319_057,
                 ("visual", 2, 27): 319_313, ("scalar", None, 3): 74_246}
@@ -127,7 +127,7 @@ def test_detour_with_height_weight_0_goes_the_same_way_around_whatever_the_obsta
 
 
 def test_the_teachers_read_each_registered_width_and_refuse_others_saying_what_fits():
-    from ms_visavoid.expert import ExpertPolicy
+    from ms_visavoid.policies.expert import ExpertPolicy
 
     for teacher in (DetourPolicy(), ExpertPolicy()):
         with pytest.raises(ValueError, match="30 values fits no registered task .*26 values: Gen3ReachAvoid-v1.*50 "
@@ -142,7 +142,7 @@ def test_the_teachers_read_each_registered_width_and_refuse_others_saying_what_f
 def test_the_teachers_act_on_the_26_value_observation_as_before():
     """Bit for bit the actions of the one-sphere teachers (commit 4014bc3) on recorded DAgger states: the detour rule
     is the teacher of running experiments."""
-    from ms_visavoid.expert import ExpertPolicy
+    from ms_visavoid.policies.expert import ExpertPolicy
 
     data = np.load(REPO / "tests" / "data" / "teachers_26.npz")
     obs = torch.as_tensor(data["obs"])

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 import torch
 
-from ms_visavoid.wrappers import STATE_DIM
 from baselines.replay import NStepReturns, replay_memory_bytes
+from ms_visavoid.spec import STATE_DIM
 from tests.fakes import make_batch, make_buffer, spaces, tiny_agent
 
 
@@ -16,7 +15,7 @@ from tests.fakes import make_batch, make_buffer, spaces, tiny_agent
 def rows(model, ids):
     n = len(ids)
     ids_f = torch.as_tensor(ids, dtype=torch.float32)
-    state = ids_f[:, None].repeat(1, STATE_DIM[model])
+    state = ids_f[:, None].repeat(1, STATE_DIM + (3 if model == "scalar" else 0))
     image = torch.as_tensor(ids, dtype=torch.uint8)[:, None, None, None].repeat(1, 1, 64, 64)
     obs = state if model == "scalar" else {"image": image, "state": state}
     next_obs = state + 0.5 if model == "scalar" else {"image": image + 100, "state": state + 0.5}

@@ -7,7 +7,8 @@ import pytest
 import torch
 
 import ms_visavoid  # noqa: F401
-from ms_visavoid.robot import ASSET_DIR, START_QPOS, KinovaGen3
+from ms_visavoid.robot.agent import KinovaGen3
+from ms_visavoid.robot.constants import ASSET_DIR, START_QPOS
 
 # Kinova Gen3 user guide, classical DH (a = 0): (alpha, d, theta offset) for base, 1..7.
 DH = [

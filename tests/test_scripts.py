@@ -15,10 +15,10 @@ from baselines import td3
 from baselines.run_dir import TrainState, checkpoint_payload
 from eval import compare, plot
 from eval import evaluate as cli
-from ms_visavoid.checkpoint import CHECKPOINT_FORMAT, atomic_save
-from ms_visavoid.checkpoint import export_policy as export_checkpoint
 from ms_visavoid.policies import DetourPolicy, load_policy
-from ms_visavoid.task import START_TCP
+from ms_visavoid.policies.checkpoint import CHECKPOINT_FORMAT, atomic_save
+from ms_visavoid.policies.checkpoint import export_policy as export_checkpoint
+from ms_visavoid.robot.constants import START_TCP
 from tests.fakes import spaces
 
 REPO = Path(__file__).resolve().parents[1]

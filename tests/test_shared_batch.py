@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from ms_visavoid.shared_batch import SharedBatch, leaves
+from ms_visavoid.vector.shared_batch import SharedBatch, leaves
 
 
 def part(rows: int, base: float):

@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pytest
 
-from ms_visavoid.evaluation import evaluate
 from ms_visavoid.policies import load_policy
-from ms_visavoid.task import TASK_ID
+from ms_visavoid.spec import TASK_ID
+from ms_visavoid.tools.evaluation import evaluate
 from ms_visavoid.vector import make_vec_env
 
 REPO = Path(__file__).resolve().parents[1]

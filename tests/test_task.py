@@ -5,14 +5,16 @@ import numpy as np
 import pytest
 import pytorch_kinematics as pk
 import torch
+from mani_skill.render.shaders import PREBUILT_SHADER_CONFIGS
+from mani_skill.utils.structs import Pose
 
 import ms_visavoid  # noqa: F401
 from ms_visavoid.policies import NaivePolicy
-from ms_visavoid.robot import KINEMATICS_URDF_PATH, START_QPOS, TCP_LINK, dls_ik
-from ms_visavoid.task import START_TCP, TASK_ID, Gen3ReachAvoidEnv
-from ms_visavoid.wrappers import GREY, VisAvoidObservation
-from mani_skill.render.shaders import PREBUILT_SHADER_CONFIGS
-from mani_skill.utils.structs import Pose
+from ms_visavoid.robot.agent import dls_ik
+from ms_visavoid.robot.constants import KINEMATICS_URDF_PATH, START_QPOS, START_TCP, TCP_LINK
+from ms_visavoid.spec import GREY, TASK_ID
+from ms_visavoid.task import scene
+from ms_visavoid.task.wrappers import VisAvoidObservation
 
 # A scene where the straight path is clear, and one with the obstacle on it.
 CLEAR = dict(target_pos=[0.35, -0.35, 0.6], obstacle_pos=[-0.35, 0.35, 0.7])
@@ -245,14 +247,15 @@ def _sample_scenes(env, n, seed=0):
     base = env.unwrapped
     torch.manual_seed(seed)
     start = torch.tensor(START_TCP).expand(n, 3)
-    target = Gen3ReachAvoidEnv.sample_target(start)
-    segments = base._start_segments(n)
-    obstacles = base.sample_obstacles(start, target, segments)[:, 0]
+    target = scene.sample_target(start)
+    segments = scene.start_segments(n)
+    shape, half = torch.zeros(n, 1, dtype=torch.int64), torch.full((n, 1, 3), base.obstacle_radius)
+    obstacles = scene.sample_obstacles(start, target, segments, base.arm.radii, shape, half)[:, 0]
     return start, target, obstacles, segments
 
 
 def test_sampled_scenes_follow_the_spec_and_never_overlap(state_env):
-    from ms_visavoid.collision import point_segment_distance
+    from ms_visavoid.geometry import point_segment_distance
 
     base = state_env.unwrapped
     start, target, obstacle, (a, b) = _sample_scenes(state_env, 5000)
@@ -293,7 +296,7 @@ def test_missing_renderer_is_a_clear_error_and_state_still_works():
 
     code = (
         "import gymnasium as gym, ms_visavoid\n"
-        "from ms_visavoid.render_check import RendererUnavailableError\n"
+        "from ms_visavoid.task.render_check import RendererUnavailableError\n"
         "e = gym.make('Gen3ReachAvoid-v1', obs_mode='state'); e.reset(seed=0); e.step(e.action_space.sample())\n"
         "try:\n    gym.make('Gen3ReachAvoid-v1', obs_mode='segmentation')\n"
         "except RendererUnavailableError as err:\n    print('RAISED', err)\n"
@@ -308,7 +311,7 @@ def test_start_capsules_from_kinematics_match_the_simulated_arm(state_env):
     base = state_env.unwrapped
     state_env.reset(seed=0)
     a, b = base.arm.segments()
-    a0, b0 = base._start_segments(1)
+    a0, b0 = scene.start_segments(1)
     torch.testing.assert_close(a0, a, atol=1e-4, rtol=0)
     torch.testing.assert_close(b0, b, atol=1e-4, rtol=0)
 

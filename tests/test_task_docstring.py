@@ -1,10 +1,12 @@
-"""The Arguments table in ``Gen3ReachAvoidEnv``'s docstring lists every task argument with its default."""
+"""The Arguments table in ``Gen3ReachAvoidEnv``'s docstring lists every task argument (``spec.TaskConfig``) with its
+default."""
 
 from __future__ import annotations
 
 import ast
 import inspect
 
+from ms_visavoid.spec import TaskConfig
 from ms_visavoid.task import Gen3ReachAvoidEnv
 
 SECTIONS = ["## Description", "## Action Space", "## Observation Space", "## Rewards",
@@ -51,12 +53,12 @@ def mismatches(doc: str, signature: inspect.Signature) -> list[str]:
 
 
 def test_arguments_table_matches_the_signature():
-    assert mismatches(Gen3ReachAvoidEnv.__doc__, inspect.signature(Gen3ReachAvoidEnv.__init__)) == []
+    assert mismatches(Gen3ReachAvoidEnv.__doc__, inspect.signature(TaskConfig)) == []
 
 
 def test_the_check_catches_a_changed_default_and_a_missing_row():
     doc = Gen3ReachAvoidEnv.__doc__
-    signature = inspect.signature(Gen3ReachAvoidEnv.__init__)
+    signature = inspect.signature(TaskConfig)
     changed = signature.replace(parameters=[
         p.replace(default=11.0) if name == "c_target" else p for name, p in signature.parameters.items()
     ])

@@ -11,11 +11,11 @@ import pytest
 import torch
 
 from baselines import td3
-from baselines.run_dir import Means, read_log
 from baselines.replay import NStepReturns
-from ms_visavoid.checkpoint import load_checkpoint
+from baselines.run_dir import Means, read_log
 from ms_visavoid.policies import load_policy
-from tests.fakes import FakeVecEnv, make_buffer, make_batch, params, same, tiny_agent
+from ms_visavoid.policies.checkpoint import load_checkpoint
+from tests.fakes import FakeVecEnv, make_batch, make_buffer, params, same, tiny_agent
 
 
 # ---------------------------------------------------------------------------------------------- TD3 parts

@@ -8,11 +8,22 @@ import pytest
 import torch
 
 import ms_visavoid  # noqa: F401
-from ms_visavoid.collision import OBSTACLE_SHAPES, point_obstacle_distance, point_segment_distance, segment_obstacle_distance
+from ms_visavoid.geometry import point_obstacle_distance, point_segment_distance, segment_obstacle_distance
 from ms_visavoid.policies import NaivePolicy
-from ms_visavoid.task import (CAMERAS, CLUTTER_TASK_ID, CLUTTER_TWO_CAMERA_TASK_ID, START_TCP, TASK_ID,
-                              TWO_CAMERA_TASK_ID, VARIANTS, Gen3ReachAvoidEnv, LabelLayout)
-from ms_visavoid.wrappers import GREY, VisAvoidObservation
+from ms_visavoid.robot.constants import START_TCP
+from ms_visavoid.spec import (
+    CAMERAS,
+    CLUTTER_TASK_ID,
+    CLUTTER_TWO_CAMERA_TASK_ID,
+    GREY,
+    OBSTACLE_SHAPES,
+    TASK_ID,
+    TWO_CAMERA_TASK_ID,
+    VARIANTS,
+    LabelLayout,
+)
+from ms_visavoid.task import Gen3ReachAvoidEnv, scene
+from ms_visavoid.task.wrappers import VisAvoidObservation
 from tests.test_collision import surface_points
 
 K, D = 3, 27  # the clutter variant: three obstacles, a label of 9 values each
@@ -140,7 +151,7 @@ def test_the_label_lists_every_obstacle_nearest_to_the_start_first(clutter):
     """Label and scalar observation: per obstacle its centre, half extents and a one-hot of its shape over
     ("sphere", "box", "capsule"), ordered by the centre's distance to the start tool point."""
     scalar = VisAvoidObservation(clutter, "scalar")
-    assert clutter.unwrapped.obstacle_feature_names == ["x", "y", "z", "half_x", "half_y", "half_z",
+    assert clutter.unwrapped.label_layout.feature_names == ["x", "y", "z", "half_x", "half_y", "half_z",
                                                          "is_sphere", "is_box", "is_capsule"]
     for seed in range(4):
         obs, info = scalar.reset(seed=seed)
@@ -164,14 +175,14 @@ def test_reset_sampling_never_touches_the_arm_or_the_agent_nor_holds_the_target(
     n = 2000
     torch.manual_seed(0)
     start = torch.tensor(START_TCP).expand(n, 3)
-    target = Gen3ReachAvoidEnv.sample_target(start)
-    a, b = base._start_segments(n)
+    target = scene.sample_target(start)
+    a, b = scene.start_segments(n)
     shape = torch.randint(3, (n, K))
     draw = LO + (HI - LO) * torch.rand(n, K, 3)
     half = torch.where((shape == 0)[..., None], draw[..., :1].expand(n, K, 3), draw)
     capsule = torch.stack([draw[..., 0], draw[..., 0], draw[..., 0] + draw[..., 2]], -1)
     half = torch.where((shape == 2)[..., None], capsule, half)
-    centre = base.sample_obstacles(start, target, (a, b), shape, half)
+    centre = scene.sample_obstacles(start, target, (a, b), base.arm.radii, shape, half)
     gap = segment_obstacle_distance(a[:, None], b[:, None], centre[:, :, None], shape[..., None], half[:, :, None])
     assert (gap > base.arm.radii).all()  # (N, K, L): every link clear of every obstacle
     assert (point_obstacle_distance(start[:, None], centre, shape, half) > 0).all()
@@ -296,9 +307,9 @@ def test_the_batch_carries_a_variant():
 
 
 def test_review_shows_every_obstacle_with_its_shape_and_every_camera(tmp_path, clutter_cameras):
-    from ms_visavoid.evaluation import evaluate
+    from ms_visavoid.tools.evaluation import evaluate
+    from ms_visavoid.tools.viz import EpisodeRecorder
     from ms_visavoid.vector import make_vec_env
-    from ms_visavoid.viz import EpisodeRecorder
     from tests.test_viz import read_rrd
 
     views = ("top", "side")

@@ -11,10 +11,10 @@ import pytest
 import torch
 
 from ms_visavoid.policies import NaivePolicy
-from ms_visavoid.shared_batch import leaves
+from ms_visavoid.spec import single_observation_space
 from ms_visavoid.task import INFO_KEYS
 from ms_visavoid.vector import make_vec_env
-from ms_visavoid.wrappers import single_observation_space
+from ms_visavoid.vector.shared_batch import leaves
 
 
 def rollout(envs, steps=60, seed=7):

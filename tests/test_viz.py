@@ -1,4 +1,4 @@
-"""ms_visavoid.viz: Rerun recordings of evaluated episodes, read back from the file."""
+"""ms_visavoid.tools.viz: Rerun recordings of evaluated episodes, read back from the file."""
 
 from __future__ import annotations
 
@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 import torch
 
-from ms_visavoid.evaluation import evaluate
 from ms_visavoid.policies import NaivePolicy
+from ms_visavoid.tools.evaluation import evaluate
 
 RERUN = Path(sys.executable).parent / "rerun"
 
@@ -42,7 +42,7 @@ def column(rows: list[dict], name: str) -> np.ndarray:
 
 
 def test_recording_holds_the_episodes_and_reads_back(tmp_path, visual_envs):
-    from ms_visavoid.viz import EpisodeRecorder, arm_radii
+    from ms_visavoid.tools.viz import EpisodeRecorder, arm_radii
 
     path = tmp_path / "review.rrd"
     with EpisodeRecorder(path, max_episodes=2) as recorder:
@@ -101,7 +101,7 @@ def test_recording_holds_the_episodes_and_reads_back(tmp_path, visual_envs):
     np.testing.assert_allclose(arm[0]["LineStrips3D:radii"], arm_radii(), atol=1e-6)
 
     events = [r["TextLog:text"][0] for r in data["/events"]]
-    outcome = [r["outcome"] for r in result["records"][:2]]  # the labels of ms_visavoid.evaluation.outcome
+    outcome = [r["outcome"] for r in result["records"][:2]]  # the labels of ms_visavoid.tools.evaluation.outcome
     assert len(events) == 4
     assert events[0] == "episode 0 (seed 0): start" and events[2] == "episode 1 (seed 1): start"
     for e, text in enumerate(events[1::2]):
@@ -112,7 +112,7 @@ def test_recording_holds_the_episodes_and_reads_back(tmp_path, visual_envs):
 def test_recording_render_camera_on_in_process_envs(tmp_path, visual_envs):
     from PIL import Image
 
-    from ms_visavoid.viz import EpisodeRecorder
+    from ms_visavoid.tools.viz import EpisodeRecorder
 
     path = tmp_path / "rgb.rrd"
     with EpisodeRecorder(path, max_episodes=1, rgb=True) as recorder:
@@ -130,7 +130,7 @@ def test_recording_render_camera_on_in_process_envs(tmp_path, visual_envs):
 
 def test_recording_only_the_failures(tmp_path, visual_envs):
     """outcomes=("collision",) keeps the first failed episodes, under their evaluation index, and nothing else."""
-    from ms_visavoid.viz import EpisodeRecorder
+    from ms_visavoid.tools.viz import EpisodeRecorder
 
     path = tmp_path / "failures.rrd"
     with EpisodeRecorder(path, max_episodes=2, outcomes=("collision",)) as recorder:
@@ -146,8 +146,8 @@ def test_recording_only_the_failures(tmp_path, visual_envs):
 
 
 def test_the_recorder_reads_only_keys_the_task_declares():
-    from ms_visavoid import viz
     from ms_visavoid.task import INFO_KEYS
+    from ms_visavoid.tools import viz
 
     assert set(viz._STEP_KEYS) <= set(INFO_KEYS)
     assert {k for k in viz.REWARD_TERMS.values() if k} | set(viz.DISTANCES.values()) <= set(INFO_KEYS)

@@ -1,7 +1,7 @@
 """Demonstrations of a policy (the expert by default) in ManiSkill's trajectory format.
 
-    python -m ms_visavoid.demos --policy expert --episodes 1000 --seed 0 --out demos
-    python -m ms_visavoid.replay_trajectory --traj-path demos/expert.h5 --use-env-states -o segmentation --save-traj
+    python -m ms_visavoid.tools.demos --policy expert --episodes 1000 --seed 0 --out demos
+    python -m ms_visavoid.tools.replay_trajectory --traj-path demos/expert.h5 --use-env-states -o segmentation --save-traj
 
 The first writes ``OUT/expert.h5`` and ``OUT/expert.json`` with ManiSkill's ``RecordEpisode`` (state-based:
 ``obs_mode="state_dict"``, environment states recorded), keeping the successful episodes only unless
@@ -29,12 +29,12 @@ from pathlib import Path
 import gymnasium as gym
 import torch
 import tyro
+from mani_skill.utils.wrappers.record import RecordEpisode
 from tqdm import tqdm
 
-from mani_skill.utils.wrappers.record import RecordEpisode
 from ms_visavoid.policies import load_policy
-from ms_visavoid.task import TASK_ID
-from ms_visavoid.wrappers import VisAvoidObservation
+from ms_visavoid.spec import TASK_ID
+from ms_visavoid.task.wrappers import VisAvoidObservation
 
 
 @dataclass
@@ -68,7 +68,7 @@ def record(args: Args) -> dict:
     env = gym.make(TASK_ID, obs_mode="state_dict", num_envs=1, sim_backend="physx_cpu")
     env = RecordEpisode(env, str(args.out), trajectory_name=name, save_video=False, save_on_reset=False,
                         source_type="motionplanning" if args.policy == "expert" else "rl",
-                        source_desc=f"ms_visavoid.demos --policy {args.policy} --seed {args.seed}: "
+                        source_desc=f"ms_visavoid.tools.demos --policy {args.policy} --seed {args.seed}: "
                                     f"{'every episode' if args.keep_failures else 'successful episodes only'}")
     scalar = VisAvoidObservation(env, "scalar")
     kept = attempts = successes = 0
@@ -108,4 +108,4 @@ if __name__ == "__main__":
     try:
         record(tyro.cli(Args))
     except (ValueError, FileNotFoundError) as e:
-        raise SystemExit(f"ms_visavoid.demos: error: {e}") from None
+        raise SystemExit(f"ms_visavoid.tools.demos: error: {e}") from None

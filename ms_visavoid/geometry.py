@@ -1,9 +1,7 @@
-"""The arm's capsule envelope and the batched distances the task's collision check is made of.
+"""Batched geometry, numpy or torch: the distances the collision checks are made of, and quaternion algebra.
 
-Each arm link's collision geometry in ``gen3.urdf`` is one capsule; reading them from the URDF keeps
-the physics, the rendering and this analytic check on the same numbers. Everything is batched and
-written once for torch (thousands of GPU sub-scenes) and numpy (the CPU backend's one scene, where
-numpy is several times faster on arrays this small); see ``ms_visavoid.arrays``.
+Everything is batched and written once for torch (thousands of GPU sub-scenes) and numpy (the CPU backend's one scene,
+where numpy is several times faster on arrays this small); see ``ms_visavoid.arrays``. No simulator.
 
 Obstacles (``OBSTACLE_SHAPES``) are all one kind of solid: an axis-aligned box *core*, possibly flat or a point,
 swept by a ball of radius ``r`` (the Minkowski sum of the two, a "rounded box"). A sphere is a point core, a vertical
@@ -15,33 +13,11 @@ shape: the distance between an arm capsule and an obstacle is ``segment_box_dist
 
 from __future__ import annotations
 
-import xml.etree.ElementTree as ET
-from pathlib import Path
-
 import numpy as np
 import torch
-from transforms3d.euler import euler2mat
 
-from mani_skill.utils.geometry.rotation_conversions import quaternion_to_matrix
-from mani_skill.utils.structs import Articulation
 from ms_visavoid.arrays import namespace, norm
-
-
-def read_capsules(urdf_path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
-    """Per link with a capsule collision: its segment ends ``(a, b)`` in the link frame and its radius."""
-    capsules = {}
-    for link in ET.parse(urdf_path).getroot().iter("link"):
-        for collision in link.iter("collision"):
-            capsule = collision.find("geometry/capsule")
-            if capsule is None:
-                continue
-            origin = collision.find("origin")
-            xyz = np.array([float(v) for v in origin.get("xyz", "0 0 0").split()])
-            rpy = [float(v) for v in origin.get("rpy", "0 0 0").split()]
-            axis = euler2mat(*rpy, axes="sxyz")[:, 2]
-            half = float(capsule.get("length")) / 2
-            capsules[link.get("name")] = (xyz - axis * half, xyz + axis * half, float(capsule.get("radius")))
-    return capsules
+from ms_visavoid.spec.label import OBSTACLE_SHAPES
 
 
 def point_segment_distance(p, a, b):
@@ -70,10 +46,6 @@ def segment_segment_distance(a1, b1, a2, b2):
     p1 = a1 + s[..., None] * d1
     p2 = a2 + t_clamped[..., None] * d2
     return norm(p1 - p2)
-
-
-OBSTACLE_SHAPES = ("sphere", "box", "capsule")
-"""Obstacle shapes; a shape's id (``info["obstacle_shape"]``) is its index here, in every task."""
 
 
 def sort_last(x):
@@ -157,33 +129,23 @@ def segment_obstacle_distance(a, b, centre, shape, half_extents):
     return segment_box_distance(a, b, centre, core) - radius
 
 
-class ArmCapsules:
-    """World-frame capsules of an articulation's links, batched over sub-scenes."""
+def quat_mul(a, b):
+    """Hamilton product of wxyz quaternions, batched; numpy or torch."""
+    aw, ax, ay, az = (a[..., k] for k in range(4))
+    bw, bx, by, bz = (b[..., k] for k in range(4))
+    return namespace(a, b).stack([
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ], axis=-1)  # fmt: skip
 
-    def __init__(self, robot: Articulation, urdf_path: str | Path, link_names: list[str]):
-        capsules = read_capsules(urdf_path)
-        self.link_names = link_names
-        self.links = [robot.links_map[name] for name in link_names]
-        device = robot.device
-        self.gpu = device.type == "cuda"
-        self.a = torch.tensor(np.stack([capsules[n][0] for n in link_names]), dtype=torch.float32, device=device)
-        self.b = torch.tensor(np.stack([capsules[n][1] for n in link_names]), dtype=torch.float32, device=device)
-        self.radii = torch.tensor([capsules[n][2] for n in link_names], dtype=torch.float32, device=device)
 
-    def segments(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """Segment ends in the sub-scene frame, each (N, L, 3)."""
-        if not self.gpu:
-            return tuple(torch.from_numpy(ends) for ends in self.segments_numpy())
-        p = torch.stack([link.pose.p for link in self.links], dim=1)
-        rot = quaternion_to_matrix(torch.stack([link.pose.q for link in self.links], dim=1))
-        a = p + torch.einsum("nlij,lj->nli", rot, self.a)
-        b = p + torch.einsum("nlij,lj->nli", rot, self.b)
-        return a, b
-
-    def segments_numpy(self) -> tuple[np.ndarray, np.ndarray]:
-        """``segments`` as numpy arrays, on a CPU backend: one array from the scenes' SAPIEN link poses
-        (ManiSkill's batched ``Link.pose`` costs ~35 us a call here)."""
-        poses = [obj.entity_pose.to_transformation_matrix() for link in self.links for obj in link._objs]
-        mats = np.array(poses, dtype=np.float32).reshape(len(self.links), -1, 4, 4).transpose(1, 0, 2, 3)
-        p, rot = mats[..., :3, 3], mats[..., :3, :3]
-        return tuple(p + (rot @ ends.numpy()[:, :, None])[..., 0] for ends in (self.a, self.b))
+def quat_from_euler_xyz(e):
+    """wxyz quaternion of R = Rx(e0) Ry(e1) Rz(e2), as ManiSkill's ``euler_angles_to_matrix(e, "XYZ")``; numpy or torch."""
+    xp = namespace(e)
+    c, s = xp.cos(e / 2), xp.sin(e / 2)
+    # qx * qy * qz expanded: the zero terms of the three axis quaternions drop out exactly.
+    w, x, y, z = c[:, 0] * c[:, 1], s[:, 0] * c[:, 1], c[:, 0] * s[:, 1], s[:, 0] * s[:, 1]  # qx * qy
+    return xp.stack([w * c[:, 2] - z * s[:, 2], x * c[:, 2] + y * s[:, 2], y * c[:, 2] - x * s[:, 2],
+                     w * s[:, 2] + z * c[:, 2]], axis=-1)

@@ -2,7 +2,7 @@
 
 A checkpoint (``latest.pt``, ``best.pt`` of a ``baselines/td3.py`` run) and a shipped policy (``baselines/policies/*.pt``,
 written by ``export_policy``) are both dicts with ``format`` ``CHECKPOINT_FORMAT``, ``net_kwargs`` (the actor's sizes,
-``ms_visavoid.networks.net_kwargs``) and ``actor`` (its state dict); a shipped policy keeps only those and the
+``ms_visavoid.policies.networks.net_kwargs``) and ``actor`` (its state dict); a shipped policy keeps only those and the
 provenance (``POLICY_KEYS``). Both load with ``torch.load(weights_only=True)``: tensors and plain Python only.
 """
 
@@ -14,7 +14,7 @@ from typing import Any
 
 import torch
 
-from ms_visavoid.networks import Actor, legacy_net_kwargs
+from ms_visavoid.policies.networks import Actor, legacy_net_kwargs
 
 CHECKPOINT_FORMAT = "ms_visavoid.td3/1"
 POLICY_KEYS = ("format", "args", "model", "net_kwargs", "actor", "global_step", "wall_time", "num_updates",

@@ -1,6 +1,6 @@
 """Check that SAPIEN can render here, and say how to fix it when it cannot.
 
-``python -m ms_visavoid.render_check`` prints the device SAPIEN renders with (exit 0) or the fix (exit 1).
+``python -m ms_visavoid.task.render_check`` prints the device SAPIEN renders with (exit 0) or the fix (exit 1).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """ManiSkill's ``replay_trajectory`` with this package's task registered (ManiSkill's own calls ``gym.make`` of the
 file's env id without importing ms_visavoid). Same arguments as ManiSkill's:
 
-    python -m ms_visavoid.replay_trajectory --traj-path demos/expert.h5 --use-env-states -o segmentation --save-traj
+    python -m ms_visavoid.tools.replay_trajectory --traj-path demos/expert.h5 --use-env-states -o segmentation --save-traj
 
 writes ``demos/expert.state_dict.pd_ee_target_delta_pose.physx_cpu.h5``-style files next to the input, with the
 observations of the chosen mode (``-o segmentation``: the policy camera's segmentation, as the visual model sees it).
@@ -9,8 +9,9 @@ observations of the chosen mode (``-o segmentation``: the policy camera's segmen
 
 import multiprocessing as mp
 
-import ms_visavoid  # noqa: F401  (registers Gen3ReachAvoid-v1 and kinova_gen3, here and in spawned workers)
 from mani_skill.trajectory.replay_trajectory import main, parse_args
+
+import ms_visavoid  # noqa: F401  (registers Gen3ReachAvoid-v1 and kinova_gen3, here and in spawned workers)
 
 if __name__ == "__main__":
     mp.set_start_method("spawn")

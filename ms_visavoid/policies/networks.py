@@ -9,7 +9,7 @@ parameters, a visual critic of 316,212; scalar 74,246 and 74,497.
 - ``Actor``: [Fc1(image), state] -> Fc3 (256) -> Fc4 (256) -> Fc5 (actions, tanh). ``Critic``: the same on
   [Fc1(image), state, action] with one linear output. Fc2 (``aux_head``) maps Fc1's features to the obstacle position.
 
-Variants of the task (``ms_visavoid.task.VARIANTS``) size the same networks from their spaces: each camera view is one
+Variants of the task (``ms_visavoid.spec.VARIANTS``) size the same networks from their spaces: each camera view is one
 more image channel, which widens Conv1 only (16 x 4 x 4 = 256 weights a view), so the two-camera visual actor
 (``Gen3ReachAvoidTwoCam-v1``) has 316,217 parameters and its critic 316,468. ``obstacle_dim`` is the width of the
 auxiliary label (the task's ``obstacle_label_dim``; 3, the obstacle position, by default, 27 for the clutter variant),

@@ -31,9 +31,9 @@ from __future__ import annotations
 
 import io
 import uuid
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -41,10 +41,10 @@ import rerun as rr
 import rerun.blueprint as rrb
 import torch
 
-from ms_visavoid.collision import OBSTACLE_SHAPES, read_capsules
-from ms_visavoid.evaluation import COLLISION_KINDS, collision_kind, outcome
-from ms_visavoid.robot import ARM_LINKS, URDF_PATH
-from ms_visavoid.wrappers import GREY
+from ms_visavoid.robot.constants import ARM_LINKS, URDF_PATH
+from ms_visavoid.robot.kinematics import read_capsules
+from ms_visavoid.spec import GREY, OBSTACLE_SHAPES
+from ms_visavoid.tools.evaluation import COLLISION_KINDS, collision_kind, outcome
 
 CLASSES = [
     (GREY["workspace"], "workspace", (90, 90, 90)),
@@ -155,7 +155,7 @@ def _numpy(x) -> np.ndarray:
 
 
 OUTCOMES = ("success", "collision", "timeout")
-"""What ``outcomes`` may select: ``ms_visavoid.evaluation.OUTCOMES`` with every collision kind under "collision"."""
+"""What ``outcomes`` may select: ``ms_visavoid.tools.evaluation.OUTCOMES`` with every collision kind under "collision"."""
 
 
 class EpisodeRecorder:

@@ -15,13 +15,12 @@ from typing import Any
 
 import torch
 
-from ms_visavoid.checkpoint import load_actor
-from ms_visavoid.collision import obstacle_extent, point_obstacle_distance, segment_obstacle_distance
-from ms_visavoid.expert import ExpertPolicy
-from ms_visavoid.networks import Actor, obs_to
-from ms_visavoid.robot import KinovaGen3
-from ms_visavoid.task import TASK_ID, LabelLayout, Obstacles
-from ms_visavoid.wrappers import STATE_DIM
+from ms_visavoid.geometry import obstacle_extent, point_obstacle_distance, segment_obstacle_distance
+from ms_visavoid.policies.checkpoint import load_actor
+from ms_visavoid.policies.expert import ExpertPolicy
+from ms_visavoid.policies.networks import Actor, obs_to
+from ms_visavoid.robot.agent import KinovaGen3
+from ms_visavoid.spec import STATE_DIM, TASK_ID, LabelLayout, Obstacles
 
 POLICY_NAMES = ("random", "naive", "naive-align", "detour", "expert")
 """Policies ``load_policy`` knows by name; ``expert:FILE.pt`` is the modular baseline; anything else is a checkpoint or
@@ -35,7 +34,7 @@ clearance are set for."""
 def _state(obs, model: str) -> torch.Tensor:
     """The 23 values both models share: the last 23 of either observation (the scalar one starts with the obstacle
     label, 3 values for the dissertation's task, more for a several-obstacle variant)."""
-    return (obs["state"] if isinstance(obs, dict) else obs)[:, -STATE_DIM["visual"]:]
+    return (obs["state"] if isinstance(obs, dict) else obs)[:, -STATE_DIM:]
 
 
 class RandomPolicy:

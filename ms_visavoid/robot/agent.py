@@ -25,7 +25,6 @@ from pathlib import Path
 import numpy as np
 import sapien
 import torch
-
 from mani_skill.agents.base_agent import BaseAgent, Keyframe
 from mani_skill.agents.controllers import PDJointPosControllerConfig
 from mani_skill.agents.controllers.pd_ee_pose import PDEEPoseController, PDEEPoseControllerConfig
@@ -35,35 +34,26 @@ from mani_skill.utils.geometry.rotation_conversions import (
     quaternion_to_axis_angle,
     quaternion_to_matrix,
 )
-from mani_skill.utils.structs import Pose
+from mani_skill.utils.structs import Articulation, Pose
+
 from ms_visavoid.arrays import like, namespace, norm, to_numpy, to_torch
-
-ASSET_DIR = Path(__file__).resolve().parent / "assets" / "kinova_gen3"
-if not ASSET_DIR.exists():  # a source checkout used without installing
-    ASSET_DIR = Path(__file__).resolve().parents[1] / "assets" / "kinova_gen3"
-URDF_PATH = ASSET_DIR / "gen3.urdf"
-"""The robot description: visuals (cylinders) and collisions (one capsule per link)."""
-KINEMATICS_URDF_PATH = ASSET_DIR / "gen3_kinematics.urdf"
-"""The same kinematic chain without geometry, for the IK solvers."""
-
-ARM_JOINTS = [f"joint_{i}" for i in range(1, 8)]
-ARM_LINKS = [
-    "base_link",
-    "shoulder_link",
-    "half_arm_1_link",
-    "half_arm_2_link",
-    "forearm_link",
-    "spherical_wrist_1_link",
-    "spherical_wrist_2_link",
-    "bracelet_link",
-]
-TCP_LINK = "tool_frame"
-"""The tool point: 6.46 cm beyond the flange along its axis, where the task measures the end-effector."""
-
-START_QPOS = np.array([0.03778069, -1.77997233, 0.0, 2.28200646, -0.04309277, 1.06915388, 0.0])
-"""Joint values that put the tool point at (-0.029, -0.015, 0.473) m in the base frame with the tool
-axis along +x (the dissertation's start pose), joint 3 at 0 as there; solved by
-``scripts/solve_start_pose.py`` for this URDF."""
+from ms_visavoid.geometry import quat_from_euler_xyz, quat_mul
+from ms_visavoid.robot.constants import (
+    AGENT_HIGH,
+    AGENT_LOW,
+    ARM_DAMPING,
+    ARM_FORCE_LIMIT,
+    ARM_JOINTS,
+    ARM_STIFFNESS,
+    KINEMATICS_URDF_PATH,
+    MAX_DECOUPLING,
+    POS_STEP,
+    ROT_STEP,
+    START_QPOS,
+    TCP_LINK,
+    URDF_PATH,
+)
+from ms_visavoid.robot.kinematics import read_capsules
 
 
 @functools.cache
@@ -114,28 +104,6 @@ def dls_ik(
         quaternion_to_axis_angle(matrix_to_quaternion(target_rot @ m[:, :3, :3].transpose(1, 2))), dim=1
     )
     return q, (pos_err < pos_tol) & ((rot_err < rot_tol) | position_only)
-
-
-def quat_mul(a, b):
-    """Hamilton product of wxyz quaternions, batched; numpy or torch."""
-    aw, ax, ay, az = (a[..., k] for k in range(4))
-    bw, bx, by, bz = (b[..., k] for k in range(4))
-    return namespace(a, b).stack([
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    ], axis=-1)  # fmt: skip
-
-
-def quat_from_euler_xyz(e):
-    """wxyz quaternion of R = Rx(e0) Ry(e1) Rz(e2), as ManiSkill's ``euler_angles_to_matrix(e, "XYZ")``; numpy or torch."""
-    xp = namespace(e)
-    c, s = xp.cos(e / 2), xp.sin(e / 2)
-    # qx * qy * qz expanded: the zero terms of the three axis quaternions drop out exactly.
-    w, x, y, z = c[:, 0] * c[:, 1], s[:, 0] * c[:, 1], c[:, 0] * s[:, 1], s[:, 0] * s[:, 1]  # qx * qy
-    return xp.stack([w * c[:, 2] - z * s[:, 2], x * c[:, 2] + y * s[:, 2], y * c[:, 2] - x * s[:, 2],
-                     w * s[:, 2] + z * c[:, 2]], axis=-1)
 
 
 class AgentPoseController(PDEEPoseController):
@@ -274,11 +242,11 @@ class AgentPoseController(PDEEPoseController):
 
 @dataclass
 class AgentPoseControllerConfig(PDEEPoseControllerConfig):
-    agent_low: tuple[float, float, float] = (-1.0, -1.0, 0.0)
+    agent_low: tuple[float, float, float] = AGENT_LOW
     """Lower corner of the box the agent is clamped to, in the robot's base frame (m)."""
-    agent_high: tuple[float, float, float] = (1.0, 1.0, 2.0)
+    agent_high: tuple[float, float, float] = AGENT_HIGH
     """Upper corner of that box (m)."""
-    max_decoupling: float = 0.3
+    max_decoupling: float = MAX_DECOUPLING
     """Largest distance (m) the agent may be from the tool point."""
     max_joint_step: float = float("inf")
     """Largest joint change (rad) accepted from one IK solve (off by default, as the original, whose arm goes to
@@ -311,14 +279,12 @@ class KinovaGen3(BaseAgent):
     arm_joint_names = ARM_JOINTS
     tcp_link_name = TCP_LINK
     # Critically damped for the links' inertia; gravity is compensated (ManiSkill disables it on the links).
-    arm_stiffness = [2000, 2000, 2000, 1500, 500, 500, 300]
-    arm_damping = [200, 200, 200, 150, 40, 40, 25]
-    arm_force_limit = [39, 39, 39, 39, 9, 9, 9]
+    arm_stiffness = list(ARM_STIFFNESS)
+    arm_damping = list(ARM_DAMPING)
+    arm_force_limit = list(ARM_FORCE_LIMIT)
 
-    pos_step = 0.01
-    """Largest agent translation per step (m): the dissertation's 1 cm."""
-    rot_step = float(np.deg2rad(2.0))
-    """Largest agent rotation per step and axis (rad): the dissertation's 2 degrees."""
+    pos_step = POS_STEP
+    rot_step = ROT_STEP
 
     def _load_articulation(self, initial_pose=None):
         if not self.scene.can_render():
@@ -364,3 +330,34 @@ class KinovaGen3(BaseAgent):
             pd_joint_delta_pos=pd_joint_delta_pos,
         )
 
+
+class ArmCapsules:
+    """World-frame capsules of an articulation's links, batched over sub-scenes."""
+
+    def __init__(self, robot: Articulation, urdf_path: str | Path, link_names: list[str]):
+        capsules = read_capsules(urdf_path)
+        self.link_names = link_names
+        self.links = [robot.links_map[name] for name in link_names]
+        device = robot.device
+        self.gpu = device.type == "cuda"
+        self.a = torch.tensor(np.stack([capsules[n][0] for n in link_names]), dtype=torch.float32, device=device)
+        self.b = torch.tensor(np.stack([capsules[n][1] for n in link_names]), dtype=torch.float32, device=device)
+        self.radii = torch.tensor([capsules[n][2] for n in link_names], dtype=torch.float32, device=device)
+
+    def segments(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Segment ends in the sub-scene frame, each (N, L, 3)."""
+        if not self.gpu:
+            return tuple(torch.from_numpy(ends) for ends in self.segments_numpy())
+        p = torch.stack([link.pose.p for link in self.links], dim=1)
+        rot = quaternion_to_matrix(torch.stack([link.pose.q for link in self.links], dim=1))
+        a = p + torch.einsum("nlij,lj->nli", rot, self.a)
+        b = p + torch.einsum("nlij,lj->nli", rot, self.b)
+        return a, b
+
+    def segments_numpy(self) -> tuple[np.ndarray, np.ndarray]:
+        """``segments`` as numpy arrays, on a CPU backend: one array from the scenes' SAPIEN link poses
+        (ManiSkill's batched ``Link.pose`` costs ~35 us a call here)."""
+        poses = [obj.entity_pose.to_transformation_matrix() for link in self.links for obj in link._objs]
+        mats = np.array(poses, dtype=np.float32).reshape(len(self.links), -1, 4, 4).transpose(1, 0, 2, 3)
+        p, rot = mats[..., :3, 3], mats[..., :3, :3]
+        return tuple(p + (rot @ ends.numpy()[:, :, None])[..., 0] for ends in (self.a, self.b))

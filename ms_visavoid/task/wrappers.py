@@ -26,26 +26,9 @@ import numpy as np
 import torch
 
 from ms_visavoid.arrays import namespace
-from ms_visavoid.robot import ARM_LINKS
-
-STATE_JOINTS = [0, 1, 3, 4, 5, 6]
-"""Joint indices in the state vector: every joint but joint 3 (index 2)."""
-GREY = {"workspace": 0, "obstacle": 85, "arm": 255}
-REQUIRED_OBS_MODE = {"visual": "segmentation", "scalar": "state_dict"}
-STATE_DIM = {"visual": 23, "scalar": 26}
-
-
-def single_observation_space(model: str, camera_size: int = 64, num_views: int = 1, obstacle_dim: int = 3) -> gym.Space:
-    """One environment's observation space for ``model`` ("visual": image of ``num_views`` channels + state; "scalar":
-    ``obstacle_dim`` label values + the 23 state values, 26 by default)."""
-    if model == "visual":
-        return gym.spaces.Dict(
-            image=gym.spaces.Box(0, 255, (num_views, camera_size, camera_size), np.uint8),
-            state=gym.spaces.Box(-np.inf, np.inf, (STATE_DIM["visual"],), np.float32),
-        )
-    if model == "scalar":
-        return gym.spaces.Box(-np.inf, np.inf, (obstacle_dim + STATE_DIM["visual"],), np.float32)
-    raise ValueError(f"model must be 'visual' or 'scalar', got {model!r}.")
+from ms_visavoid.robot.constants import ARM_LINKS, TOOL_LINKS
+from ms_visavoid.spec.state import GREY, REQUIRED_OBS_MODE, STATE_JOINTS
+from ms_visavoid.spec.variants import single_observation_space
 
 
 def canonical_quaternion(q):
@@ -103,7 +86,7 @@ class VisAvoidObservation(gym.ObservationWrapper):
         ids = base.segmentation_id_map
         lut = torch.zeros(max(ids) + 1, dtype=torch.uint8, device=base.device)
         for seg_id, obj in ids.items():
-            if getattr(obj, "name", "") in (*ARM_LINKS, "end_effector_link", "tool_frame"):
+            if getattr(obj, "name", "") in (*ARM_LINKS, *TOOL_LINKS):
                 lut[seg_id] = GREY["arm"]
         for obstacle in base.obstacles:
             lut[obstacle.per_scene_id.long()] = GREY["obstacle"]

@@ -3,8 +3,8 @@ whole arm.
 
 ``ExpertPolicy(model="scalar")`` reads only the scalar observation (the obstacle label, then target, agent pose,
 joints 1, 2, 4, 5, 6, 7 over pi, tool pose: 26 values for the dissertation's one sphere, 50 for the clutter variant's
-three obstacles with their sizes and shapes; ``task.LabelLayout`` parses the label) and the robot's kinematic model
-(the URDF's joint chain and the task's capsule envelope, ``ms_visavoid.collision.read_capsules``). It never touches
+three obstacles with their sizes and shapes; ``spec.LabelLayout`` parses the label) and the robot's kinematic model
+(the URDF's joint chain and the task's capsule envelope, ``ms_visavoid.geometry.read_capsules``). It never touches
 the simulator: its action is computed from the observation (plus a cached plan for the same scene), so it can act, or
 label a learner's states, from any state.
 
@@ -52,255 +52,19 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import xml.etree.ElementTree as ET
 
 import numpy as np
 import torch
-from transforms3d.euler import euler2mat
 
-from ms_visavoid.collision import (
-    OBSTACLE_SHAPES,
-    obstacle_extent,
-    point_obstacle_distance,
-    read_capsules,
-    segment_obstacle_distance,
-)
-from ms_visavoid.robot import ARM_LINKS, KINEMATICS_URDF_PATH, URDF_PATH, KinovaGen3
-from ms_visavoid.task import LabelLayout, Obstacles
+from ms_visavoid.geometry import obstacle_extent, segment_obstacle_distance
+from ms_visavoid.robot.constants import ARM_DAMPING, ARM_STIFFNESS, CONTROL_DT, POS_STEP, ROT_STEP, SHOULDER
+from ms_visavoid.robot.kinematics import Gen3Model, euler_xyz_matrix, quat_to_matrix, rotation_log
+from ms_visavoid.spec.label import LabelLayout, Obstacles
 
-POS_STEP = KinovaGen3.pos_step
-ROT_STEP = KinovaGen3.rot_step
-STATE_JOINTS = [0, 1, 3, 4, 5, 6]
-TRACKING = 1.0 - np.exp(-0.05 * np.array(KinovaGen3.arm_stiffness) / np.array(KinovaGen3.arm_damping))
+TRACKING = 1.0 - np.exp(-CONTROL_DT * np.array(ARM_STIFFNESS) / np.array(ARM_DAMPING))
 """Fraction of the way to its joint target a joint covers in one control step (0.05 s): the PD drives
 (gravity compensated) behave as first-order lags of time constant damping / stiffness (fitted: 0.39 for
 joints 1-4, 0.45-0.46 for joints 5-7)."""
-SHOULDER = np.array([0.0, 0.0, 0.28481])
-"""Joint 2's axis height on the base axis (m): mode 3 points the tool away from it."""
-SELF_PAIRS = [(i, j) for i in range(len(ARM_LINKS)) for j in range(i + 3, len(ARM_LINKS))]
-"""The task's self-collision pairs (links at least three apart in the chain)."""
-
-
-# ------------------------------------------------------------------------------------------ small math
-def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """wxyz (..., 4) -> (..., 3, 3)."""
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], -1).reshape(q.shape[:-1] + (3, 3))  # fmt: skip
-
-
-def euler_xyz_matrix(e: np.ndarray) -> np.ndarray:
-    """Rx(e0) Ry(e1) Rz(e2), (B, 3) -> (B, 3, 3): the controller's rotation of the agent per step."""
-    ca, cb, cc = np.cos(e[:, 0]), np.cos(e[:, 1]), np.cos(e[:, 2])
-    sa, sb, sc = np.sin(e[:, 0]), np.sin(e[:, 1]), np.sin(e[:, 2])
-    return np.stack([
-        cb * cc, -cb * sc, sb,
-        ca * sc + sa * sb * cc, ca * cc - sa * sb * sc, -sa * cb,
-        sa * sc - ca * sb * cc, sa * cc + ca * sb * sc, ca * cb,
-    ], 1).reshape(-1, 3, 3)  # fmt: skip
-
-
-def rotation_log(m: np.ndarray) -> np.ndarray:
-    """Rotation vector of rotation matrices (..., 3, 3)."""
-    cos = np.clip((np.trace(m, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)
-    angle = np.arccos(cos)
-    v = 0.5 * np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], -1)
-    sin = np.sin(angle)
-    scale = np.where(sin > 1e-6, angle / np.maximum(sin, 1e-12), 1.0)
-    return v * scale[..., None]
-
-
-# ------------------------------------------------------------------------------------------ kinematics
-def _origin(joint) -> np.ndarray:
-    o = joint.find("origin")
-    xyz = [float(v) for v in o.get("xyz", "0 0 0").split()]
-    rpy = [float(v) for v in o.get("rpy", "0 0 0").split()]
-    t = np.eye(4)
-    t[:3, :3] = euler2mat(*rpy, axes="sxyz")
-    t[:3, 3] = xyz
-    return t
-
-
-class Gen3Model:
-    """Batched numpy forward kinematics, Jacobian, IK and capsule collision model of the Gen3 (URDF-read).
-
-    A kinematic state is a tuple ``(R, P, tool_R, tool_p)``: link rotations (B, 8, 3, 3) and origins
-    (B, 8, 3) in ARM_LINKS order (base frame), and the tool frame's rotation (B, 3, 3) and point (B, 3).
-    """
-
-    def __init__(self, kinematics_urdf=KINEMATICS_URDF_PATH, capsule_urdf=URDF_PATH, obstacle_radius: float = 0.075):
-        root = ET.parse(kinematics_urdf).getroot()
-        joints = {j.get("name"): j for j in root.iter("joint")}
-        names = [f"joint_{i}" for i in range(1, 8)]
-        for n in names:
-            axis = [float(v) for v in joints[n].find("axis").get("xyz").split()]
-            assert np.allclose(axis, [0, 0, 1]), f"{n}: expected a z axis"
-        origins = np.stack([_origin(joints[n]) for n in names])
-        # origin @ Rz(q) = cos(q) * _oc + sin(q) * _os + _o0
-        self._oc = np.zeros_like(origins)
-        self._os = np.zeros_like(origins)
-        self._o0 = origins.copy()
-        self._oc[:, :, 0], self._oc[:, :, 1] = origins[:, :, 0], origins[:, :, 1]
-        self._os[:, :, 0], self._os[:, :, 1] = origins[:, :, 1], -origins[:, :, 0]
-        self._o0[:, :, :2] = 0.0
-        self._tool = _origin(joints["end_effector"]) @ _origin(joints["tool_frame_joint"])
-        self.lower = np.array([float(joints[n].find("limit").get("lower")) for n in names])
-        self.upper = np.array([float(joints[n].find("limit").get("upper")) for n in names])
-        caps = read_capsules(capsule_urdf)
-        self.cap_a = np.stack([caps[n][0] for n in ARM_LINKS])
-        self.cap_b = np.stack([caps[n][1] for n in ARM_LINKS])
-        self.cap_ends = np.stack([self.cap_a, self.cap_b], axis=2)  # (8, 3, 2): both ends as columns
-        self.radii = np.array([caps[n][2] for n in ARM_LINKS])
-        self.obstacle_radius = float(obstacle_radius)
-        self.pair_i = np.array([p[0] for p in SELF_PAIRS])
-        self.pair_j = np.array([p[1] for p in SELF_PAIRS])
-        self.pair_r = self.radii[self.pair_i] + self.radii[self.pair_j]
-        rot, pos, tool_r, tool_p = self.fk(np.zeros((1, 7)))
-        self.wrist_in_tool = tool_r[0].T @ (pos[0, 6] - tool_p[0])  # the wrist centre (J6) in the tool frame
-        self.eye6 = np.eye(6)
-
-    # forward kinematics ------------------------------------------------------------
-    def fk(self, q: np.ndarray):
-        """The kinematic state (R, P, tool_R, tool_p) of configurations q (B, 7)."""
-        b = len(q)
-        c, s = np.cos(q)[:, :, None, None], np.sin(q)[:, :, None, None]
-        m = c * self._oc + s * self._os + self._o0  # (B, 7, 4, 4): origin_i @ Rz(q_i)
-        t = np.empty((b, 8, 4, 4))
-        t[:, 0] = np.eye(4)
-        cur = m[:, 0]
-        t[:, 1] = cur
-        for i in range(1, 7):
-            cur = cur @ m[:, i]
-            t[:, i + 1] = cur
-        tool = cur @ self._tool
-        return t[:, :, :3, :3], t[:, :, :3, 3], tool[:, :3, :3], tool[:, :3, 3]
-
-    def recover_q3(self, q6: np.ndarray, tool_quat: np.ndarray) -> np.ndarray:
-        """Joint 3 from joints 1, 2, 4, 5, 6, 7 and the tool orientation (closed form)."""
-        q = np.zeros((len(q6), 7))
-        q[:, STATE_JOINTS] = q6
-        rot, _, tool_r, _ = self.fk(q)  # with q3 = 0: half_arm_2's frame is A, the tool's is A B
-        a_t = np.swapaxes(rot[:, 3], 1, 2)
-        b_t = np.swapaxes(a_t @ tool_r, 1, 2)
-        m = a_t @ quat_to_matrix(tool_quat) @ b_t
-        return np.arctan2(m[:, 1, 0], m[:, 0, 0])
-
-    def full_q(self, q6: np.ndarray, tool_quat: np.ndarray) -> np.ndarray:
-        q = np.zeros((len(q6), 7))
-        q[:, STATE_JOINTS] = q6
-        q[:, 2] = self.recover_q3(q6, tool_quat)
-        return q
-
-    def capsules(self, state) -> tuple[np.ndarray, np.ndarray]:
-        """World capsule ends (B, 8, 3) each."""
-        ends = state[0] @ self.cap_ends + state[1][..., None]
-        return ends[..., 0], ends[..., 1]
-
-    @staticmethod
-    def jacobian(state) -> np.ndarray:
-        """Geometric Jacobian (B, 6, 7) of the tool point: linear rows, then angular (world frame)."""
-        z = state[0][:, 1:, :, 2]
-        d = state[3][:, None] - state[1][:, 1:]
-        j = np.empty((len(z), 6, 7))
-        j[:, 0] = z[..., 1] * d[..., 2] - z[..., 2] * d[..., 1]
-        j[:, 1] = z[..., 2] * d[..., 0] - z[..., 0] * d[..., 2]
-        j[:, 2] = z[..., 0] * d[..., 1] - z[..., 1] * d[..., 0]
-        j[:, 3:] = np.swapaxes(z, 1, 2)
-        return j
-
-    # inverse kinematics -------------------------------------------------------------
-    @staticmethod
-    def pose_error(state, p: np.ndarray, r: np.ndarray) -> np.ndarray:
-        """(B, 6): position error and sin(angle) * axis of the rotation error (world frame)."""
-        m = r @ np.swapaxes(state[2], 1, 2)
-        err = np.empty((len(p), 6))
-        err[:, :3] = p - state[3]
-        err[:, 3] = 0.5 * (m[:, 2, 1] - m[:, 1, 2])
-        err[:, 4] = 0.5 * (m[:, 0, 2] - m[:, 2, 0])
-        err[:, 5] = 0.5 * (m[:, 1, 0] - m[:, 0, 1])
-        return err
-
-    def ik_step(self, q, state, p, r, damping: float = 1e-5, max_step: float = 0.6):
-        """The controller's IK, modelled: one damped least-squares step from ``q`` (kinematic state
-        ``state``) to tool pose (p, R), the minimum-norm joint motion the controller's CLIK converges to
-        for small moves. Success needs the joint limits and the wrist centre within the arm's reach
-        (shoulder to wrist distance in (0.237, 0.7345) m: elbow at its limit / stretched).
-        Returns (q_target, success)."""
-        err = self.pose_error(state, p, r)
-        j = self.jacobian(state)
-        jt = np.swapaxes(j, 1, 2)
-        dq = (jt @ np.linalg.solve(j @ jt + damping * self.eye6, err[..., None]))[..., 0]
-        big = np.abs(dq).max(1)
-        q_new = q + dq * np.minimum(1.0, max_step / np.maximum(big, 1e-12))[:, None]
-        w = p + (r @ self.wrist_in_tool) - state[1][:, 2]
-        reach = np.sqrt((w * w).sum(1))
-        ok = (q_new >= self.lower).all(1) & (q_new <= self.upper).all(1) & (reach < 0.7345) & (reach > 0.237)
-        return q_new, ok & (big < max_step)
-
-    # collision model ----------------------------------------------------------------
-    def clearances(self, state, agent_pos, obstacle, self_check: bool = True):
-        """Per row: arm-obstacle, agent-obstacle, self, workspace clearances (m; <= 0 is a collision).
-
-        ``obstacle``: ``Obstacles`` (B, K), every one checked (spheres with the point-segment distance, other shapes
-        with ``collision.segment_obstacle_distance``), or centres (B, 3) of spheres of ``obstacle_radius``.
-        ``self_check=False`` skips the (costlier) self-collision term (returned as +inf)."""
-        ends = self.capsules(state)
-        a = np.moveaxis(ends[0], 2, 0)  # (3, B, 8): coordinates first, elementwise arithmetic below
-        b = np.moveaxis(ends[1], 2, 0)
-        if not isinstance(obstacle, Obstacles):
-            obstacle = Obstacles(obstacle[:, None], np.zeros((len(obstacle), 1), dtype=np.int64),
-                                 np.full((len(obstacle), 1, 3), self.obstacle_radius))
-        if (obstacle.shape == OBSTACLE_SHAPES.index("sphere")).all():
-            o = np.moveaxis(obstacle.centre, 2, 0)[..., None]  # (3, B, K, 1)
-            radius = obstacle.half[..., 0]  # (B, K)
-            arm = (_psd(o, a[:, :, None], b[:, :, None]) - (self.radii + radius[..., None])).min(2).min(1)
-            da = agent_pos[:, None] - obstacle.centre
-            agent = (np.sqrt((da * da).sum(2)) - radius).min(1)
-        else:  # exact for every shape
-            gap = segment_obstacle_distance(ends[0][:, None], ends[1][:, None], obstacle.centre[:, :, None],
-                                            obstacle.shape[:, :, None], obstacle.half[:, :, None])  # (B, K, 8)
-            arm = (gap - self.radii).min(2).min(1)
-            agent = point_obstacle_distance(agent_pos[:, None], *obstacle).min(1)
-        if self_check:
-            i, j = self.pair_i, self.pair_j
-            selfc = (_ssd(a[:, :, i], b[:, :, i], a[:, :, j], b[:, :, j]) - self.pair_r).min(1)
-        else:
-            selfc = np.full(len(agent), np.inf)
-        floor = np.minimum(a[2, :, 1:] - self.radii[1:], b[2, :, 1:] - self.radii[1:]).min(1)
-        ext = np.maximum(np.maximum(np.abs(a[0, :, 1:]), np.abs(a[1, :, 1:])),
-                         np.maximum(np.abs(b[0, :, 1:]), np.abs(b[1, :, 1:])))
-        wall = 1.0 - (ext + self.radii[1:]).max(1)
-        return arm, agent, selfc, np.minimum(floor, wall)
-
-
-def _dot(u, v):
-    return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
-
-
-def _psd(p, a, b):
-    """Point-segment distance on coordinate-first arrays (3, ...), as ``collision.point_segment_distance``."""
-    ab, ap = b - a, p - a
-    t = np.minimum(np.maximum(_dot(ap, ab) / np.maximum(_dot(ab, ab), 1e-12), 0.0), 1.0)
-    d = ap - t * ab
-    return np.sqrt(_dot(d, d))
-
-
-def _ssd(a1, b1, a2, b2):
-    """Segment-segment distance on coordinate-first arrays (3, ...), as ``collision.segment_segment_distance``."""
-    d1, d2, r = b1 - a1, b2 - a2, a1 - a2
-    a = np.maximum(_dot(d1, d1), 1e-12)
-    e = np.maximum(_dot(d2, d2), 1e-12)
-    f, c, b = _dot(d2, r), _dot(d1, r), _dot(d1, d2)
-    s = np.minimum(np.maximum((b * f - c * e) / np.maximum(a * e - b * b, 1e-12), 0.0), 1.0)
-    t = (b * s + f) / e
-    tc = np.minimum(np.maximum(t, 0.0), 1.0)
-    s = np.where(t != tc, np.minimum(np.maximum((b * tc - c) / a, 0.0), 1.0), s)
-    d = r + s * d1 - tc * d2
-    return np.sqrt(_dot(d, d))
 
 
 # ------------------------------------------------------------------------------------------ the expert
@@ -309,7 +73,7 @@ class ExpertPolicy:
 
     ``policy(obs) -> (N, 6)`` float32 actions in [-1, 1], ordered (dx, dy, dz, droll, dpitch, dyaw);
     ``obs`` is the (N, D + 23) scalar observation, or a dict with it under ``"state"``: (N, 26) for the dissertation's
-    task; ``layout`` (a ``task.LabelLayout`` or a task id) says how its obstacle label is laid out, None: the registered
+    task; ``layout`` (a ``spec.LabelLayout`` or a task id) says how its obstacle label is laid out, None: the registered
     task of that width (50 values: the clutter variant). ``obstacle_radius`` is the obstacles' size where the label has
     none; ``block_distance`` (m) adds detour candidates around a further obstacle that near the straight line.
     """

@@ -8,7 +8,7 @@ ceil((episodes - i) / n) episodes and ignores later ones, so with ``ms_visavoid.
 ``seed .. seed + episodes - 1``, whatever the policy and whatever ``n``. Counting the first episodes
 to finish would over-represent short ones.
 
-A recorder (``ms_visavoid.viz.EpisodeRecorder``, or anything with its four methods) sees every step
+A recorder (``ms_visavoid.tools.viz.EpisodeRecorder``, or anything with its four methods) sees every step
 of the episodes it selects:
 
 - ``begin(envs, policy, seed)`` once per ``evaluate`` call;
@@ -33,6 +33,7 @@ from typing import Any, Protocol
 
 import numpy as np
 import torch
+
 
 class Recorder(Protocol):
     def begin(self, envs: Any, policy: Any, seed: int | None) -> None: ...
@@ -134,7 +135,7 @@ def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed
     the episode's steps, and ``obstacle_hidden``: the fraction of those steps where none showed (the sphere
     out of the picture or behind the arm). The policy should be deterministic (no exploration noise).
     """
-    from ms_visavoid.wrappers import GREY
+    from ms_visavoid.spec import GREY
 
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")

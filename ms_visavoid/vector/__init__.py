@@ -12,7 +12,7 @@ for every row (meaningful where ``terminated | truncated``). ``info["obstacle_po
 ``info["obstacle_label"]`` are always those of the returned observation (the label: the auxiliary head's target;
 the obstacle's position for the dissertation's task).
 
-Any registered variant (``env_id``, ``ms_visavoid.task.VARIANTS``) batches the same way; the observation space is
+Any registered variant (``env_id``, ``ms_visavoid.spec.VARIANTS``) batches the same way; the observation space is
 the task's own (``VisAvoidObservation.single_observation_space``: more camera views, a longer scalar label). For a
 task with an ``obstacle_size_range`` every full ``reset`` reconfigures the scenes, so that row i's obstacle sizes are
 drawn from its own first seed, the same on either backend (see the task's docstring).
@@ -40,9 +40,9 @@ import numpy as np
 import torch
 
 from ms_visavoid.arrays import to_numpy, to_torch
-from ms_visavoid.shared_batch import SharedBatch
-from ms_visavoid.task import INFO_KEYS, TASK_ID
-
+from ms_visavoid.spec import TASK_ID
+from ms_visavoid.task import INFO_KEYS
+from ms_visavoid.vector.shared_batch import SharedBatch
 
 RASTERIZER_THREADS = 0
 """``LP_NUM_THREADS`` of a CPU worker: lavapipe's rasteriser threads (0: it rasterises in the calling thread). By default
@@ -60,7 +60,8 @@ def make_task(model: str, num_envs: int = 1, task_kwargs: dict | None = None, si
               env_id: str = TASK_ID) -> gym.Env:
     """One ``env_id`` (``Gen3ReachAvoid-v1`` or a variant) wrapped in ``VisAvoidObservation(model)``."""
     import ms_visavoid  # noqa: F401  (registers the task)
-    from ms_visavoid.wrappers import REQUIRED_OBS_MODE, VisAvoidObservation
+    from ms_visavoid.spec import REQUIRED_OBS_MODE
+    from ms_visavoid.task.wrappers import VisAvoidObservation
 
     if model not in REQUIRED_OBS_MODE:
         raise ValueError(f"model must be 'visual' or 'scalar', got {model!r}")

@@ -1,0 +1,154 @@
+"""The registered tasks and their arguments: ``TaskConfig`` owns every task argument (its default, its check) and
+``VARIANTS`` names the registered ids, each a set of arguments over the defaults. What a task observes (the label's
+layout, the cameras, the observation spaces) follows from its config, so it is known without building the task.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from ms_visavoid.spec.label import OBSTACLE_SHAPES, LabelLayout
+from ms_visavoid.spec.state import STATE_DIM
+
+TASK_ID = "Gen3ReachAvoid-v1"
+CLUTTER_TASK_ID = "Gen3ReachAvoidClutter-v1"
+TWO_CAMERA_TASK_ID = "Gen3ReachAvoidTwoCam-v1"
+CLUTTER_TWO_CAMERA_TASK_ID = "Gen3ReachAvoidClutterTwoCam-v1"
+MAX_EPISODE_STEPS = 250
+SUPPORTED_ROBOTS = ("kinova_gen3",)
+
+CAMERAS = {"top": "policy_camera", "side": "side_camera"}
+"""``camera_views`` entry -> ManiSkill sensor name (``obs["sensor_data"][name]``)."""
+CAMERA_POSES = {
+    "top": dict(eye=(0.0, 0.0, 2.0), target=(0.0, 0.0, 0.0), up=(1.0, 0.0, 0.0), fov_deg=60.0),
+    "side": dict(eye=(0.25, -0.98, 0.55), target=(0.25, 0.0, 0.55), up=(0.0, 0.0, 1.0), fov_deg=90.0),
+}
+"""Each view's camera (sub-scene frame, m; vertical field of view in degrees): top, 2 m above the base looking straight
+down, image up +x (the dissertation's); side, just inside the -y wall at mid height looking along +y, image up +z."""
+CAMERA_NEAR, CAMERA_FAR = 0.01, 2.5
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskConfig:
+    """Every argument of the task beyond ManiSkill's, with its default (the dissertation's task) and its check; see the
+    Arguments table of ``Gen3ReachAvoidEnv``. Sequences are stored as tuples, sizes as floats."""
+
+    robot_uids: str = "kinova_gen3"
+    num_obstacles: int = 1
+    obstacle_radius: float = 0.075
+    obstacle_shapes: tuple[str, ...] = ("sphere",)
+    obstacle_size_range: tuple[float, float] | None = None
+    camera_views: tuple[str, ...] = ("top",)
+    success_distance: float = 0.10
+    max_decoupling: float = 0.3
+    decoupling_deadband: float = 0.02
+    c_target: float = 10.0
+    c_obstacle: float = 1.0
+    c_decoupling: float = 1.0
+    huber_delta: float = 0.5
+    d_ref: float = 0.2
+    obstacle_power: float = 8.0
+    success_reward: float = 20.0
+    collision_reward: float = -15.0
+    camera_size: int = 64
+
+    def __post_init__(self):
+        def put(name, value):
+            object.__setattr__(self, name, value)
+
+        if self.robot_uids not in SUPPORTED_ROBOTS:
+            raise ValueError(f"{TASK_ID}: robot_uids={self.robot_uids!r} is not supported; the task is built for "
+                             f"{' or '.join(map(repr, SUPPORTED_ROBOTS))} (leave robot_uids out).")
+        if (self.num_obstacles < 0 or self.obstacle_radius <= 0 or self.success_distance <= 0
+                or self.max_decoupling <= 0):
+            raise ValueError(
+                f"{TASK_ID}: num_obstacles must be >= 0 and obstacle_radius, success_distance, max_decoupling > 0; "
+                f"got {self.num_obstacles}, {self.obstacle_radius}, {self.success_distance}, {self.max_decoupling}."
+            )
+        shapes = (self.obstacle_shapes,) if isinstance(self.obstacle_shapes, str) else tuple(self.obstacle_shapes)
+        if not shapes or len(set(shapes)) != len(shapes) or not set(shapes) <= set(OBSTACLE_SHAPES):
+            raise ValueError(f"{TASK_ID}: obstacle_shapes must be distinct names of {OBSTACLE_SHAPES}, "
+                             f"got {self.obstacle_shapes!r}.")
+        put("obstacle_shapes", shapes)
+        if self.obstacle_size_range is not None:
+            lo, hi = (float(v) for v in self.obstacle_size_range)
+            if not 0 < lo <= hi:
+                raise ValueError(f"{TASK_ID}: obstacle_size_range must be (lo, hi) with 0 < lo <= hi, "
+                                 f"got {self.obstacle_size_range!r}.")
+            put("obstacle_size_range", (lo, hi))
+        views = (self.camera_views,) if isinstance(self.camera_views, str) else tuple(self.camera_views)
+        if not views or len(set(views)) != len(views) or not set(views) <= set(CAMERAS):
+            raise ValueError(f"{TASK_ID}: camera_views must be distinct names of {tuple(CAMERAS)}, "
+                             f"got {self.camera_views!r}.")
+        put("camera_views", views)
+        put("num_obstacles", int(self.num_obstacles))
+        put("camera_size", int(self.camera_size))
+        for f in dataclasses.fields(self):
+            if f.type == "float":
+                put(f.name, float(getattr(self, f.name)))
+
+    @classmethod
+    def split(cls, kwargs: dict[str, Any]) -> tuple[TaskConfig, dict[str, Any]]:
+        """The task's own arguments of ``kwargs`` as a config, and the rest (ManiSkill's)."""
+        own = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in kwargs.items() if k in own}), {k: v for k, v in kwargs.items() if k not in own}
+
+    @property
+    def label_layout(self) -> LabelLayout:
+        """The layout of ``obstacle_label``."""
+        return LabelLayout(self.num_obstacles, self.obstacle_shapes,
+                           self.obstacle_size_range is not None or len(self.obstacle_shapes) > 1, self.obstacle_radius)
+
+    @property
+    def spheres_only(self) -> bool:
+        """Every obstacle is a sphere (the dissertation's shape)."""
+        return self.obstacle_shapes == ("sphere",)
+
+    @property
+    def dissertation_obstacles(self) -> bool:
+        """Every obstacle is a sphere of ``obstacle_radius``: d_obstacle is then computed as the centre distance."""
+        return self.spheres_only and self.obstacle_size_range is None
+
+    @property
+    def camera_names(self) -> list[str]:
+        """The ManiSkill sensor names of ``camera_views``, in image channel order."""
+        return [CAMERAS[view] for view in self.camera_views]
+
+    def observation_space(self, model: str) -> gym.Space:
+        """One environment's observation space of the ``model`` kind ("visual": image + 23 values; "scalar": label +
+        23 values)."""
+        return single_observation_space(model, self.camera_size, len(self.camera_views), self.label_layout.dim)
+
+
+def single_observation_space(model: str, camera_size: int = 64, num_views: int = 1, obstacle_dim: int = 3) -> gym.Space:
+    """One environment's observation space for ``model`` ("visual": image of ``num_views`` channels + state; "scalar":
+    ``obstacle_dim`` label values + the 23 state values, 26 by default)."""
+    if model == "visual":
+        return gym.spaces.Dict(
+            image=gym.spaces.Box(0, 255, (num_views, camera_size, camera_size), np.uint8),
+            state=gym.spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float32),
+        )
+    if model == "scalar":
+        return gym.spaces.Box(-np.inf, np.inf, (obstacle_dim + STATE_DIM,), np.float32)
+    raise ValueError(f"model must be 'visual' or 'scalar', got {model!r}.")
+
+
+VARIANTS: dict[str, dict[str, Any]] = {
+    TASK_ID: {},
+    CLUTTER_TASK_ID: dict(num_obstacles=3, obstacle_shapes=("sphere", "box", "capsule"), obstacle_size_range=(0.05, 0.1)),
+    TWO_CAMERA_TASK_ID: dict(camera_views=("top", "side")),
+}
+"""Registered task id -> its arguments beyond ``Gen3ReachAvoid-v1``'s defaults (ManiSkill's ``register_env`` keyword
+arguments: ``gym.make(id, ...)`` takes the same arguments, and these as its defaults)."""
+VARIANTS[CLUTTER_TWO_CAMERA_TASK_ID] = dict(VARIANTS[CLUTTER_TASK_ID], **VARIANTS[TWO_CAMERA_TASK_ID])
+
+
+def task_config(env_id: str = TASK_ID, **overrides) -> TaskConfig:
+    """The config of the registered task ``env_id`` (with ``overrides``); a ValueError naming the ids otherwise."""
+    if env_id not in VARIANTS:
+        raise ValueError(f"{env_id!r} is not a task of this package: use one of {', '.join(VARIANTS)}")
+    return TaskConfig(**{**VARIANTS[env_id], **overrides})
