@@ -71,7 +71,7 @@ from baselines.run_dir import (
     start_state,
 )
 from baselines.td3 import evaluate_policy
-from ms_visavoid.policies import DetourPolicy, Policy
+from ms_visavoid.policies import DetourPolicy, PolicySpec, TrainedPolicy
 from ms_visavoid.policies.expert import ExpertPolicy
 from ms_visavoid.policies.networks import Actor, Obs, count_parameters, net_kwargs, obs_to
 from ms_visavoid.spec import TASK_ID, LabelLayout
@@ -85,18 +85,11 @@ class Args:
     """seed of torch, numpy, python random and the training environments"""
     total_timesteps: int = 160_000
     """labelled transitions to collect, all rounds and environments together"""
-    teacher: Literal["detour", "expert"] = "detour"
-    """who labels every state: the detour rule (a function of the state) or the whole-arm planner (tracking its plan)"""
-    detour_trigger: float = 0.175
-    """teacher detour: it detours where the agent-target segment passes within this distance of the obstacle centre"""
-    detour_clearance: float = 0.25
-    """teacher detour: distance (m) of its detour point from the obstacle centre (wider margins make a teacher that a
-    student with a less exact view of the obstacle can follow: docs/results.md)"""
-    detour_lift: float = 0.7
-    """teacher detour: upward tilt of its detour direction (DetourPolicy's lift)"""
-    detour_height_weight: float = 1.0
-    """teacher detour: weight of the obstacle's height offset in its detour direction (0: the way around from the
-    horizontal offset alone, robust to a top-down view's height error; DetourPolicy's height_weight)"""
+    teacher: str = "detour"
+    """who labels every state, in the policy grammar of evaluation (ms_visavoid.policies.PolicySpec): "detour" (the detour
+    rule, a function of the state), "detour:NAME=VALUE,..." (with other settings: trigger, clearance, lift, band,
+    rot_gain, height_weight; the visual recipe's is detour:clearance=0.35,lift=0.5,height_weight=0) or "expert" (the
+    whole-arm planner, tracking its plan)"""
     reset_scenes: int = 20_000
     """scenes whose first observation is labelled before round 0 (a reset each, no steps; 0: none)"""
     expert_steps: int = 16_000
@@ -157,6 +150,19 @@ class Args:
     """torch CPU threads while learning (collection uses one: the workers hold the cores then)"""
 
 
+LEGACY_TEACHER_FLAGS = ("trigger", "clearance", "lift", "height_weight")
+"""The --detour-NAME flags of runs before --teacher took the policy grammar (their checkpoints still resume)."""
+
+
+def upgrade_saved_args(saved: dict[str, Any]) -> dict[str, Any]:
+    """A run's saved arguments in today's names: the old --detour-NAME flags become --teacher detour:NAME=VALUE,..."""
+    saved = dict(saved)
+    old = {name: saved.pop(f"detour_{name}") for name in LEGACY_TEACHER_FLAGS if f"detour_{name}" in saved}
+    if old and saved.get("teacher", "detour") == "detour":
+        saved["teacher"] = "detour:" + ",".join(f"{name}={value}" for name, value in old.items())
+    return saved
+
+
 def resolve_args(args: Args) -> Args:
     """Fill in the default run directory and reject values the loop cannot run with."""
     run_dir = args.run_dir if args.run_dir is not None else Path(f"runs/dagger_{args.model}_s{args.seed}")
@@ -176,7 +182,11 @@ def resolve_args(args: Args) -> Args:
                              f"({args.num_envs}): rounds end on whole steps of every environment")
     if not 0.0 <= args.beta <= 1.0 or args.noise < 0 or args.track_tolerance < 0 or args.aux_weight < 0:
         raise ValueError(f"need 0 <= beta <= 1 and noise, track_tolerance, aux_weight >= 0: {args}")
-    if args.detour_focus < 0 or (args.detour_focus > 0 and args.teacher != "detour"):
+    teacher = PolicySpec.parse(args.teacher)  # a clear error for a bad name or setting
+    if not teacher.privileged:
+        raise ValueError(f"--teacher {args.teacher}: the teacher reads the true obstacles; use detour, "
+                         "detour:NAME=VALUE,... or expert")
+    if args.detour_focus < 0 or (args.detour_focus > 0 and teacher.kind != "detour"):
         raise ValueError(f"--detour-focus must be >= 0 and needs --teacher detour (it weighs states by that rule's "
                          f"detour weight), got {args.detour_focus} with --teacher {args.teacher}")
     if args.lr <= 0 or (args.lr_final is not None and not 0 < args.lr_final <= args.lr):
@@ -184,11 +194,6 @@ def resolve_args(args: Args) -> Args:
     if args.num_obstacles is not None and args.num_obstacles < 1:
         raise ValueError(f"--num-obstacles must be >= 1 (the teacher goes around an obstacle), got {args.num_obstacles}")
     label_layout(args)  # refuses an unknown --env-id
-    if not 0.0 <= args.detour_height_weight <= 1.0:
-        raise ValueError(f"--detour-height-weight must be in [0, 1], got {args.detour_height_weight}")
-    if not 0.0 < args.detour_trigger < args.detour_clearance:
-        raise ValueError(f"need 0 < --detour-trigger < --detour-clearance (the detour point lies beyond the distance "
-                         f"that triggers it), got {args.detour_trigger} and {args.detour_clearance}")
     return args
 
 
@@ -277,9 +282,9 @@ def expert_input(obs: Obs, obstacle_label: torch.Tensor) -> torch.Tensor:
 
 def make_teacher(args: Args):
     """The labelling policy on the scalar observation: ``DetourPolicy`` or ``ExpertPolicy`` in tracking mode."""
-    if args.teacher == "detour":
-        return DetourPolicy(trigger=args.detour_trigger, clearance=args.detour_clearance, lift=args.detour_lift,
-                            height_weight=args.detour_height_weight, layout=label_layout(args))
+    spec = PolicySpec.parse(args.teacher)
+    if spec.kind == "detour":
+        return DetourPolicy(layout=label_layout(args), **dict(spec.settings))
     return ExpertPolicy(track_tolerance=args.track_tolerance, layout=label_layout(args))
 
 
@@ -387,7 +392,7 @@ def evaluate_and_save(args: Args, student: DAgger, dataset: LabelledStates, rng:
                       state: TrainState, eval_envs, r: int, start: float, wall0: float, **extra) -> dict[str, Any]:
     """The in-training evaluation after a round (or the final fit), logged; best.pt if it scores best, latest.pt."""
     torch.set_num_threads(1)
-    result = evaluate_policy(Policy(student.actor, student.device), eval_envs, args.eval_episodes,
+    result = evaluate_policy(TrainedPolicy(student.actor, student.device), eval_envs, args.eval_episodes,
                              seed=args.seed + args.eval_seed_offset)
     state.wall_time = wall0 + time.time() - start
     record = {"kind": "eval", "step": state.global_step, "wall_time": state.wall_time, "time": time.time(),
@@ -453,7 +458,7 @@ def main(args: Args | None = None, env_fn=make_envs) -> dict[str, Any]:
 
 def parse_args(argv: Sequence[str] | None = None) -> Args:
     """tyro's CLI; with ``--resume`` and an existing latest.pt, the saved arguments become the defaults."""
-    return parse_resumable(Args, resolve_args, argv)
+    return parse_resumable(Args, resolve_args, argv, upgrade_saved_args)
 
 
 if __name__ == "__main__":

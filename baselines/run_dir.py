@@ -50,8 +50,10 @@ def args_to_dict(args: Any) -> dict[str, Any]:
     return {k: str(v) if isinstance(v, Path) else v for k, v in dataclasses.asdict(args).items()}
 
 
-def args_from_dict(cls: type, saved: dict[str, Any]) -> Any:
-    """``cls`` from ``args_to_dict``'s output; unknown keys (from another version) are ignored."""
+def args_from_dict(cls: type, saved: dict[str, Any], upgrade: Any = None) -> Any:
+    """``cls`` from ``args_to_dict``'s output, through ``upgrade`` (old names to today's) where given; unknown keys (from
+    another version) are ignored."""
+    saved = upgrade(saved) if upgrade is not None else saved
     names = {f.name for f in dataclasses.fields(cls)}
     kwargs = {k: v for k, v in saved.items() if k in names}
     if kwargs.get("run_dir") is not None:
@@ -177,13 +179,13 @@ def start_state(args: Any, agent: Any, buffer: Any, rng: np.random.Generator, re
     return state
 
 
-def parse_resumable(cls: type, resolve: Any, argv: Any = None) -> Any:
+def parse_resumable(cls: type, resolve: Any, argv: Any = None, upgrade: Any = None) -> Any:
     """tyro's CLI for the dataclass ``cls``; with ``--resume`` and an existing latest.pt (in the run directory
     ``resolve(args)`` fills in), the saved arguments become the defaults."""
     args = tyro.cli(cls, args=argv)
     latest = resolve(args).run_dir / "latest.pt"
     if args.resume and latest.is_file():
-        saved = dataclasses.replace(args_from_dict(cls, load_checkpoint(latest)["args"]), resume=True)
+        saved = dataclasses.replace(args_from_dict(cls, load_checkpoint(latest)["args"], upgrade), resume=True)
         args = tyro.cli(cls, args=argv, default=saved)
     return args
 

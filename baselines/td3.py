@@ -60,7 +60,7 @@ from baselines.run_dir import (
     save_latest,
     start_state,
 )
-from ms_visavoid.policies import Policy
+from ms_visavoid.policies import TrainedPolicy
 from ms_visavoid.policies.networks import Actor, Critic, Obs, count_parameters, net_kwargs, obs_to
 from ms_visavoid.tools.evaluation import PERCEPTION_KEYS, evaluate
 
@@ -328,7 +328,7 @@ def train_loop(args: Args, agent: TD3, buffer: ReplayBuffer, rng: np.random.Gene
     nstep = NStepReturns(args.n_step, args.gamma)
 
     def evaluate() -> None:
-        result = evaluate_policy(Policy(agent.actor, agent.device), eval_envs, args.eval_episodes,
+        result = evaluate_policy(TrainedPolicy(agent.actor, agent.device), eval_envs, args.eval_episodes,
                                  seed=args.seed + args.eval_seed_offset)
         record = {"kind": "eval", "step": state.global_step, "wall_time": state.wall_time, "time": time.time(), **result}
         state.eval_history.append(record)

@@ -22,8 +22,8 @@ from typing import Annotated, Any, Literal
 
 import tyro
 
-from ms_visavoid.policies import POLICY_NAMES, load_policy
-from ms_visavoid.spec import TASK_ID, VARIANTS, LabelLayout
+from ms_visavoid.policies import PolicySpec
+from ms_visavoid.spec import TASK_ID, VARIANTS, task_config
 from ms_visavoid.tools.evaluation import PERCEPTION_KEYS, evaluate, git_commit, mean_std, record_outcome
 from ms_visavoid.vector import make_vec_env
 
@@ -53,7 +53,8 @@ class Args:
     """random, naive, naive-align, detour and expert (both privileged), detour:NAME=VALUE,... (the detour rule with
     other settings, e.g. detour:clearance=0.35,lift=0.5,height_weight=0), expert:VISUAL.pt (the expert on that visual
     model's obstacle estimate), or a checkpoint (.pt) written by baselines/td3.py or dagger.py; a path with {seed} in it
-    names one model per seed (seed s evaluates the model trained with seed s, as Table 3)"""
+    names one model per seed (seed s evaluates the model trained with seed s, as Table 3). A trained model played on
+    another task than its own prints one line saying so (that measures transfer)"""
     episodes: int = 100
     """episodes per seed"""
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2, 3, 4])
@@ -163,64 +164,44 @@ def validate(args: Args) -> None:
                          "evaluation's 1.5 * 10^9)")
 
 
-def check_fits(policy: Any, spec: str, env_id: str) -> None:
-    """Refuse a trained policy whose observation is not the task's (another camera count, another label), saying which
-    task fits, before anything starts."""
-    actor = getattr(policy, "actor", None) or getattr(getattr(policy, "perception", None), "actor", None)
-    if actor is None:
-        return
-    views = VARIANTS[env_id].get("camera_views", ("top",))
-    if actor.image_shape is not None and actor.image_shape[0] != len(views):
-        raise ValueError(f"{spec} sees {actor.image_shape[0]} camera view(s), but --env-id {env_id} gives "
-                         f"{len(views)} ({', '.join(views)}): pass the --env-id it was trained on (its card's command)")
-    width = LabelLayout.of(env_id).scalar_width
-    if actor.image_shape is None and actor.state_dim != width:
-        raise ValueError(f"{spec} reads {actor.state_dim} scalar values, but --env-id {env_id} gives {width}: pass the "
-                         f"--env-id it was trained on (its card's command)")
-
-
 def run(args: Args, argv: list[str] | None = None) -> dict[str, Any]:
     validate(args)
     t0, commit = time.time(), git_commit()  # the code that runs, not what HEAD is when it ends
     recording = args.rerun is not None
     num_workers = args.num_workers if args.num_workers is not None else (0 if recording else 2)
-    per_seed_models = "{seed}" in args.policy
-    if args.policy == "expert":  # privileged: it reads the obstacle position
-        model = "scalar"
-        if args.model == "visual":
-            raise ValueError("--policy expert reads the scalar observation (the obstacle position); use --model auto or "
-                             "scalar, or --policy expert:VISUAL.pt for the expert on a visual model's estimate")
-    elif args.policy.startswith("detour:"):  # privileged too, with other settings: fail here on bad ones
-        load_policy(args.policy, env_id=args.env_id)
-        model = "scalar"
-    elif args.policy in POLICY_NAMES:
-        model = ("visual" if recording else "scalar") if args.model == "auto" else args.model
-    else:
-        checkpoints = {seed: load_policy(args.policy.replace("{seed}", str(seed)))
-                       for seed in (args.seeds if per_seed_models else args.seeds[:1])}
-        for seed, checkpoint in checkpoints.items():
-            check_fits(checkpoint, args.policy.replace("{seed}", str(seed)), args.env_id)
-        models = {c.model for c in checkpoints.values()}
+    spec = PolicySpec.parse(args.policy)
+    if spec.privileged and args.model == "visual":
+        raise ValueError(f"--policy {args.policy} reads the scalar observation (the obstacle position); use --model auto "
+                         "or scalar, or --policy expert:VISUAL.pt for the expert on a visual model's estimate")
+    policies: dict[int, Any] = {}  # seed -> trained policy, each file loaded once
+    if spec.trained:
+        for seed in args.seeds if spec.per_seed else args.seeds[:1]:
+            policies[seed] = spec.load(seed=seed, env_id=args.env_id)
+            note = policies[seed].check_task(args.env_id)
+            if note:
+                print(note)
+        models = {p.model for p in policies.values()}
         if len(models) > 1:
             raise ValueError(f"{args.policy} names models of different kinds ({sorted(models)}): evaluate them apart")
         model = models.pop()
+    else:
+        model = spec.model(("visual" if recording else "scalar") if args.model == "auto" else args.model)
     num_envs = max(1, min(args.num_envs, args.episodes))
     recorder = None
     if recording:
         from ms_visavoid.tools.viz import EpisodeRecorder
 
         recorder = EpisodeRecorder(args.rerun, max_episodes=args.rerun_episodes, rgb=args.rerun_rgb,
-                                   outcomes=args.rerun_outcomes,
-                                   camera_views=VARIANTS[args.env_id].get("camera_views", ("top",)))
+                                   outcomes=args.rerun_outcomes, camera_views=task_config(args.env_id).camera_views)
     per_seed = []
     envs = make_vec_env(num_envs, model, seed=EVAL_SEED_BASE + args.seeds[0] * SEED_STRIDE, num_workers=num_workers,
                         env_id=args.env_id)
     try:
         for seed in args.seeds:
-            if args.policy in POLICY_NAMES or args.policy.startswith("detour:"):
-                policy = load_policy(args.policy, model=model, seed=seed, env_id=args.env_id)
-            else:
-                policy = checkpoints[seed if per_seed_models else args.seeds[0]]
+            if spec.trained:
+                policy = policies[seed if spec.per_seed else args.seeds[0]]
+            else:  # a rule or the planner: a fresh one per seed (random seeded with it)
+                policy = spec.load(model=model, seed=seed, env_id=args.env_id)
             t_seed = time.time()
             result = evaluate(policy, envs, args.episodes, recorder=recorder, seed=EVAL_SEED_BASE + seed * SEED_STRIDE)
             per_seed.append({"seed": seed, "policy": args.policy.replace("{seed}", str(seed)),

@@ -9,6 +9,7 @@ import torch
 from baselines import dagger
 from baselines import export_policy as export_cli
 from baselines.replay import LabelledStates
+from baselines.run_dir import args_from_dict
 from ms_visavoid.policies import load_policy
 from ms_visavoid.policies.expert import ExpertPolicy
 from tests.fakes import spaces
@@ -135,12 +136,16 @@ def test_bad_arguments_are_refused_with_what_to_change():
         dagger.resolve_args(dagger.Args(beta=1.5))
     with pytest.raises(ValueError, match="--updates"):
         dagger.resolve_args(dagger.Args(updates=0))
-    with pytest.raises(ValueError, match="--detour-trigger < --detour-clearance"):
-        dagger.resolve_args(dagger.Args(detour_trigger=0.3, detour_clearance=0.25))
+    with pytest.raises(ValueError, match="0 < trigger < clearance"):
+        dagger.resolve_args(dagger.Args(teacher="detour:trigger=0.3,clearance=0.25"))
+    with pytest.raises(ValueError, match="'clearence=0.3' is not NAME=VALUE"):
+        dagger.resolve_args(dagger.Args(teacher="detour:clearence=0.3"))
+    with pytest.raises(ValueError, match="the teacher reads the true obstacles"):
+        dagger.resolve_args(dagger.Args(teacher="naive"))
     with pytest.raises(ValueError, match="0 < --lr-final <= --lr"):
         dagger.resolve_args(dagger.Args(lr_final=0.01))
-    with pytest.raises(ValueError, match="--detour-height-weight must be in"):
-        dagger.resolve_args(dagger.Args(detour_height_weight=-1.0))
+    with pytest.raises(ValueError, match="0 <= height_weight <= 1"):
+        dagger.resolve_args(dagger.Args(teacher="detour:height_weight=-1"))
     with pytest.raises(ValueError, match="not a task of this package: use one of Gen3ReachAvoid-v1"):
         dagger.resolve_args(dagger.Args(env_id="PushCube-v1"))
     with pytest.raises(ValueError, match="--num-obstacles must be >= 1"):
@@ -202,10 +207,10 @@ def test_a_clutter_student_learns_every_obstacles_label_and_its_teacher_reads_th
 
 
 def test_the_detour_teachers_margins_come_from_the_arguments():
-    teacher = dagger.make_teacher(dagger.resolve_args(dagger.Args(detour_trigger=0.25, detour_clearance=0.32)))
+    teacher = dagger.make_teacher(dagger.resolve_args(dagger.Args(teacher="detour:trigger=0.25,clearance=0.32")))
     assert (teacher.trigger, teacher.clearance) == (0.25, 0.32)
-    level = dagger.make_teacher(dagger.resolve_args(dagger.Args(detour_lift=0.5, detour_height_weight=0.0)))
-    assert (level.lift, level.height_weight) == (0.5, 0.0)
+    level = dagger.make_teacher(dagger.resolve_args(dagger.Args(teacher="detour:lift=0.5,height_weight=0,band=0.1")))
+    assert (level.lift, level.height_weight, level.band) == (0.5, 0.0, 0.1)
     # a segment 24 cm from the obstacle centre: clear for the default teacher (0.175 + a 5 cm band), a detour for the
     # wider one (0.25)
     obs = torch.zeros(1, 26)
@@ -249,3 +254,13 @@ def test_detour_focus_weighs_the_states_where_the_teacher_goes_around():
     assert loss(torch.tensor([[0.0], [1.5], [1.5]])) == pytest.approx(0.0, abs=1e-10)
     with pytest.raises(ValueError, match="--detour-focus must be >= 0 and needs --teacher detour"):
         dagger.resolve_args(dagger.Args(detour_focus=1.0, teacher="expert"))
+
+
+def test_a_run_saved_with_the_old_detour_flags_resumes_with_the_same_teacher():
+    saved = {"teacher": "detour", "detour_trigger": 0.175, "detour_clearance": 0.35, "detour_lift": 0.5,
+             "detour_height_weight": 0.0, "seed": 3}
+    args = dagger.resolve_args(args_from_dict(dagger.Args, saved, dagger.upgrade_saved_args))
+    teacher = dagger.make_teacher(args)
+    assert (args.seed, teacher.trigger, teacher.clearance, teacher.lift, teacher.height_weight) == (3, 0.175, 0.35, 0.5, 0.0)
+    expert = args_from_dict(dagger.Args, {"teacher": "expert", "detour_clearance": 0.25}, dagger.upgrade_saved_args)
+    assert expert.teacher == "expert"

@@ -189,3 +189,29 @@ def test_detour_grows_with_the_obstacle_and_keeps_its_point_clear_of_the_others(
     action = DetourPolicy()(_clutter_obs(blocked, target, agent))
     assert alone[0, 0].abs() < 1e-6 and alone[0, 2] > 0.3  # over the sphere
     assert action[0, 0].abs() > 0.3 and action[0, 1] > 0 and action[0, 2] < alone[0, 2]  # around it, not over
+
+
+def test_a_policy_spec_is_parsed_once_and_knows_its_observation_and_task():
+    from ms_visavoid.policies import PolicySpec
+
+    teacher = PolicySpec.parse("detour:clearance=0.35,lift=0.5,height_weight=0")
+    assert teacher.kind == "detour" and teacher.privileged and teacher.model() == "scalar"
+    assert dict(teacher.settings) == {"clearance": 0.35, "lift": 0.5, "height_weight": 0.0}
+    assert PolicySpec.parse("naive").model("scalar") == "scalar" and not PolicySpec.parse("random").privileged
+    per_seed = PolicySpec.parse("baselines/policies/dagger_visual_s{seed}.pt")
+    assert per_seed.trained and per_seed.per_seed and per_seed.model() is None
+    assert per_seed.for_seed(2).path == "baselines/policies/dagger_visual_s2.pt"
+    with pytest.raises(ValueError, match="0 < trigger < clearance"):
+        PolicySpec.parse("detour:trigger=0.4")  # the rule's own check, at parse time
+
+
+def test_a_student_on_another_task_says_so_or_is_refused_when_it_cannot_see_it():
+    clutter = load_policy(REPO / "baselines/policies/dagger_clutter_s0.pt")
+    assert clutter.env_id == "Gen3ReachAvoidClutter-v1" and clutter.check_task("Gen3ReachAvoidClutter-v1") is None
+    assert "trained on Gen3ReachAvoidClutter-v1; playing it on Gen3ReachAvoid-v1 measures transfer" in \
+        clutter.check_task("Gen3ReachAvoid-v1")
+    with pytest.raises(ValueError, match="sees 2 camera view"):
+        load_policy(REPO / "baselines/policies/dagger_twocam_s0.pt").check_task("Gen3ReachAvoid-v1")
+    scalar = load_policy(REPO / "baselines/policies/dagger_scalar_s0.pt")
+    with pytest.raises(ValueError, match="reads 26 scalar values, but Gen3ReachAvoidClutter-v1 gives 50"):
+        scalar.check_task("Gen3ReachAvoidClutter-v1")

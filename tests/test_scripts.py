@@ -254,9 +254,9 @@ def test_the_scalar_models_line_says_it_is_given_the_obstacle_position():
 
 def test_evaluate_refuses_a_policy_trained_for_another_variant_before_starting_anything():
     for spec in ("baselines/policies/dagger_visual_s0.pt", "expert:baselines/policies/dagger_visual_s0.pt"):
-        with pytest.raises(ValueError, match=r"sees 1 camera view.*TwoCam-v1 gives 2 \(top, side\).*--env-id it was"):
+        with pytest.raises(ValueError, match=r"sees 1 camera view.*TwoCam-v1 gives 2 \(top, side\): use the task it was trained on, Gen3ReachAvoid-v1"):
             cli.main(["--policy", spec, "--env-id", "Gen3ReachAvoidTwoCam-v1", "--episodes", "1", "--seeds", "0"])
-    with pytest.raises(ValueError, match="reads 26 scalar values, but --env-id Gen3ReachAvoidClutter-v1 gives 50"):
+    with pytest.raises(ValueError, match="reads 26 scalar values, but Gen3ReachAvoidClutter-v1 gives 50"):
         cli.main(["--policy", "baselines/policies/dagger_scalar_s0.pt", "--env-id", "Gen3ReachAvoidClutter-v1",
                   "--episodes", "1", "--seeds", "0"])
 

@@ -51,7 +51,11 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
 
 def load_actor(path: str | Path) -> Actor:
     """The actor of a checkpoint or shipped policy, in eval mode on the CPU."""
-    ckpt = load_checkpoint(path)
+    return rebuild_actor(load_checkpoint(path), path)
+
+
+def rebuild_actor(ckpt: dict[str, Any], path: str | Path) -> Actor:
+    """The actor of a loaded checkpoint (``load_checkpoint``) read from ``path``, in eval mode on the CPU."""
     try:
         actor = Actor(**legacy_net_kwargs(ckpt["net_kwargs"]))
         actor.load_state_dict(ckpt["actor"])

@@ -26,7 +26,10 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-OBSTACLE_DIM = 3
+from ms_visavoid.spec import STATE_DIM, TASK_ID, task_config
+
+OBSTACLE_DIM = task_config(TASK_ID).label_layout.dim
+"""The dissertation's label width (the obstacle position): the auxiliary head's output unless a checkpoint says."""
 Obs = torch.Tensor | dict[str, torch.Tensor]
 
 
@@ -53,7 +56,8 @@ def legacy_net_kwargs(saved: dict[str, Any]) -> dict[str, Any]:
     if "model" not in saved:
         return {"obstacle_dim": OBSTACLE_DIM, **saved}
     visual = saved["model"] == "visual"
-    return dict(state_dim=23 if visual else 26, action_dim=6, image_shape=[1, 64, 64] if visual else None,
+    return dict(state_dim=STATE_DIM + (0 if visual else OBSTACLE_DIM), action_dim=6,
+                image_shape=[1, 64, 64] if visual else None,
                 hidden_dim=saved.get("hidden_dim", 256), feature_dim=saved.get("feature_dim", 128),
                 obstacle_dim=OBSTACLE_DIM)
 
