@@ -4,7 +4,8 @@
 (``Gen3ReachAvoid-v1`` and its variants); ``gym.make("ms_visavoid:Gen3ReachAvoid-v1")`` imports this package first, so
 it works without it.
 
-The package, by folder (each imports only the ones above it in this list, and ``geometry`` / ``arrays``):
+The package, by folder (imports run down this list; ``spec``, ``robot.constants`` and ``robot.kinematics`` import no
+simulator, and ``policies`` imports no simulator either, so a trained policy runs without one):
 
 - ``spec``: what a task is and observes, without a simulator: the task arguments and registered variants, the
   23-value agent state by name, the obstacle label's layout, encoding and parsing;
