@@ -1,6 +1,8 @@
 """DAgger from a privileged teacher into the dissertation's actor: the fast recipe for Gen3ReachAvoid-v1.
 
-Read top to bottom: arguments, the learner (one supervised step), collecting a round, the training loop.
+Read top to bottom: arguments, the learner (one supervised step), collecting a round, the training loop. The
+environments, the in-training evaluation and the frame of ``main`` are td3.py's (``ms_visavoid.baselines.common``),
+the checkpoints and resume ``ms_visavoid.baselines.run_dir``.
 
 The student is the dissertation's actor (``ms_visavoid.policies.networks.Actor``; visual: 315,961 parameters, the 64x64
 segmentation image and the 23 values; scalar: 74,246 on the 26 values), the same class and checkpoint format as
@@ -41,6 +43,8 @@ Resume: ``--resume`` continues after the last completed round with the saved arg
     python baselines/dagger.py --model visual --seed 0
     python baselines/dagger.py --model scalar --seed 0 --num-workers 0 --reset-scenes 0
     python eval/evaluate.py --policy runs/dagger_visual_s0/best.pt --episodes 200 --seeds 0
+
+(installed: ``ms-visavoid-dagger ...``, ``ms-visavoid-evaluate ...``).
 """
 
 from __future__ import annotations
@@ -51,27 +55,17 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from baselines.replay import LabelledStates
-from baselines.run_dir import (
-    Means,
-    TrainState,
-    begin_run,
-    log_line,
-    parse_resumable,
-    read_log,
-    save_best,
-    save_latest,
-    start_state,
-)
-from baselines.td3 import evaluate_policy
-from ms_visavoid.policies import DetourPolicy, Policy
+from ms_visavoid.baselines.common import evaluate_and_log, make_envs, run_command_line, run_summary, training_envs
+from ms_visavoid.baselines.replay import LabelledStates
+from ms_visavoid.baselines.run_dir import Means, TrainState, begin_run, log_line, parse_resumable, save_latest, start_state
+from ms_visavoid.policies import DetourPolicy
 from ms_visavoid.policies.expert import ExpertPolicy
 from ms_visavoid.policies.networks import Actor, Obs, count_parameters, net_kwargs, obs_to
 from ms_visavoid.spec import TASK_ID, LabelLayout
@@ -79,6 +73,8 @@ from ms_visavoid.spec import TASK_ID, LabelLayout
 
 @dataclass
 class Args:
+    SCRIPT: ClassVar[str] = "baselines/dagger.py"
+    """the script, as its checkpoints name it"""
     model: Literal["visual", "scalar"] = "visual"
     """visual: segmented 64x64 image + 23-value state (the dissertation's CNN actor); scalar: the 26 values"""
     seed: int = 0
@@ -320,15 +316,6 @@ def collect_round(envs, obs: Obs, obstacle_label: torch.Tensor, student: DAgger,
     return obs, obstacle_label
 
 
-def make_envs(args: Args, num_envs: int, seed: int):
-    """The training (or in-training evaluation) environments: a ``VisAvoidVecEnv``."""
-    from ms_visavoid.vector import make_vec_env
-
-    return make_vec_env(num_envs, args.model, seed=seed, num_workers=args.num_workers,
-                        task_kwargs=None if args.num_obstacles is None else dict(num_obstacles=args.num_obstacles),
-                        env_id=args.env_id)
-
-
 # ------------------------------------------------------------------------------------------------ training loop
 def train_loop(args: Args, student: DAgger, dataset: LabelledStates, rng: np.random.Generator, state: TrainState,
                envs, eval_envs, train_seed: int) -> None:
@@ -387,17 +374,8 @@ def evaluate_and_save(args: Args, student: DAgger, dataset: LabelledStates, rng:
                       state: TrainState, eval_envs, r: int, start: float, wall0: float, **extra) -> dict[str, Any]:
     """The in-training evaluation after a round (or the final fit), logged; best.pt if it scores best, latest.pt."""
     torch.set_num_threads(1)
-    result = evaluate_policy(Policy(student.actor, student.device), eval_envs, args.eval_episodes,
-                             seed=args.seed + args.eval_seed_offset)
-    state.wall_time = wall0 + time.time() - start
-    record = {"kind": "eval", "step": state.global_step, "wall_time": state.wall_time, "time": time.time(),
-              "round": r, **extra, **result}
-    state.eval_history.append(record)
-    state.last_eval_step = state.global_step
-    log_line(args.run_dir / "log.jsonl", record)
-    if result["episodic_reward"] > state.best_return:
-        state.best_return = result["episodic_reward"]
-        save_best(args.run_dir, args, student, state, rng)
+    result = evaluate_and_log(args, student, state, rng, eval_envs, clock=lambda: wall0 + time.time() - start, round=r,
+                              **extra)
     save_latest(args.run_dir, args, student, state, dataset, rng)
     return result
 
@@ -425,30 +403,19 @@ def final_fit(args: Args, student: DAgger, teacher, dataset: LabelledStates, rng
 def main(args: Args | None = None, env_fn=make_envs) -> dict[str, Any]:
     """Train (or resume) one run; returns a summary. ``env_fn(args, num_envs, seed)`` makes a vector env."""
     args = resolve_args(parse_args() if args is None else args)
-    run_dir, log_path = args.run_dir, args.run_dir / "log.jsonl"
     resuming, device, rng, train_seed = begin_run(args)
-    envs = env_fn(args, args.num_envs, train_seed)
-    try:
-        eval_envs = env_fn(args, min(args.eval_episodes, args.num_envs), args.seed + args.eval_seed_offset)
-        try:
-            obs_space, act_space = envs.single_observation_space, envs.single_action_space
-            rounds = round_of(args.total_timesteps - 1, args) + 1
-            student = DAgger(obs_space, act_space, lr=args.lr, aux_weight=args.aux_weight, device=device,
-                             lr_final=args.lr_final, total_updates=args.updates * rounds,
-                             obstacle_dim=label_layout(args).dim)
-            dataset = LabelledStates(args.buffer_size, obs_space, act_space, label_dim=label_layout(args).dim)
-            gb = sum(v.nbytes for v in dataset.data.values()) / 1e9
-            print(f"dagger {args.model}: actor {count_parameters(student.actor):,} params, dataset up to "
-                  f"{args.buffer_size:,} states ({gb:.2f} GB); device {device}; run dir {run_dir}")
-            state = start_state(args, student, dataset, rng, resuming, device)
-            train_loop(args, student, dataset, rng, state, envs, eval_envs, train_seed)
-        finally:
-            eval_envs.close()
-    finally:
-        envs.close()
-    return {"global_step": state.global_step, "num_updates": student.num_updates, "dataset_size": dataset.size,
-            "best_return": state.best_return, "eval_history": state.eval_history, "run_dir": run_dir,
-            "log": read_log(log_path)}
+    with training_envs(args, env_fn, train_seed) as (envs, eval_envs):
+        obs_space, act_space = envs.single_observation_space, envs.single_action_space
+        rounds = round_of(args.total_timesteps - 1, args) + 1
+        student = DAgger(obs_space, act_space, lr=args.lr, aux_weight=args.aux_weight, device=device,
+                         lr_final=args.lr_final, total_updates=args.updates * rounds, obstacle_dim=label_layout(args).dim)
+        dataset = LabelledStates(args.buffer_size, obs_space, act_space, label_dim=label_layout(args).dim)
+        gb = sum(v.nbytes for v in dataset.data.values()) / 1e9
+        print(f"dagger {args.model}: actor {count_parameters(student.actor):,} params, dataset up to "
+              f"{args.buffer_size:,} states ({gb:.2f} GB); device {device}; run dir {args.run_dir}")
+        state = start_state(args, student, dataset, rng, resuming, device)
+        train_loop(args, student, dataset, rng, state, envs, eval_envs, train_seed)
+    return {**run_summary(args, student, state), "dataset_size": dataset.size}
 
 
 def parse_args(argv: Sequence[str] | None = None) -> Args:
@@ -456,8 +423,10 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     return parse_resumable(Args, resolve_args, argv)
 
 
+def cli() -> None:
+    """``python baselines/dagger.py`` and the console script ``ms-visavoid-dagger``."""
+    run_command_line(main, Args.SCRIPT)
+
+
 if __name__ == "__main__":
-    try:
-        main()
-    except (ValueError, FileNotFoundError) as e:  # bad input: say what was wrong, without a traceback
-        raise SystemExit(f"baselines/dagger.py: error: {e}") from None
+    cli()

@@ -6,6 +6,8 @@ its model card (.md).
         --json results/visual.json --md results/visual.md
     python baselines/export_policy.py runs/visual_s0/best.pt baselines/policies/visual_s0 --eval results/visual.json
 
+(installed: ``ms-visavoid-export-policy ...``).
+
 The card holds what a user needs to trust or redo the model: the training command (rebuilt from the checkpoint's
 arguments), the commit and machine of every training segment (start and each resume), steps, updates, wall time,
 the in-training evaluations, and, with ``--eval``, the final evaluation of this model from eval/evaluate.py's JSON
@@ -24,9 +26,10 @@ from typing import Any
 
 import tyro
 
-from baselines import dagger, td3
-from baselines.run_dir import args_to_dict
-from ms_visavoid.policies.checkpoint import export_policy
+from ms_visavoid.baselines import dagger, td3
+from ms_visavoid.baselines.common import run_command_line
+from ms_visavoid.baselines.run_dir import args_to_dict
+from ms_visavoid.policies.checkpoint import export_policy, written_by
 from ms_visavoid.spec import TASK_ID
 
 
@@ -46,20 +49,17 @@ class Args:
     """a remark for the card's training section (e.g. what else ran on the machine and inflated the wall time)"""
 
 
-TRAINERS = {"TD3": (td3.Args, "baselines/td3.py"), "DAgger": (dagger.Args, "baselines/dagger.py")}
-"""The training scripts a checkpoint can come from: name -> (their arguments, their path)."""
+TRAINERS = {td3.Args.SCRIPT: ("TD3", td3.Args), dagger.Args.SCRIPT: ("DAgger", dagger.Args)}
+"""The training scripts a checkpoint can come from: their path -> (the algorithm's name, their arguments)."""
 
 
-def trainer(saved_args: dict[str, Any]) -> str:
-    """Which script wrote a checkpoint, from its arguments (only DAgger's have ``expert_steps``)."""
-    return "DAgger" if "expert_steps" in saved_args else "TD3"
-
-
-def training_command(saved_args: dict[str, Any]) -> str:
-    """``python baselines/td3.py`` (or dagger.py) with every argument that differs from that script's defaults."""
-    args_cls, script = TRAINERS[trainer(saved_args)]
-    defaults = args_to_dict(args_cls())
+def training_command(policy: dict[str, Any]) -> str:
+    """``python baselines/td3.py`` (or dagger.py: the script that wrote the checkpoint) with every argument of the
+    checkpoint that differs from that script's defaults."""
+    script = written_by(policy)
+    defaults = args_to_dict(TRAINERS[script][1]())
     words = ["python", script]
+    saved_args = policy["args"]
     for key, value in saved_args.items():
         if key == "resume" or defaults.get(key) == value:
             continue
@@ -99,7 +99,7 @@ def model_card(policy: dict[str, Any], out: Path, args: Args) -> str:
     segments = policy.get("segments") or given_provenance(args)
     evals = policy["eval_history"]
     name = out.name
-    algo = trainer(saved)
+    algo = TRAINERS[written_by(policy)][0]
     if algo == "DAgger":
         teacher = saved.get("teacher", "expert")  # runs before --teacher existed were labelled by the planner
         if teacher == "detour" and "detour_clearance" in saved:
@@ -118,7 +118,7 @@ def model_card(policy: dict[str, Any], out: Path, args: Args) -> str:
              f"Load with `ms_visavoid.policies.load_policy('{out.with_suffix('.pt')}')` or pass the path to "
              "`eval/evaluate.py --policy`.", "",
              "## Training", "",
-             "```", training_command(saved), "```", "",
+             "```", training_command(policy), "```", "",
              "| | |", "|---|---|",
              f"| checkpoint step | {policy['global_step']:,} environment steps ({policy['num_updates']:,} updates) |",
              f"| planned steps | {saved['total_timesteps']:,} |",
@@ -160,8 +160,10 @@ def main(argv: list[str] | None = None) -> Path:
     return out
 
 
+def cli() -> None:
+    """``python baselines/export_policy.py`` and the console script ``ms-visavoid-export-policy``."""
+    run_command_line(main, "baselines/export_policy.py")
+
+
 if __name__ == "__main__":
-    try:
-        main()
-    except (ValueError, FileNotFoundError) as e:  # bad input: say what was wrong, without a traceback
-        raise SystemExit(f"baselines/export_policy.py: error: {e}") from None
+    cli()

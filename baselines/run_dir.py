@@ -1,4 +1,5 @@
-"""A training run's directory: checkpoints, resume, provenance and the log, for baselines/td3.py and dagger.py.
+"""A training run's directory: checkpoints, resume, provenance and the log, for baselines/td3.py and dagger.py
+(what else the two share: ``ms_visavoid.baselines.common``).
 
     run_dir/latest.pt    every checkpoint_freq steps and at the end: networks, optimisers, counters, RNG states
     run_dir/replay.npz   the replay buffer, saved just before latest.pt
@@ -7,7 +8,8 @@
 
 Every file is written to a temporary name and renamed, so a kill never leaves a half-written one. Every checkpoint
 lists the run's segments (its start and each resume: step, commit, machine, command line), which the model card of
-a shipped policy quotes. ``python eval/plot.py RUN_DIR --out RUN_DIR/curves`` draws the log.
+a shipped policy quotes, and the script that wrote it (``script``: the arguments' ``Args.SCRIPT``), which resume
+checks and error messages name. ``python eval/plot.py RUN_DIR --out RUN_DIR/curves`` draws the log.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ import numpy as np
 import torch
 import tyro
 
-from ms_visavoid.policies.checkpoint import CHECKPOINT_FORMAT, atomic_save, load_checkpoint
+from ms_visavoid.policies.checkpoint import CHECKPOINT_FORMAT, atomic_save, load_checkpoint, written_by
 from ms_visavoid.tools.evaluation import git_commit
 
 
@@ -101,8 +103,8 @@ def set_rng_state(state: dict[str, Any], replay_rng: np.random.Generator) -> Non
 
 
 def checkpoint_payload(args: Any, agent: Any, state: TrainState, replay_rng: np.random.Generator) -> dict[str, Any]:
-    return {"format": CHECKPOINT_FORMAT, "args": args_to_dict(args), "model": args.model, **agent.state_dict(),
-            **dataclasses.asdict(state), "rng": rng_state(replay_rng), "replay_file": "replay.npz"}
+    return {"format": CHECKPOINT_FORMAT, "script": type(args).SCRIPT, "args": args_to_dict(args), "model": args.model,
+            **agent.state_dict(), **dataclasses.asdict(state), "rng": rng_state(replay_rng), "replay_file": "replay.npz"}
 
 
 def save_best(run_dir: Path, args: Any, agent: Any, state: TrainState, rng: np.random.Generator) -> None:
@@ -122,8 +124,8 @@ def restore(run_dir: Path, args: Any, agent: Any, buffer: Any, rng: np.random.Ge
     saved = ckpt["args"]
     for name in ("model", "buffer_size"):
         if saved[name] != getattr(args, name):
-            raise ValueError(f"{path} was trained with --{name.replace('_', '-')} {saved[name]}, not {getattr(args, name)}; "
-                             "resume with the same value or choose another --run-dir.")
+            raise ValueError(f"{path} ({written_by(ckpt)}) was trained with --{name.replace('_', '-')} {saved[name]}, not "
+                             f"{getattr(args, name)}; resume with the same value or choose another --run-dir.")
     changed = {k: (saved[k], v) for k, v in args_to_dict(args).items() if k in saved and saved[k] != v and k != "resume"}
     if changed:
         print(f"resume: changed since the checkpoint (saved, now): {changed}")
@@ -142,6 +144,15 @@ def restore(run_dir: Path, args: Any, agent: Any, buffer: Any, rng: np.random.Ge
     return state
 
 
+def check_script(cls: type, latest: Path) -> dict[str, Any]:
+    """The checkpoint ``latest``, if the script whose arguments are ``cls`` wrote it; else a clear error."""
+    ckpt = load_checkpoint(latest)
+    if written_by(ckpt) != cls.SCRIPT:
+        raise ValueError(f"{latest} was written by {written_by(ckpt)}, not {cls.SCRIPT}: resume it with that script, "
+                         "or choose another --run-dir")
+    return ckpt
+
+
 def begin_run(args: Any) -> tuple[bool, torch.device, np.random.Generator, int]:
     """Check ``args.run_dir``, pick the device and seed torch, numpy and python's random. Returns whether the run
     resumes, the device, the generator that samples batches, and the seed of the training environments."""
@@ -150,13 +161,14 @@ def begin_run(args: Any) -> tuple[bool, torch.device, np.random.Generator, int]:
     resuming = args.resume and latest.is_file()
     if latest.exists() and not resuming:
         raise ValueError(f"{latest} exists: pass --resume to continue that run, or choose another --run-dir")
+    saved = check_script(type(args), latest) if resuming else None
     device = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device)
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     # On resume, seeds past any the earlier segments can have used (row i's k-th episode: seed + i + k * num_envs).
-    train_seed = args.seed + (load_checkpoint(latest)["global_step"] + args.num_envs if resuming else 0)
+    train_seed = args.seed + (saved["global_step"] + args.num_envs if resuming else 0)
     return resuming, device, rng, train_seed
 
 
@@ -185,6 +197,7 @@ def parse_resumable(cls: type, resolve: Any, argv: Any = None) -> Any:
     if args.resume and latest.is_file():
         saved = dataclasses.replace(args_from_dict(cls, load_checkpoint(latest)["args"]), resume=True)
         args = tyro.cli(cls, args=argv, default=saved)
+        check_script(cls, latest)
     return args
 
 

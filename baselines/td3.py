@@ -2,7 +2,8 @@
 
 Read top to bottom: arguments, the TD3 update, collecting a step, the training loop. The networks are
 ``ms_visavoid.policies.networks`` (sized from the environments' spaces), the replay buffer and n-step returns
-``baselines.replay``, checkpoints / resume / provenance / log ``baselines.run_dir``.
+``ms_visavoid.baselines.replay``, checkpoints / resume / provenance / log ``ms_visavoid.baselines.run_dir``, the
+environments and the in-training evaluation (shared with dagger.py) ``ms_visavoid.baselines.common``.
 
 - TD3 (Fujimoto et al., 2018): twin critics and the clipped double-Q target r + gamma (1 - done) min(Q1', Q2');
   target policy smoothing (noise N(0, policy_noise) clipped to +-noise_clip, action clamped to [-1, 1]); the
@@ -29,6 +30,8 @@ checkpoint's step are removed. Without a latest.pt, ``--resume`` starts a fresh 
     python baselines/td3.py --model scalar --total-timesteps 2000000 --seed 0
     python baselines/td3.py --model visual --run-dir runs/visual_s0 --resume
     python eval/plot.py runs/visual_s0 --out runs/visual_s0/curves
+
+(installed: ``ms-visavoid-train-td3 ...``, ``ms-visavoid-plot ...``).
 """
 
 from __future__ import annotations
@@ -36,10 +39,10 @@ from __future__ import annotations
 import copy
 import dataclasses
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import gymnasium as gym
 import numpy as np
@@ -48,27 +51,25 @@ import torch.nn as nn
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from baselines.replay import Batch, NStepReturns, ReplayBuffer, replace_rows, replay_memory_bytes
-from baselines.run_dir import (
-    Means,
-    TrainState,
-    begin_run,
-    log_line,
-    parse_resumable,
-    read_log,
-    save_best,
-    save_latest,
-    start_state,
+from ms_visavoid.baselines.common import (
+    EnvFn,
+    evaluate_and_log,
+    make_envs,
+    run_command_line,
+    run_summary,
+    training_envs,
 )
-from ms_visavoid.policies import Policy
+from ms_visavoid.baselines.replay import Batch, NStepReturns, ReplayBuffer, replace_rows, replay_memory_bytes
+from ms_visavoid.baselines.run_dir import Means, TrainState, begin_run, log_line, parse_resumable, save_latest, start_state
 from ms_visavoid.policies.networks import Actor, Critic, Obs, count_parameters, net_kwargs, obs_to
-from ms_visavoid.tools.evaluation import PERCEPTION_KEYS, evaluate
 
 MODELS = ("visual", "scalar")
 
 
 @dataclass
 class Args:
+    SCRIPT: ClassVar[str] = "baselines/td3.py"
+    """the script, as its checkpoints name it"""
     model: Literal["visual", "scalar"] = "visual"
     """visual: segmented 64x64 image + 23-value state, CNN with auxiliary head; scalar: 26 values, obstacle position first"""
     seed: int = 0
@@ -147,7 +148,6 @@ def resolve_args(args: Args) -> Args:
     if args.replay_ratio <= 0 or args.num_envs > args.buffer_size or args.model not in MODELS:
         raise ValueError(f"need replay_ratio > 0, num_envs <= buffer_size and model in {list(MODELS)}: {args}")
     return args
-
 
 
 # ------------------------------------------------------------------------------------------------ TD3
@@ -271,27 +271,7 @@ class TD3:
         self.num_updates = int(state["num_updates"])
 
 
-def evaluate_policy(policy_fn: Callable[[Obs], torch.Tensor], envs: Any, episodes: int, seed: int | None = None) -> dict:
-    """``ms_visavoid.tools.evaluation.evaluate`` (the project's one evaluation path: exactly ``episodes`` fixed episodes,
-    seeded ``seed .. seed + episodes - 1``) without the per-episode records: what goes into log.jsonl."""
-    result = evaluate(policy_fn, envs, episodes, seed=seed)
-    keys = ("success_rate", "episodic_reward", "episodic_reward_std", "episode_length", "fail_rate", "timeout_rate",
-            "collision_obstacle_rate", "collision_workspace_rate", "collision_self_rate", "episodes", *PERCEPTION_KEYS)
-    return {k: result[k] for k in keys if k in result}
-
-
 # ------------------------------------------------------------------------------------------------ training loop
-def make_envs(args: Args, num_envs: int, seed: int):
-    """The training (or in-training evaluation) environments: a ``VisAvoidVecEnv``."""
-    from ms_visavoid.vector import make_vec_env
-
-    return make_vec_env(num_envs, args.model, seed=seed, num_workers=args.num_workers,
-                        task_kwargs=dict(num_obstacles=args.num_obstacles))
-
-
-EnvFn = Callable[[Args, int, int], Any]
-
-
 def collect_step(envs, obs: Obs, label: torch.Tensor, agent: TD3, buffer: ReplayBuffer, nstep: NStepReturns,
                  args: Args, global_step: int, stats: Means) -> tuple[Obs, torch.Tensor]:
     """One step of every environment, stored in the buffer (through ``nstep``); returns the next observation and its
@@ -328,15 +308,7 @@ def train_loop(args: Args, agent: TD3, buffer: ReplayBuffer, rng: np.random.Gene
     nstep = NStepReturns(args.n_step, args.gamma)
 
     def evaluate() -> None:
-        result = evaluate_policy(Policy(agent.actor, agent.device), eval_envs, args.eval_episodes,
-                                 seed=args.seed + args.eval_seed_offset)
-        record = {"kind": "eval", "step": state.global_step, "wall_time": state.wall_time, "time": time.time(), **result}
-        state.eval_history.append(record)
-        state.last_eval_step = state.global_step
-        log_line(log_path, record)
-        if result["episodic_reward"] > state.best_return:
-            state.best_return = result["episodic_reward"]
-            save_best(run_dir, args, agent, state, rng)
+        result = evaluate_and_log(args, agent, state, rng, eval_envs)
         pbar.write(f"step {state.global_step:,}: success {result['success_rate']:.0%}, "
                    f"return {result['episodic_reward']:.2f}, length {result['episode_length']:.1f}")
 
@@ -375,30 +347,20 @@ def train_loop(args: Args, agent: TD3, buffer: ReplayBuffer, rng: np.random.Gene
 def main(args: Args | None = None, env_fn: EnvFn = make_envs) -> dict[str, Any]:
     """Train (or resume) one run; returns a summary. ``env_fn(args, num_envs, seed)`` makes a vector env."""
     args = resolve_args(parse_args() if args is None else args)
-    run_dir, log_path = args.run_dir, args.run_dir / "log.jsonl"
     resuming, device, rng, train_seed = begin_run(args)
     if args.torch_threads > 0:
         torch.set_num_threads(args.torch_threads)
-    envs = env_fn(args, args.num_envs, train_seed)
-    try:
-        eval_envs = env_fn(args, min(args.eval_episodes, args.num_envs), args.seed + args.eval_seed_offset)
-        try:
-            obs_space, act_space = envs.single_observation_space, envs.single_action_space
-            agent = TD3.from_args(args, obs_space, act_space, device)
-            buffer = ReplayBuffer(args.buffer_size, obs_space, act_space)
-            replay_gb = replay_memory_bytes(args.buffer_size, obs_space, act_space) / 1e9
-            print(f"td3 {args.model}: actor {count_parameters(agent.actor):,} params, critics 2 x "
-                  f"{count_parameters(agent.qf1):,}, replay buffer {args.buffer_size:,} transitions = {replay_gb:.2f} GB; "
-                  f"device {device}; run dir {run_dir}")
-            state = start_state(args, agent, buffer, rng, resuming, device)
-            train_loop(args, agent, buffer, rng, state, envs, eval_envs, train_seed)
-        finally:
-            eval_envs.close()
-    finally:
-        envs.close()
-    return {"global_step": state.global_step, "num_updates": agent.num_updates, "buffer_size": buffer.size,
-            "best_return": state.best_return, "eval_history": state.eval_history, "run_dir": run_dir,
-            "log": read_log(log_path)}
+    with training_envs(args, env_fn, train_seed) as (envs, eval_envs):
+        obs_space, act_space = envs.single_observation_space, envs.single_action_space
+        agent = TD3.from_args(args, obs_space, act_space, device)
+        buffer = ReplayBuffer(args.buffer_size, obs_space, act_space)
+        replay_gb = replay_memory_bytes(args.buffer_size, obs_space, act_space) / 1e9
+        print(f"td3 {args.model}: actor {count_parameters(agent.actor):,} params, critics 2 x "
+              f"{count_parameters(agent.qf1):,}, replay buffer {args.buffer_size:,} transitions = {replay_gb:.2f} GB; "
+              f"device {device}; run dir {args.run_dir}")
+        state = start_state(args, agent, buffer, rng, resuming, device)
+        train_loop(args, agent, buffer, rng, state, envs, eval_envs, train_seed)
+    return {**run_summary(args, agent, state), "buffer_size": buffer.size}
 
 
 def parse_args(argv: Sequence[str] | None = None) -> Args:
@@ -406,8 +368,10 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     return parse_resumable(Args, resolve_args, argv)
 
 
+def cli() -> None:
+    """``python baselines/td3.py`` and the console script ``ms-visavoid-train-td3``."""
+    run_command_line(main, Args.SCRIPT)
+
+
 if __name__ == "__main__":
-    try:
-        main()
-    except (ValueError, FileNotFoundError) as e:  # bad input: say what was wrong, without a traceback
-        raise SystemExit(f"baselines/td3.py: error: {e}") from None
+    cli()

@@ -25,8 +25,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from baselines import dagger, td3
-from baselines.replay import LabelledStates, ReplayBuffer
+from ms_visavoid.baselines import dagger, td3
+from ms_visavoid.baselines.replay import LabelledStates, ReplayBuffer
 from ms_visavoid.spec import single_observation_space
 from ms_visavoid.vector import make_vec_env
 

@@ -1,7 +1,7 @@
 """Compare policies episode by episode from eval/evaluate.py JSON files: where each one fails, and which episodes
 each one solves that another does not.
 
-    python eval/compare.py results/visual.json results/scalar.json results/naive.json
+    python eval/compare.py results/visual.json results/scalar.json results/naive.json   # installed: ms-visavoid-compare
 
 Every evaluation plays the same episodes for the same evaluation seed (episode seed 10^9 + 100,000 s + k), so two
 files that share seeds can be paired episode by episode. Prints, per file, how its episodes ended and the median
@@ -29,7 +29,7 @@ import numpy as np
 import tyro
 from scipy.stats import binomtest
 
-from eval.evaluate import EVAL_SEED_BASE, SEED_STRIDE
+from ms_visavoid.eval.evaluate import EVAL_SEED_BASE, SEED_STRIDE
 from ms_visavoid.robot.constants import START_TCP
 from ms_visavoid.tools.evaluation import PERCEPTION_KEYS, SCENE_KEYS, record_outcome
 
@@ -168,5 +168,13 @@ def main(args: Args) -> dict[str, Any]:
     return out
 
 
+def cli() -> None:
+    """``python eval/compare.py`` and the console script ``ms-visavoid-compare``."""
+    try:
+        main(tyro.cli(Args))
+    except (ValueError, FileNotFoundError) as e:  # bad input: say what was wrong, without a traceback
+        raise SystemExit(f"eval/compare.py: error: {e}") from None
+
+
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    cli()

@@ -4,6 +4,8 @@
     python eval/evaluate.py --policy runs/td3_visual_s0/best.pt --episodes 100 --seeds 0 --rerun review.rrd --rerun-episodes 5
     python eval/evaluate.py --policy 'baselines/policies/visual_s{seed}.pt' --episodes 100 --seeds 0 1 2
 
+(installed: ``ms-visavoid-evaluate ...``).
+
 Seed ``s`` plays the episodes seeded ``EVAL_SEED_BASE + s * 100_000 + (0 .. episodes - 1)`` (disjoint across seeds,
 and from the seeds training uses: training draws from 0 .. ~10^7, in-training evaluation from 1.5 * 10^9), each
 exactly once, through ``ms_visavoid.tools.evaluation.evaluate``. Overall figures are the mean and std (ddof=0) over seeds
@@ -267,8 +269,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     return run(tyro.cli(Args, args=argv), argv)
 
 
-if __name__ == "__main__":
+def cli() -> None:
+    """``python eval/evaluate.py`` and the console script ``ms-visavoid-evaluate``."""
     try:
         main()
     except (ValueError, FileNotFoundError) as e:  # bad input: say what was wrong, without a traceback
         raise SystemExit(f"eval/evaluate.py: error: {e}") from None
+
+
+if __name__ == "__main__":
+    cli()

@@ -3,6 +3,8 @@
     python eval/plot.py runs/td3_visual_s* runs/td3_scalar_s* --random results/random.json --naive results/naive.json \
         --out figures
 
+(installed: ``ms-visavoid-plot ...``).
+
 Reads each run's ``log.jsonl`` (baselines/td3.py or baselines/dagger.py: ``kind: eval`` lines with step, wall_time,
 success_rate, episodic_reward, episode_length; ``kind: train`` lines with TD3's aux_loss or DAgger's obstacle_loss), or
 a shipped policy's ``eval_history`` (a .pt in baselines/policies/, whose run directory is gone), groups the runs by
@@ -194,5 +196,13 @@ def main(args: Args) -> list[Path]:
     return written
 
 
+def cli() -> None:
+    """``python eval/plot.py`` and the console script ``ms-visavoid-plot``."""
+    try:
+        main(tyro.cli(Args))
+    except (ValueError, FileNotFoundError) as e:  # bad input: say what was wrong, without a traceback
+        raise SystemExit(f"eval/plot.py: error: {e}") from None
+
+
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    cli()

@@ -36,7 +36,7 @@ from pathlib import Path
 
 import torch
 
-from eval.compare import path_offset
+from ms_visavoid.eval.compare import path_offset
 from ms_visavoid.policies import DetourPolicy, ModularPolicy, load_policy
 from ms_visavoid.tools.evaluation import evaluate, git_commit
 from ms_visavoid.vector import make_vec_env

@@ -13,6 +13,9 @@ The package, by folder (each imports only the ones above it in this list, and ``
 - ``vector``: many tasks in worker processes as one batch (the CPU path), or one GPU batch;
 - ``policies``: the networks, checkpoints, the rules, the privileged expert, and ``load_policy`` for every policy;
 - ``tools``: evaluation, Rerun review, demonstrations in ManiSkill's format, and their replay.
+
+Installed inside it from their own folders of the repository, and imported by none of the above: ``baselines``
+(training: TD3, DAgger) and ``eval`` (evaluation scripts, comparison, plots, benchmarks; it may import ``baselines``).
 """
 
 from ms_visavoid.robot.agent import KinovaGen3

@@ -6,8 +6,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from baselines.replay import Batch, ReplayBuffer
-from baselines.td3 import TD3
+from ms_visavoid.baselines.replay import Batch, ReplayBuffer
+from ms_visavoid.baselines.td3 import TD3
 from ms_visavoid.policies.networks import Actor, Critic, net_kwargs
 from ms_visavoid.spec import single_observation_space
 

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from baselines import td3
-from baselines.run_dir import TrainState, checkpoint_payload
-from baselines.td3 import TD3
+from ms_visavoid.baselines import td3
+from ms_visavoid.baselines.run_dir import TrainState, checkpoint_payload
+from ms_visavoid.baselines.td3 import TD3
 from ms_visavoid.policies import load_policy
 from ms_visavoid.policies.checkpoint import atomic_save, load_checkpoint
 from tests.fakes import make_batch, params, same, spaces, tiny_agent

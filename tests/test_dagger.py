@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from baselines import dagger
-from baselines import export_policy as export_cli
-from baselines.replay import LabelledStates
+from ms_visavoid.baselines import dagger
+from ms_visavoid.baselines import export_policy as export_cli
+from ms_visavoid.baselines.replay import LabelledStates
 from ms_visavoid.policies import load_policy
 from ms_visavoid.policies.expert import ExpertPolicy
 from tests.fakes import spaces

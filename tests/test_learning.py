@@ -8,7 +8,7 @@ the test asks that it reaches 90% within the budget. Measured here: 7.5%, 57.5%,
 
 import pytest
 
-from baselines import td3
+from ms_visavoid.baselines import td3
 
 
 @pytest.mark.slow

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from baselines import td3
-from baselines.run_dir import TrainState, checkpoint_payload
+from ms_visavoid.baselines import td3
+from ms_visavoid.baselines.run_dir import TrainState, checkpoint_payload
 from ms_visavoid.policies import DetourPolicy, NaivePolicy, RandomPolicy, load_policy
 from ms_visavoid.policies.checkpoint import atomic_save
 from tests.fakes import spaces

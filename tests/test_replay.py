@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from baselines.replay import NStepReturns, replay_memory_bytes
+from ms_visavoid.baselines.replay import NStepReturns, replay_memory_bytes
 from ms_visavoid.spec import STATE_DIM
 from tests.fakes import make_batch, make_buffer, spaces, tiny_agent
 

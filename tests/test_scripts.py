@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 import torch
 
-from baselines import export_policy as export
-from baselines import td3
-from baselines.run_dir import TrainState, checkpoint_payload
-from eval import compare, plot
-from eval import evaluate as cli
+from ms_visavoid.baselines import export_policy as export
+from ms_visavoid.baselines import td3
+from ms_visavoid.baselines.run_dir import TrainState, checkpoint_payload
+from ms_visavoid.eval import compare, plot
+from ms_visavoid.eval import evaluate as cli
 from ms_visavoid.policies import DetourPolicy, load_policy
 from ms_visavoid.policies.checkpoint import CHECKPOINT_FORMAT, atomic_save
 from ms_visavoid.policies.checkpoint import export_policy as export_checkpoint
@@ -262,7 +262,7 @@ def test_evaluate_refuses_a_policy_trained_for_another_variant_before_starting_a
 
 
 def test_tune_detour_plays_every_setting_on_the_true_and_the_estimated_obstacle(tmp_path):
-    from eval import tune_detour
+    from ms_visavoid.eval import tune_detour
 
     out = tune_detour.main(["--bands", "0.05", "--rot-gains", "10", "--height-weights", "1", "0", "--episodes", "2",
                             "--num-envs", "2", "--num-workers", "0", "--perception", "baselines/policies/dagger_visual_s0.pt",
@@ -279,7 +279,7 @@ def test_tune_detour_plays_every_setting_on_the_true_and_the_estimated_obstacle(
 
 
 def test_the_mean_over_no_spread_is_the_rule_and_a_spread_blurs_the_way_around():
-    from eval.tune_detour import AveragedOverNoise
+    from ms_visavoid.eval.tune_detour import AveragedOverNoise
 
     rule = DetourPolicy(height_weight=0.0, lift=0.5)
     obs = torch.zeros(2, 26, dtype=torch.float64)

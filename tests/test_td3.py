@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from baselines import td3
-from baselines.replay import NStepReturns
-from baselines.run_dir import Means, read_log
+from ms_visavoid.baselines import td3
+from ms_visavoid.baselines.replay import NStepReturns
+from ms_visavoid.baselines.run_dir import Means, read_log
 from ms_visavoid.policies import load_policy
 from ms_visavoid.policies.checkpoint import load_checkpoint
 from tests.fakes import FakeVecEnv, make_batch, make_buffer, params, same, tiny_agent

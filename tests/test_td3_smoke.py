@@ -4,7 +4,7 @@ import json
 
 import torch
 
-from baselines import td3
+from ms_visavoid.baselines import td3
 from ms_visavoid.policies import load_policy
 
 

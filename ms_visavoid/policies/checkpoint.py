@@ -1,9 +1,11 @@
-"""TD3 checkpoints and shipped policies: reading them, and exporting a training checkpoint's actor to ship it.
+"""Training checkpoints and shipped policies: reading them, and exporting a training checkpoint's actor to ship it.
 
-A checkpoint (``latest.pt``, ``best.pt`` of a ``baselines/td3.py`` run) and a shipped policy (``baselines/policies/*.pt``,
-written by ``export_policy``) are both dicts with ``format`` ``CHECKPOINT_FORMAT``, ``net_kwargs`` (the actor's sizes,
-``ms_visavoid.policies.networks.net_kwargs``) and ``actor`` (its state dict); a shipped policy keeps only those and the
-provenance (``POLICY_KEYS``). Both load with ``torch.load(weights_only=True)``: tensors and plain Python only.
+A checkpoint (``latest.pt``, ``best.pt`` of a ``baselines/td3.py`` or ``baselines/dagger.py`` run) and a shipped policy
+(``baselines/policies/*.pt``, written by ``export_policy``) are both dicts with ``format`` ``CHECKPOINT_FORMAT``,
+``net_kwargs`` (the actor's sizes, ``ms_visavoid.policies.networks.net_kwargs``), ``actor`` (its state dict) and
+``script`` (the training script that wrote it; ``written_by`` reads it, or infers it for a file from before the field);
+a shipped policy keeps only those and the provenance (``POLICY_KEYS``). Both load with ``torch.load(weights_only=True)``:
+tensors and plain Python only.
 """
 
 from __future__ import annotations
@@ -17,9 +19,23 @@ import torch
 from ms_visavoid.policies.networks import Actor, legacy_net_kwargs
 
 CHECKPOINT_FORMAT = "ms_visavoid.td3/1"
-POLICY_KEYS = ("format", "args", "model", "net_kwargs", "actor", "global_step", "wall_time", "num_updates",
+"""The format of every checkpoint and shipped policy, TD3's and DAgger's alike (the name predates DAgger)."""
+TRAINING_SCRIPTS = ("baselines/td3.py", "baselines/dagger.py")
+"""The scripts that write checkpoints (their ``Args.SCRIPT``, stored in each checkpoint's ``script``)."""
+POLICY_KEYS = ("format", "script", "args", "model", "net_kwargs", "actor", "global_step", "wall_time", "num_updates",
                "eval_history", "segments")
 """What ``export_policy`` keeps of a checkpoint: the actor and its provenance (no critics, optimisers or RNG)."""
+OPTIONAL_KEYS = ("script", "segments")
+"""Keys of ``POLICY_KEYS`` that files written before they were recorded lack."""
+
+
+def written_by(ckpt: dict[str, Any]) -> str:
+    """The training script that wrote a checkpoint (or the training checkpoint a shipped policy was exported from): its
+    ``script``, or for a file from before that field, the script whose arguments it holds (only dagger.py's have
+    ``expert_steps``)."""
+    if ckpt.get("script"):
+        return ckpt["script"]
+    return "baselines/dagger.py" if "expert_steps" in (ckpt.get("args") or {}) else "baselines/td3.py"
 
 
 def atomic_save(obj: Any, path: Path) -> None:
@@ -35,7 +51,7 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such checkpoint; pass a shipped policy (baselines/policies/*.pt) or a "
-                                "latest.pt / best.pt written by baselines/td3.py")
+                                "latest.pt / best.pt written by baselines/td3.py or baselines/dagger.py")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
@@ -44,8 +60,9 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
                          "a torch checkpoint: use the run's other checkpoint (best.pt / latest.pt) or train again.") from e
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         found = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
-        raise ValueError(f"{path} is not a TD3 checkpoint of baselines/td3.py (format {found!r}, expected "
-                         f"{CHECKPOINT_FORMAT!r}); pass a latest.pt or best.pt from a td3.py run directory.")
+        raise ValueError(f"{path} is not a checkpoint of baselines/td3.py or baselines/dagger.py (format {found!r}, "
+                         f"expected {CHECKPOINT_FORMAT!r}); pass a latest.pt or best.pt from a td3.py or dagger.py run "
+                         "directory, or a shipped policy (baselines/policies/*.pt).")
     return ckpt
 
 
@@ -57,7 +74,7 @@ def load_actor(path: str | Path) -> Actor:
         actor.load_state_dict(ckpt["actor"])
     except (KeyError, TypeError, ValueError, RuntimeError) as e:
         raise ValueError(f"{path}: the actor cannot be rebuilt from this checkpoint ({type(e).__name__}: {e}); "
-                         "it was written by an incompatible version of baselines/td3.py: train again.") from e
+                         f"it was written by an incompatible version of {written_by(ckpt)}: train again.") from e
     return actor.eval()
 
 
@@ -65,14 +82,15 @@ def export_policy(checkpoint: str | Path, out: str | Path, segments: list[dict] 
     """Write the actor of a training checkpoint (and how it was trained) to ``out``, small enough to ship.
 
     The file loads like the checkpoint itself (``ms_visavoid.policies.load_policy``); it cannot resume training.
-    ``segments``: the provenance to store where the checkpoint has none (one written before td3.py recorded it), so
-    that exporting the shipped file again keeps it. Returns what was written.
+    ``segments``: the provenance to store where the checkpoint has none (one written before the training scripts
+    recorded it), so that exporting the shipped file again keeps it. Returns what was written.
     """
     ckpt = load_checkpoint(checkpoint)
-    missing = [k for k in POLICY_KEYS if k not in ckpt and k != "segments"]
+    missing = [k for k in POLICY_KEYS if k not in ckpt and k not in OPTIONAL_KEYS]
     if missing:
-        raise ValueError(f"{checkpoint}: not a training checkpoint of baselines/td3.py (missing {missing})")
+        raise ValueError(f"{checkpoint}: not a training checkpoint of {written_by(ckpt)} (missing {missing})")
     policy = {k: ckpt[k] for k in POLICY_KEYS if k in ckpt}
+    policy["script"] = written_by(ckpt)
     policy["source"] = ckpt.get("source", str(checkpoint))  # re-exporting a shipped file keeps its origin
     if not policy.get("segments") and segments:
         policy["segments"] = segments

@@ -3,6 +3,8 @@
     python -m ms_visavoid.tools.demos --policy expert --episodes 1000 --seed 0 --out demos
     python -m ms_visavoid.tools.replay_trajectory --traj-path demos/expert.h5 --use-env-states -o segmentation --save-traj
 
+(installed: ``ms-visavoid-demos ...``, ``ms-visavoid-replay ...``).
+
 The first writes ``OUT/expert.h5`` and ``OUT/expert.json`` with ManiSkill's ``RecordEpisode`` (state-based:
 ``obs_mode="state_dict"``, environment states recorded), keeping the successful episodes only unless
 ``--keep-failures``. Attempt k is reset with seed ``seed + k``, so the scenes are the task's own and a replay
@@ -104,8 +106,13 @@ def record(args: Args) -> dict:
     return out
 
 
-if __name__ == "__main__":
+def cli() -> None:
+    """``python -m ms_visavoid.tools.demos`` and the console script ``ms-visavoid-demos``."""
     try:
         record(tyro.cli(Args))
-    except (ValueError, FileNotFoundError) as e:
+    except (ValueError, FileNotFoundError) as e:  # bad input: say what was wrong, without a traceback
         raise SystemExit(f"ms_visavoid.tools.demos: error: {e}") from None
+
+
+if __name__ == "__main__":
+    cli()

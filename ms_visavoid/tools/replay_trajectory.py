@@ -13,6 +13,12 @@ from mani_skill.trajectory.replay_trajectory import main, parse_args
 
 import ms_visavoid  # noqa: F401  (registers Gen3ReachAvoid-v1 and kinova_gen3, here and in spawned workers)
 
-if __name__ == "__main__":
+
+def cli() -> None:
+    """``python -m ms_visavoid.tools.replay_trajectory`` and the console script ``ms-visavoid-replay``."""
     mp.set_start_method("spawn")
     main(parse_args())
+
+
+if __name__ == "__main__":
+    cli()

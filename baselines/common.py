@@ -1,0 +1,97 @@
+"""What baselines/td3.py and baselines/dagger.py share around their algorithm: the environments, the in-training
+evaluation (logged, best.pt when it scores best), the frame of ``main`` and the command line's errors.
+
+The run directory itself (checkpoints, resume, provenance, the log file): ``ms_visavoid.baselines.run_dir``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from typing import Any
+
+import numpy as np
+
+from ms_visavoid.baselines.run_dir import TrainState, log_line, read_log, save_best
+from ms_visavoid.policies import Policy
+from ms_visavoid.policies.networks import Obs
+from ms_visavoid.spec import TASK_ID
+from ms_visavoid.tools.evaluation import PERCEPTION_KEYS, evaluate
+
+EVAL_KEYS = ("success_rate", "episodic_reward", "episodic_reward_std", "episode_length", "fail_rate", "timeout_rate",
+             "collision_obstacle_rate", "collision_workspace_rate", "collision_self_rate", "episodes", *PERCEPTION_KEYS)
+"""What an in-training evaluation writes to log.jsonl (``evaluate``'s summary, without the per-episode records)."""
+
+
+def make_envs(args: Any, num_envs: int, seed: int):
+    """The training (or in-training evaluation) environments of a td3.py or dagger.py run: a ``VisAvoidVecEnv`` of
+    ``args.model`` stepped by ``args.num_workers`` processes, with ``args.num_obstacles`` (None: the task's own) on
+    ``args.env_id`` (td3.py, which has no such argument: Gen3ReachAvoid-v1)."""
+    from ms_visavoid.vector import make_vec_env  # the simulator loads only when environments are made
+
+    return make_vec_env(num_envs, args.model, seed=seed, num_workers=args.num_workers,
+                        task_kwargs=None if args.num_obstacles is None else dict(num_obstacles=args.num_obstacles),
+                        env_id=getattr(args, "env_id", TASK_ID))
+
+
+EnvFn = Callable[[Any, int, int], Any]
+"""``env_fn(args, num_envs, seed)``: how ``main`` makes a vector env (``make_envs``; tests pass a fake)."""
+
+
+@contextmanager
+def training_envs(args: Any, env_fn: EnvFn, train_seed: int) -> Iterator[tuple[Any, Any]]:
+    """The training environments (``args.num_envs``, seeded ``train_seed``) and the in-training evaluation's
+    (min(eval_episodes, num_envs), seeded seed + eval_seed_offset), both closed however the run ends."""
+    envs = env_fn(args, args.num_envs, train_seed)
+    try:
+        eval_envs = env_fn(args, min(args.eval_episodes, args.num_envs), args.seed + args.eval_seed_offset)
+        try:
+            yield envs, eval_envs
+        finally:
+            eval_envs.close()
+    finally:
+        envs.close()
+
+
+def evaluate_policy(policy_fn: Callable[[Obs], Any], envs: Any, episodes: int, seed: int | None = None) -> dict:
+    """``ms_visavoid.tools.evaluation.evaluate`` (the project's one evaluation path: exactly ``episodes`` fixed episodes,
+    seeded ``seed .. seed + episodes - 1``) without the per-episode records: what goes into log.jsonl."""
+    result = evaluate(policy_fn, envs, episodes, seed=seed)
+    return {k: result[k] for k in EVAL_KEYS if k in result}
+
+
+def evaluate_and_log(args: Any, learner: Any, state: TrainState, rng: np.random.Generator, eval_envs: Any,
+                     clock: Callable[[], float] | None = None, **extra: Any) -> dict[str, Any]:
+    """The in-training evaluation: ``learner.actor``, deterministic, on ``args.eval_episodes`` fixed episodes (seeded
+    seed + eval_seed_offset: the same each time, apart from eval/evaluate.py's), written to log.jsonl as an ``eval``
+    line (with ``extra``) and to ``state.eval_history``; best.pt is saved when its mean return is the best so far.
+    ``clock()``, where given, is the run's wall time: ``state.wall_time`` is set from it after the evaluation."""
+    result = evaluate_policy(Policy(learner.actor, learner.device), eval_envs, args.eval_episodes,
+                             seed=args.seed + args.eval_seed_offset)
+    if clock is not None:
+        state.wall_time = clock()
+    record = {"kind": "eval", "step": state.global_step, "wall_time": state.wall_time, "time": time.time(), **extra,
+              **result}
+    state.eval_history.append(record)
+    state.last_eval_step = state.global_step
+    log_line(args.run_dir / "log.jsonl", record)
+    if result["episodic_reward"] > state.best_return:
+        state.best_return = result["episodic_reward"]
+        save_best(args.run_dir, args, learner, state, rng)
+    return result
+
+
+def run_summary(args: Any, learner: Any, state: TrainState) -> dict[str, Any]:
+    """What ``main`` returns: the counters, the best return, every evaluation and the log."""
+    return {"global_step": state.global_step, "num_updates": learner.num_updates, "best_return": state.best_return,
+            "eval_history": state.eval_history, "run_dir": args.run_dir, "log": read_log(args.run_dir / "log.jsonl")}
+
+
+def run_command_line(main: Callable[[], Any], script: str) -> None:
+    """Run a script's ``main`` from the command line (``python baselines/td3.py`` or its console script): bad input (a
+    ``ValueError`` or ``FileNotFoundError``) ends it with one line, "``script``: error: ...", without a traceback."""
+    try:
+        main()
+    except (ValueError, FileNotFoundError) as e:
+        raise SystemExit(f"{script}: error: {e}") from None
