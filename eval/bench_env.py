@@ -18,8 +18,8 @@ Measures, in one run (so the ratios are comparable on a shared, noisy machine):
   observation, resets, other), timed around ManiSkill's and the task's methods (no profiler overhead);
 - the render floor: a bare SAPIEN scene of the same primitives with one 64x64 camera, frames/s.
 Every throughput configuration is sampled ``--repeats`` times, round-robin, each sample in a fresh process: the
-figure is the median, and the range beside it says how much the machine moved during the run (one configuration
-has measured 234.9 and 361.9 steps/s minutes apart here). Episode resets are inside the timed loops: they are
+figure is the median, and the range beside it says how much the machine moved during the run (how much it has:
+docs/results.md, "Benchmarks"). Episode resets are inside the timed loops: they are
 part of what a training run pays. ``--parts-only`` runs only the breakdown and the floor; ``--baseline DIR`` (a
 source tree of an earlier version) also measures that version's breakdown in the same run, printed and saved
 beside this one's.
@@ -27,7 +27,6 @@ beside this one's.
 
 from __future__ import annotations
 
-import argparse
 import json
 import multiprocessing as mp
 import os
@@ -38,11 +37,14 @@ import tempfile
 import time
 from collections import defaultdict
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 
 import gymnasium as gym
 import numpy as np
 import torch
+import tyro
 
 import ms_visavoid  # noqa: F401
 from ms_visavoid import vector
@@ -55,6 +57,22 @@ RASTERIZER_THREADS = getattr(vector, "RASTERIZER_THREADS", 1)  # an older tree (
 
 OTHER_RASTERIZER_THREADS = 1 if RASTERIZER_THREADS == 0 else 0
 """The ``LP_NUM_THREADS`` that the camera configurations are also measured with, for comparison."""
+
+
+@dataclass
+class Args:
+    steps: int = 1000
+    """timed steps per configuration and repeat (PushCube-v1, about 15x slower: a fifth of them)"""
+    repeats: int = 3
+    """samples of every configuration, taken round-robin (each in a fresh process); the median is the figure, the
+    range says how noisy the machine was"""
+    json_path: Annotated[Path, tyro.conf.arg(name="json")] = Path("results/bench_env.json")
+    """where the results go"""
+    parts_only: bool = False
+    """only the step's breakdown and the render floor"""
+    baseline: Path | None = None
+    """a source tree of an earlier version (git archive <commit> | tar -x -C DIR): its step breakdown, measured in the
+    same run, is printed and saved beside this one's"""
 
 
 def run_single(env, steps: int, seed: int = 0) -> float:
@@ -324,21 +342,9 @@ def configs() -> list[dict]:
     return out
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=1000, help="timed steps per configuration and repeat "
-                                                                "(PushCube-v1, about 15x slower: a fifth of them)")
-    parser.add_argument("--repeats", type=int, default=3,
-                        help="samples of every configuration, taken round-robin (each in a fresh process); the "
-                             "median is the figure, the range says how noisy the machine was")
-    parser.add_argument("--json", type=Path, default=Path("results/bench_env.json"))
-    parser.add_argument("--parts-only", action="store_true", help="only the step's breakdown and the render floor")
-    parser.add_argument("--baseline", type=Path, default=None,
-                        help="a source tree of an earlier version (git archive <commit> | tar -x -C DIR): its step "
-                             "breakdown, measured in the same run, is printed and saved beside this one's")
-    args = parser.parse_args()
+def main(args: Args) -> None:
     if args.steps < 50 or args.repeats < 1:
-        parser.error(f"--steps must be >= 50 and --repeats >= 1, got {args.steps} and {args.repeats}")
+        raise ValueError(f"--steps must be >= 50 and --repeats >= 1, got {args.steps} and {args.repeats}")
     torch.set_num_threads(1)
     commit = git_commit()
     os.environ.setdefault("LP_NUM_THREADS", str(RASTERIZER_THREADS))  # the breakdown's and the floor's renderer
@@ -350,8 +356,8 @@ def main():
                              step_over_floor=round(parts["total"] * floor / 1000, 2))
     step_ms = {k: round(v, 3) for k, v in parts.items()}
     if args.parts_only:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(dict(step_ms=step_ms, render_floor=render_floor_json), indent=2) + "\n")
+        args.json_path.parent.mkdir(parents=True, exist_ok=True)
+        args.json_path.write_text(json.dumps(dict(step_ms=step_ms, render_floor=render_floor_json), indent=2) + "\n")
         return
 
     specs = configs()
@@ -391,11 +397,14 @@ def main():
         git_commit=commit,
         command=" ".join(["python", "eval/bench_env.py", *sys.argv[1:]]),
     )
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(out, indent=2) + "\n")
-    print(f"\nwrote {args.json}")
+    args.json_path.parent.mkdir(parents=True, exist_ok=True)
+    args.json_path.write_text(json.dumps(out, indent=2) + "\n")
+    print(f"\nwrote {args.json_path}")
 
 
 if __name__ == "__main__":
     mp.set_start_method("spawn", force=True)
-    main()
+    try:
+        main(tyro.cli(Args, description=__doc__))
+    except ValueError as e:  # bad input: say what was wrong, without a traceback
+        raise SystemExit(f"eval/bench_env.py: error: {e}") from None

@@ -14,16 +14,18 @@ time per 25 transitions = 25 / collection rate + 1 / update rate.
 
 from __future__ import annotations
 
-import argparse
 import json
 import multiprocessing as mp
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated
 
 import gymnasium as gym
 import numpy as np
 import torch
+import tyro
 
 from ms_visavoid.baselines import dagger, td3
 from ms_visavoid.baselines.replay import LabelledStates, ReplayBuffer
@@ -32,6 +34,22 @@ from ms_visavoid.vector import make_vec_env
 
 ROOT = Path(__file__).resolve().parents[1]
 ACTION_SPACE = gym.spaces.Box(-1.0, 1.0, (6,), np.float32)
+
+
+@dataclass
+class Args:
+    steps: int = 2500
+    """collected transitions per model"""
+    updates: int = 100
+    """timed gradient updates per model"""
+    num_envs: int = 25
+    """environments collecting (baselines/td3.py's default)"""
+    num_workers: int = 2
+    """worker processes stepping them"""
+    batch_sizes: list[int] = field(default_factory=lambda: [256, 512])
+    """further batch sizes whose update rate is measured (beside 128)"""
+    json_path: Annotated[Path, tyro.conf.arg(name="json")] = ROOT / "results" / "bench_td3.json"
+    """where the results go"""
 
 
 def collection_rate(model: str, num_envs: int, num_workers: int, steps: int) -> float:
@@ -89,16 +107,7 @@ def dagger_update_rate(model: str, batch_size: int, updates: int) -> float:
     return updates / (time.perf_counter() - start)
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=2500, help="collected transitions per model")
-    parser.add_argument("--updates", type=int, default=100, help="timed gradient updates per model")
-    parser.add_argument("--num-envs", type=int, default=25)
-    parser.add_argument("--num-workers", type=int, default=2)
-    parser.add_argument("--batch-sizes", type=int, nargs="*", default=[256, 512],
-                        help="further batch sizes whose update rate is measured (beside 128)")
-    parser.add_argument("--json", type=Path, default=ROOT / "results" / "bench_td3.json")
-    args = parser.parse_args()
+def main(args: Args) -> None:
     out = {"command": " ".join(sys.argv), "torch_threads": torch.get_num_threads(), "models": {}}
     for model in ("scalar", "visual"):
         collect = collection_rate(model, args.num_envs, args.num_workers, args.steps)
@@ -116,11 +125,11 @@ def main():
         row["dagger_updates_per_s_batch256"] = round(dagger_update_rate(model, 256, max(args.updates // 2, 10)), 1)
         out["models"][model] = row
         print(model, row, flush=True)
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(out, indent=2) + "\n")
-    print(f"wrote {args.json}")
+    args.json_path.parent.mkdir(parents=True, exist_ok=True)
+    args.json_path.write_text(json.dumps(out, indent=2) + "\n")
+    print(f"wrote {args.json_path}")
 
 
 if __name__ == "__main__":
     mp.set_start_method("spawn", force=True)
-    main()
+    main(tyro.cli(Args, description=__doc__))

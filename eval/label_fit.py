@@ -9,15 +9,26 @@ action) and RUN/CHECKPOINT, and prints for the last ``--last`` states: the MSE o
 
 from __future__ import annotations
 
-import argparse
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
+import tyro
 
 from ms_visavoid.policies.checkpoint import load_actor
 
 DIMS = ("dx", "dy", "dz", "droll", "dpitch", "dyaw")
+
+
+@dataclass
+class Args:
+    runs: tyro.conf.Positional[list[Path]]
+    """run directories of baselines/dagger.py (each with replay.npz and the checkpoint)"""
+    last: int = 40_000
+    """how many of the dataset's last states to score"""
+    checkpoint: str = "latest.pt"
+    """the checkpoint in each run directory whose actor is scored"""
 
 
 def label_fit(run: Path, last: int, checkpoint: str) -> dict:
@@ -34,11 +45,9 @@ def label_fit(run: Path, last: int, checkpoint: str) -> dict:
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("runs", type=Path, nargs="+")
-    parser.add_argument("--last", type=int, default=40_000)
-    parser.add_argument("--checkpoint", default="latest.pt")
-    args = parser.parse_args(argv)
+    args = tyro.cli(Args, args=argv, description=__doc__)
+    if not args.runs or args.last < 1:
+        raise ValueError(f"give one or more run directories and --last >= 1, got {args.runs} and --last {args.last}")
     rows = []
     for run in args.runs:
         row = label_fit(run, args.last, args.checkpoint)
@@ -50,4 +59,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except (ValueError, FileNotFoundError) as e:  # bad input: say what was wrong, without a traceback
+        raise SystemExit(f"eval/label_fit.py: error: {e}") from None

@@ -26,20 +26,52 @@ detour direction (``DetourPolicy``).
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import json
 import shlex
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated
 
 import torch
+import tyro
 
 from ms_visavoid.eval.compare import path_offset
 from ms_visavoid.policies import DetourPolicy, ModularPolicy, load_policy
 from ms_visavoid.tools.evaluation import evaluate, git_commit
 from ms_visavoid.vector import make_vec_env
+
+
+@dataclass
+class Args:
+    bands: list[float] = field(default_factory=lambda: [0.0, 0.05])
+    """DetourPolicy band values to try (m either side of the trigger over which the goal moves)"""
+    rot_gains: list[float] = field(default_factory=lambda: [1.0, 10.0])
+    """DetourPolicy rot_gain values to try"""
+    margins: list[str] = field(default_factory=lambda: ["0.175,0.25"])
+    """trigger,clearance pairs (m) to try, e.g. 0.175,0.25 0.175,0.35"""
+    lifts: list[float] = field(default_factory=lambda: [0.7])
+    """DetourPolicy lift values to try"""
+    height_weights: list[float] = field(default_factory=lambda: [1.0])
+    """DetourPolicy height_weight values to try"""
+    noise: tuple[float, float, float] | None = None
+    """SX SY SZ (m): also play every setting with the obstacle position offset by a per-episode bias ~ N(0, diag^2)"""
+    average: int = 0
+    """K: with --noise, also play every setting's mean action over K noisy obstacle positions drawn every step"""
+    perception: str | None = None
+    """FILE.pt: also play every setting on this visual policy's obstacle estimate (ModularPolicy)"""
+    episodes: int = 200
+    """tuning scenes every setting plays"""
+    first_seed: int = 700_000_000
+    """the first tuning scene's seed (apart from training's and every evaluation's)"""
+    num_workers: int = 2
+    """worker processes stepping the environments (0: this process)"""
+    num_envs: int = 10
+    """parallel environments"""
+    json_path: Annotated[Path | None, tyro.conf.arg(name="json")] = None
+    """where the rows, the command and the commit go"""
 
 
 class PerturbedObstacle:
@@ -105,32 +137,27 @@ def by_path_offset(records) -> dict:
             "beside_path_success_rate": sum(beside) / len(beside) if beside else None}
 
 
+def parse_margins(margins: list[str]) -> list[tuple[float, float]]:
+    """``--margins`` "trigger,clearance" pairs as floats; a clear error for anything else."""
+    try:
+        pairs = [tuple(float(v) for v in m.split(",")) for m in margins]
+    except ValueError:
+        pairs = []
+    if not pairs or any(len(m) != 2 or not 0 < m[0] < m[1] for m in pairs):
+        raise ValueError(f"--margins takes trigger,clearance pairs with 0 < trigger < clearance, got {margins}")
+    return pairs
+
+
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--bands", type=float, nargs="+", default=[0.0, 0.05])
-    parser.add_argument("--rot-gains", type=float, nargs="+", default=[1.0, 10.0])
-    parser.add_argument("--margins", nargs="+", default=["0.175,0.25"], help="trigger,clearance pairs (m)")
-    parser.add_argument("--lifts", type=float, nargs="+", default=[0.7])
-    parser.add_argument("--height-weights", type=float, nargs="+", default=[1.0])
-    parser.add_argument("--noise", type=float, nargs=3, default=None, metavar=("SX", "SY", "SZ"))
-    parser.add_argument("--average", type=int, default=0, metavar="K",
-                        help="with --noise, also play every setting's mean action over K noisy obstacle positions")
-    parser.add_argument("--perception", default=None, metavar="FILE.pt",
-                        help="also play every setting on this visual policy's obstacle estimate")
-    parser.add_argument("--episodes", type=int, default=200)
-    parser.add_argument("--first-seed", type=int, default=700_000_000)
-    parser.add_argument("--num-workers", type=int, default=2)
-    parser.add_argument("--num-envs", type=int, default=10)
-    parser.add_argument("--json", type=Path, default=None)
-    args = parser.parse_args(argv)
-    margins = [tuple(float(v) for v in m.split(",")) for m in args.margins]
-    if any(len(m) != 2 or not 0 < m[0] < m[1] for m in margins):
-        parser.error(f"--margins takes trigger,clearance pairs with 0 < trigger < clearance, got {args.margins}")
+    args = tyro.cli(Args, args=argv, description=__doc__)
+    margins = parse_margins(args.margins)
+    if args.episodes < 1 or args.average < 0:
+        raise ValueError(f"--episodes must be >= 1 and --average >= 0, got {args.episodes} and {args.average}")
     if args.average and not args.noise:
-        parser.error("--average K needs --noise SX SY SZ (the spread it averages over)")
+        raise ValueError("--average K needs --noise SX SY SZ (the spread it averages over)")
     perception = load_policy(args.perception) if args.perception else None
     if perception is not None and perception.model != "visual":
-        parser.error(f"--perception needs a visual policy (its auxiliary head reads the image), got {args.perception}")
+        raise ValueError(f"--perception needs a visual policy (its auxiliary head reads the image), got {args.perception}")
     t0, commit = time.time(), git_commit()
     envs = make_vec_env(args.num_envs, "scalar", seed=args.first_seed, num_workers=args.num_workers)
     visual_envs = (make_vec_env(args.num_envs, "visual", seed=args.first_seed, num_workers=args.num_workers)
@@ -184,11 +211,14 @@ def main(argv: list[str] | None = None) -> dict:
            "git_commit": commit,
            "command": shlex.join(["python", "eval/tune_detour.py", *(sys.argv[1:] if argv is None else argv)]),
            "wall_time_s": time.time() - t0}
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(out, indent=1) + "\n")
+    if args.json_path is not None:
+        args.json_path.parent.mkdir(parents=True, exist_ok=True)
+        args.json_path.write_text(json.dumps(out, indent=1) + "\n")
     return out
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except (ValueError, FileNotFoundError) as e:  # bad input: say what was wrong, without a traceback
+        raise SystemExit(f"eval/tune_detour.py: error: {e}") from None

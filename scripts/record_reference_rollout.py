@@ -16,13 +16,14 @@ Re-record only for a change that is meant to change the task's numbers, and say 
 
 from __future__ import annotations
 
-import argparse
 from collections import defaultdict
+from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import torch
+import tyro
 
 import ms_visavoid  # noqa: F401  (registers the task)
 from ms_visavoid.policies import NaivePolicy
@@ -157,10 +158,13 @@ def summary(stored: dict[str, np.ndarray]) -> str:
     return "\n".join(lines)
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", type=Path, default=REFERENCE_PATH)
-    args = parser.parse_args()
+@dataclass
+class Args:
+    out: Path = REFERENCE_PATH
+    """where the rollout goes (tests/test_reference_rollout.py reads tests/data/reference_rollout.npz)"""
+
+
+def main(args: Args) -> None:
     torch.set_num_threads(1)
     stored = record(args.out)
     print(summary(stored))
@@ -168,4 +172,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    main(tyro.cli(Args, description=__doc__))

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from ms_visavoid.baselines import td3
+from ms_visavoid.baselines import dagger, td3
 from ms_visavoid.baselines.run_dir import TrainState, checkpoint_payload
 from ms_visavoid.baselines.td3 import TD3
 from ms_visavoid.policies import load_policy
-from ms_visavoid.policies.checkpoint import atomic_save, load_checkpoint
+from ms_visavoid.policies.checkpoint import atomic_save, export_policy, load_checkpoint, written_by
 from tests.fakes import make_batch, params, same, spaces, tiny_agent
 
 
@@ -48,10 +48,32 @@ def test_checkpoint_roundtrip_and_clear_errors(tmp_path):
     for bad in (garbage, truncated):
         with pytest.raises(ValueError, match=rf"{bad.name} is not a readable checkpoint.*train again"):
             load_policy(bad)
-    with pytest.raises(ValueError, match=r"foreign.pt is not a TD3 checkpoint"):
+    with pytest.raises(ValueError, match=r"foreign.pt is not a checkpoint of baselines/td3.py or baselines/dagger.py"):
         load_policy(foreign)
     with pytest.raises(FileNotFoundError, match="missing.pt"):
         load_policy(tmp_path / "missing.pt")
+
+
+def test_checkpoints_name_the_script_that_wrote_them_and_older_ones_still_say_it(tmp_path):
+    agent = tiny_agent("scalar")
+    payload = checkpoint_payload(td3.Args(model="scalar"), agent, TrainState(), np.random.default_rng(0))
+    assert payload["script"] == written_by(payload) == "baselines/td3.py"
+    dagger_payload = checkpoint_payload(dagger.Args(model="scalar"), agent, TrainState(), np.random.default_rng(0))
+    assert dagger_payload["script"] == "baselines/dagger.py"
+    # files from before the field: the script whose arguments they hold (only dagger.py's have expert_steps)
+    old_td3 = {k: v for k, v in payload.items() if k != "script"}
+    old_dagger = {k: v for k, v in dagger_payload.items() if k != "script"}
+    assert written_by(old_td3) == "baselines/td3.py" and written_by(old_dagger) == "baselines/dagger.py"
+    atomic_save(old_dagger, tmp_path / "old.pt")
+    assert export_policy(tmp_path / "old.pt", tmp_path / "shipped.pt")["script"] == "baselines/dagger.py"
+    load_policy(tmp_path / "shipped.pt")  # an old checkpoint still loads, and exports
+    # an actor that cannot be rebuilt: the error names the script that wrote the file
+    atomic_save({**old_dagger, "actor": {}}, tmp_path / "broken.pt")
+    with pytest.raises(ValueError, match=r"(?s)broken.pt: the actor cannot be rebuilt.*version of baselines/dagger.py"):
+        load_policy(tmp_path / "broken.pt")
+    atomic_save({**payload, "actor": {}}, tmp_path / "broken_td3.pt")
+    with pytest.raises(ValueError, match=r"version of baselines/td3.py"):
+        load_policy(tmp_path / "broken_td3.pt")
 
 
 def test_scalar_policy_predicts_the_obstacle_from_its_input(tmp_path):

@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from ms_visavoid.baselines import dagger
+from ms_visavoid.baselines import dagger, td3
 from ms_visavoid.baselines import export_policy as export_cli
 from ms_visavoid.baselines.replay import LabelledStates
 from ms_visavoid.policies import load_policy
+from ms_visavoid.policies.checkpoint import load_checkpoint
 from ms_visavoid.policies.expert import ExpertPolicy
 from tests.fakes import spaces
 
@@ -110,6 +111,12 @@ def test_a_dagger_run_checkpoints_resumes_and_ships(model, tmp_path):
         dagger.main(dagger.Args(total_timesteps=64, **common))
     second = dagger.main(dagger.Args(total_timesteps=64, resume=True, **common))
     assert second["global_step"] == 64 and second["dataset_size"] == 70 and second["num_updates"] == 15
+    # the checkpoints name the script that wrote them, and the other script refuses to resume the run
+    assert load_checkpoint(run / "latest.pt")["script"] == load_checkpoint(run / "best.pt")["script"] == "baselines/dagger.py"
+    with pytest.raises(ValueError, match=r"latest.pt was written by baselines/dagger.py, not baselines/td3.py"):
+        td3.main(td3.Args(model=model, run_dir=run, resume=True))
+    with pytest.raises(ValueError, match=r"latest.pt was written by baselines/dagger.py, not baselines/td3.py"):
+        td3.parse_args(["--run-dir", str(run), "--resume"])
     log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
     assert [(r["kind"], r["round"], r["step"]) for r in log] == [
         ("train", 0, 32), ("eval", 0, 32), ("train", 1, 48), ("eval", 1, 48), ("train", 2, 64), ("eval", 2, 64)]
@@ -120,6 +127,7 @@ def test_a_dagger_run_checkpoints_resumes_and_ships(model, tmp_path):
     card = out.with_suffix(".md").read_text()
     assert f"DAgger {model} policy" in card and "python baselines/dagger.py " in card
     assert "--total-timesteps 64" in card and "resume at step 48" in card  # the start and the resume
+    assert load_checkpoint(tmp_path / "student.pt")["script"] == "baselines/dagger.py"
     policy = load_policy(tmp_path / "student.pt")
     if model == "visual":
         obs = {"image": torch.zeros(3, 1, 64, 64, dtype=torch.uint8), "state": torch.zeros(3, 23)}

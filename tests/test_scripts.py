@@ -1,27 +1,28 @@
-"""The scripts: eval/evaluate.py, eval/plot.py, eval/compare.py and baselines/export_policy.py."""
+"""The scripts: eval/evaluate.py, eval/plot.py, eval/compare.py and baselines/export_policy.py; the command lines of
+eval/tune_detour.py, label_fit.py and the benchmarks."""
 
 from __future__ import annotations
 
 import json
 import re
+import shlex
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+import tyro
 
 from ms_visavoid.baselines import export_policy as export
 from ms_visavoid.baselines import td3
 from ms_visavoid.baselines.run_dir import TrainState, checkpoint_payload
-from ms_visavoid.eval import compare, plot
+from ms_visavoid.eval import bench_env, bench_td3, compare, label_fit, plot, tune_detour
 from ms_visavoid.eval import evaluate as cli
 from ms_visavoid.policies import DetourPolicy, load_policy
 from ms_visavoid.policies.checkpoint import CHECKPOINT_FORMAT, atomic_save
 from ms_visavoid.policies.checkpoint import export_policy as export_checkpoint
 from ms_visavoid.robot.constants import START_TCP
 from tests.fakes import spaces
-
-REPO = Path(__file__).resolve().parents[1]
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -262,8 +263,6 @@ def test_evaluate_refuses_a_policy_trained_for_another_variant_before_starting_a
 
 
 def test_tune_detour_plays_every_setting_on_the_true_and_the_estimated_obstacle(tmp_path):
-    from ms_visavoid.eval import tune_detour
-
     out = tune_detour.main(["--bands", "0.05", "--rot-gains", "10", "--height-weights", "1", "0", "--episodes", "2",
                             "--num-envs", "2", "--num-workers", "0", "--perception", "baselines/policies/dagger_visual_s0.pt",
                             "--json", str(tmp_path / "tune.json")])
@@ -272,15 +271,56 @@ def test_tune_detour_plays_every_setting_on_the_true_and_the_estimated_obstacle(
     assert [(r["height_weight"], r["obstacle_seen"]) for r in rows] == [(1.0, "exact"), (1.0, "estimate"),
                                                                          (0.0, "exact"), (0.0, "estimate")]
     assert all(0.0 <= r["success_rate"] <= 1.0 and r["episode_length"] > 0 for r in rows)
-    with pytest.raises(SystemExit):  # a scalar policy has no image to estimate from
+    with pytest.raises(ValueError, match="--perception needs a visual policy"):  # a scalar one has no image
         tune_detour.main(["--perception", "baselines/policies/dagger_scalar_s0.pt", "--episodes", "2"])
-    with pytest.raises(SystemExit):  # an average needs the spread to average over
+    with pytest.raises(ValueError, match="--average K needs --noise"):  # the spread to average over
         tune_detour.main(["--average", "4", "--episodes", "2"])
+    for bad in (["0.3,0.2"], ["0.175"], ["a,b"]):
+        with pytest.raises(ValueError, match="--margins takes trigger,clearance pairs"):
+            tune_detour.main(["--margins", *bad, "--episodes", "2"])
+
+
+RESEARCH_SCRIPTS = {"eval/tune_detour.py": tune_detour, "eval/label_fit.py": label_fit, "eval/bench_env.py": bench_env,
+                    "eval/bench_td3.py": bench_td3}
+"""Scripts run from a checkout, whose command lines the docs quote (argparse before, tyro now)."""
+
+
+def documented_command_lines() -> list[tuple[str, list[str]]]:
+    """(script, arguments) of every command line of ``RESEARCH_SCRIPTS`` in the README, docs/ and their docstrings."""
+    pattern = re.compile(r"python (eval/(?:tune_detour|label_fit|bench_env|bench_td3)\.py)([^`#|&\n\\\[]*)")
+    texts = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md")), *(REPO / s for s in RESEARCH_SCRIPTS)]
+    return [(m.group(1), shlex.split(m.group(2))) for path in texts for m in pattern.finditer(path.read_text())]
+
+
+def test_the_research_scripts_command_lines_in_the_docs_parse_to_what_they_meant():
+    lines = documented_command_lines()
+    assert {script for script, _ in lines} == set(RESEARCH_SCRIPTS), lines
+    for script, argv in lines:
+        tyro.cli(RESEARCH_SCRIPTS[script].Args, args=argv)  # exits (a usage error) on a flag it does not take
+    args = tyro.cli(tune_detour.Args, args=shlex.split(
+        "--bands 0.05 --rot-gains 10 --height-weights 0 --lifts 0.5 0.7 --margins 0.175,0.25 0.175,0.35 "
+        "--noise 0.02 0.02 0.04 --average 16 --episodes 300 --num-workers 1 --json out.json"))
+    assert (args.bands, args.rot_gains, args.height_weights, args.lifts) == ([0.05], [10.0], [0.0], [0.5, 0.7])
+    assert tune_detour.parse_margins(args.margins) == [(0.175, 0.25), (0.175, 0.35)]
+    assert (args.noise, args.average, args.episodes, args.num_workers, args.json_path) == (
+        (0.02, 0.02, 0.04), 16, 300, 1, Path("out.json"))
+    assert tyro.cli(tune_detour.Args, args=[]) == tune_detour.Args(bands=[0.0, 0.05], rot_gains=[1.0, 10.0])
+    args = tyro.cli(label_fit.Args, args=["runs/a", "runs/b", "--last", "100", "--checkpoint", "best.pt"])
+    assert (args.runs, args.last, args.checkpoint) == ([Path("runs/a"), Path("runs/b")], 100, "best.pt")
+    with pytest.raises(ValueError, match="give one or more run directories"):
+        label_fit.main([])
+    # bench_env.py runs itself with --parts-only on a baseline tree (baseline_parts)
+    args = tyro.cli(bench_env.Args, args=["--parts-only", "--steps", "500", "--json", "parts.json"])
+    assert (args.parts_only, args.steps, args.repeats, args.json_path, args.baseline) == (
+        True, 500, 3, Path("parts.json"), None)
+    args = tyro.cli(bench_td3.Args, args=["--batch-sizes", "--num-envs", "4"])
+    assert (args.batch_sizes, args.num_envs, args.steps) == ([], 4, 2500)
+    with pytest.raises(ValueError, match="--steps must be >= 50"):
+        bench_env.main(bench_env.Args(steps=10))
 
 
 def test_the_mean_over_no_spread_is_the_rule_and_a_spread_blurs_the_way_around():
-    from ms_visavoid.eval.tune_detour import AveragedOverNoise
-
+    AveragedOverNoise = tune_detour.AveragedOverNoise
     rule = DetourPolicy(height_weight=0.0, lift=0.5)
     obs = torch.zeros(2, 26, dtype=torch.float64)
     obs[:, 0:3] = torch.tensor([0.5, 0.01, 0.5])  # the obstacle 1 cm left of the path (row 0), 8 cm (row 1)

@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from ms_visavoid.policies import load_policy
+from ms_visavoid.policies.checkpoint import load_checkpoint, written_by
 from ms_visavoid.spec import TASK_ID
 from ms_visavoid.tools.evaluation import evaluate
 from ms_visavoid.vector import make_vec_env
@@ -38,7 +39,7 @@ def test_the_demo_policy_ships():
 def test_shipped_policy_is_small_documented_and_replays_its_evaluation(path):
     assert path.stat().st_size < 2_000_000
     card = path.with_suffix(".md").read_text()
-    assert ("python baselines/td3.py" in card or "python baselines/dagger.py" in card) and "## Evaluation" in card
+    assert f"python {written_by(load_checkpoint(path))} " in card and "## Evaluation" in card  # the script that trained it
     policy = load_policy(path)
     rows = [(result, r) for result in map(json.loads, map(Path.read_text, EVALUATIONS))
             for r in result.get("per_seed", []) if Path(r.get("policy", "")).name == path.name

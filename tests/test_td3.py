@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from ms_visavoid.baselines import td3
+from ms_visavoid.baselines import common, td3
 from ms_visavoid.baselines.replay import NStepReturns
 from ms_visavoid.baselines.run_dir import Means, read_log
 from ms_visavoid.policies import load_policy
@@ -122,7 +122,7 @@ def test_act_adds_clipped_exploration_noise_only_when_not_deterministic():
 # ---------------------------------------------------------------------------------------------- evaluation
 def test_evaluate_policy_counts_a_fixed_set_of_episodes_once_each():
     envs = FakeVecEnv(3, "scalar", lengths=[2, 3, 4], max_steps=100)
-    result = td3.evaluate_policy(lambda obs: torch.zeros(obs.shape[0], 6), envs, episodes=7, seed=0)
+    result = common.evaluate_policy(lambda obs: torch.zeros(obs.shape[0], 6), envs, episodes=7, seed=0)
     # quotas 3, 2, 2 episodes of lengths 2, 3, 4 (the first 7 to finish would be 2,3,2,4,2,3,2)
     assert result["episodes"] == 7
     assert result["episode_length"] == pytest.approx((3 * 2 + 2 * 3 + 2 * 4) / 7)
