@@ -71,7 +71,8 @@ class Args:
     rerun_outcomes: list[Literal["success", "collision", "timeout"]] | None = None
     """record only episodes that ended so (the first --rerun-episodes of them), e.g. collision timeout: the failures"""
     rerun_rgb: bool = False
-    """also record the 512x512 render camera (needs --num-workers 0; about 20 ms per recorded step)"""
+    """also record the 512x512 render camera (needs --num-workers 0; it costs a render per recorded step: docs/results.md,
+    "Benchmarks")"""
     print_episodes: bool = False
     """print every episode's outcome (success, hit obstacle / workspace / self, timeout), return and length"""
     num_envs: int = 10

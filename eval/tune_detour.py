@@ -15,7 +15,7 @@ baselines/dagger.py (5 * 10^8 ..), the final evaluation (10^9 ..) and the in-tra
 nothing is tuned on the scenes a result is reported on. Every setting plays the same ``--episodes`` scenes through
 ``ms_visavoid.tools.evaluation.evaluate``. ``--noise SX SY SZ``: each setting also plays them with the obstacle position the
 rule reads offset by a bias drawn per episode from N(0, diag(SX, SY, SZ)^2) (m), like a perception error that is fixed
-for a scene: the visual students' auxiliary heads are 4-6 cm off, mostly in height. ``--average K`` (with
+for a scene (the visual students' auxiliary heads are off mostly in height: docs/results.md). ``--average K`` (with
 ``--noise``): each setting also plays the mean of its actions over K obstacle positions drawn with that spread every
 step, the answer an MSE student of that accuracy converges to. ``--perception FILE.pt``: each setting also plays them
 on the visual observation with the obstacle position FILE's auxiliary head estimates from the image

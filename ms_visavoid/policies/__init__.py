@@ -104,13 +104,10 @@ class DetourPolicy:
     ``height_weight`` scales the height (z) of the centre-to-segment direction before the detour direction is taken
     from it: 1 (the default) is the rule above; 0 takes the side from the horizontal offset alone (then lifted), so
     the way around does not flip between over and under with the obstacle's height relative to the path, which a
-    top-down camera sees worst (a visual student's estimate is off 3-4 cm in height, 1-1.5 cm along x / y). On the
-    tuning scenes, fed with a visual student's estimate (the continuous-rule ``dagger_visual_s0`` at commit ac53644),
-    ``height_weight=0, lift=0.5`` solves 98.0% where the default solves 85.0% (``results/tune_detour_height.json``).
-    Where the obstacle sits on the path its side flips, and a student that sees it 1-2 cm off regresses the mean of
-    both sides, the lift alone; ``clearance=0.35`` puts that mean high enough over the obstacle: the rule's mean action
-    over 2/2/4 cm of obstacle error solves 99.0% of the tuning scenes against 93.7% at 0.25
-    (``results/tune_detour_imitable.json``; with ``height_weight=0, lift=0.5``, the visual DAgger recipe's teacher).
+    top-down camera sees worst. Where the obstacle sits on the path its side flips, and a student that sees it 1-2 cm
+    off regresses the mean of both sides, the lift alone; a wider ``clearance`` puts that mean high enough over the
+    obstacle. The visual DAgger recipe's teacher is ``clearance=0.35, lift=0.5, height_weight=0``; how each setting
+    was chosen, with its measurements: docs/results.md, "Where the level-rule students fail, and a teacher they can imitate".
 
     Other obstacles (a variant's label, ``LabelLayout``): d is the segment's distance to the obstacle's surface plus
     the dissertation's radius (``SPHERE_RADIUS``; the task's d_obstacle convention: the sphere's d at the same
@@ -123,8 +120,8 @@ class DetourPolicy:
 
     Its action is a continuous function of the observation (no plan, no memory) on one obstacle, which makes it a
     consistent DAgger teacher (with several, the choice of obstacle and of direction can switch); ``ExpertPolicy``
-    (the whole-arm planner) solves more scenes. ``band`` and ``rot_gain`` were chosen on tuning scenes (seeds 7 *
-    10^8 ..) by ``eval/tune_detour.py``; ``DetourPolicy(band=0, rot_gain=1)`` is the learning notes' switching rule,
+    (the whole-arm planner) solves more scenes. ``band`` and ``rot_gain`` were chosen on tuning scenes by
+    ``eval/tune_detour.py`` (docs/results.md); ``DetourPolicy(band=0, rot_gain=1)`` is the learning notes' switching rule,
     whose bang-bang rotation a student fits worst (docs/results.md).
     """
 

@@ -166,8 +166,8 @@ class EpisodeRecorder:
     are dropped as they end). One recording per recorder: pass it to several ``evaluate`` calls and their episodes
     follow one another.
     ``rgb=True`` adds the human render camera for in-process envs (``envs.local``); it costs a render and a
-    JPEG encoding per recorded step (about 20 ms on a CPU). ``camera_views`` names the observation's image channels
-    (the task's ``camera_views``) for their entities and the blueprint's panels. ``obstacle_radius`` is the size of a
+    JPEG encoding per recorded step (docs/results.md, "Benchmarks"). ``camera_views`` names the observation's image
+    channels (the task's ``camera_views``) for their entities and the blueprint's panels. ``obstacle_radius`` is the size of a
     predicted obstacle where the label holds no size. Close it (``close()`` or ``with``) to finish the file.
     """
 

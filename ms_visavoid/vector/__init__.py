@@ -47,9 +47,8 @@ from ms_visavoid.vector.shared_batch import SharedBatch
 RASTERIZER_THREADS = 0
 """``LP_NUM_THREADS`` of a CPU worker: lavapipe's rasteriser threads (0: it rasterises in the calling thread). By default
 lavapipe starts one per core in every process and the workers fight over the cores. A 64x64 frame is too small to
-share out, and handing it to a thread can only add latency: 2 workers x 8 camera environments ran at 565.4 steps/s
-against 421.5 with one thread each in one run, level in another (655.5 against 672.0; medians, eval/bench_env.py;
-docs/results.md's Benchmarks)."""
+share out, and handing it to a thread can only add latency; the measurements against one thread a worker
+(``eval/bench_env.py``): docs/results.md, "Benchmarks" ("Rasteriser threads")."""
 
 
 def use_gpu(sim_backend: str) -> bool:
