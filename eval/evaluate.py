@@ -4,6 +4,8 @@
     python eval/evaluate.py --policy runs/td3_visual_s0/best.pt --episodes 100 --seeds 0 --rerun review.rrd --rerun-episodes 5
     python eval/evaluate.py --policy 'baselines/policies/visual_s{seed}.pt' --episodes 100 --seeds 0 1 2
 
+(installed: ``ms-visavoid-evaluate ...``).
+
 Seed ``s`` plays the episodes seeded ``EVAL_SEED_BASE + s * 100_000 + (0 .. episodes - 1)`` (disjoint across seeds,
 and from the seeds training uses: training draws from 0 .. ~10^7, in-training evaluation from 1.5 * 10^9), each
 exactly once, through ``ms_visavoid.tools.evaluation.evaluate``. Overall figures are the mean and std (ddof=0) over seeds
@@ -70,7 +72,8 @@ class Args:
     rerun_outcomes: list[Literal["success", "collision", "timeout"]] | None = None
     """record only episodes that ended so (the first --rerun-episodes of them), e.g. collision timeout: the failures"""
     rerun_rgb: bool = False
-    """also record the 512x512 render camera (needs --num-workers 0; about 20 ms per recorded step)"""
+    """also record the 512x512 render camera (needs --num-workers 0; it costs a render per recorded step: docs/results.md,
+    "Benchmarks")"""
     print_episodes: bool = False
     """print every episode's outcome (success, hit obstacle / workspace / self, timeout), return and length"""
     num_envs: int = 10
@@ -248,8 +251,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     return run(tyro.cli(Args, args=argv), argv)
 
 
-if __name__ == "__main__":
+def cli() -> None:
+    """``python eval/evaluate.py`` and the console script ``ms-visavoid-evaluate``."""
     try:
         main()
     except (ValueError, FileNotFoundError) as e:  # bad input: say what was wrong, without a traceback
         raise SystemExit(f"eval/evaluate.py: error: {e}") from None
+
+
+if __name__ == "__main__":
+    cli()
