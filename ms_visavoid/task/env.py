@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import sapien
 import torch
+from gymnasium.utils import seeding
 from mani_skill.envs.sapien_env import BaseEnv
 from mani_skill.render.shaders import PREBUILT_SHADER_CONFIGS, ShaderConfig
 from mani_skill.sensors.camera import CameraConfig
@@ -42,7 +43,7 @@ from ms_visavoid.spec.variants import (
     VARIANTS,
     TaskConfig,
 )
-from ms_visavoid.task import scene
+from ms_visavoid.task import scene, sim_state
 from ms_visavoid.task.checks import step_info
 from ms_visavoid.task.render_check import CAMERA_OBS_MODES, renderer_available, require_renderer
 
@@ -274,8 +275,8 @@ class Gen3ReachAvoidEnv(BaseEnv):
     """
 
     SUPPORTED_ROBOTS = list(SUPPORTED_ROBOTS)
-    SUPPORTED_OBS_MODES = ("none", "state", "state_dict", "sensor_data", "rgb", "segmentation", "rgb+segmentation",
-                           "rgb+depth", "depth", "rgb+depth+segmentation")
+    SUPPORTED_OBS_MODES = ("state", "state_dict", "none", "sensor_data", "any_textures", "pointcloud")  # ManiSkill's
+    SUPPORTED_REWARD_MODES = ("dense", "normalized_dense", "sparse", "none")  # reward_mode=None: the first
     agent: KinovaGen3
     config: TaskConfig
     """The task's arguments (``ms_visavoid.spec.TaskConfig``); each is also an attribute of the env."""
@@ -309,7 +310,6 @@ class Gen3ReachAvoidEnv(BaseEnv):
                              "leave render_backend out (the task picks the renderer) or use obs_mode='state'.")
         if needs_camera:
             require_renderer(kwargs.get("render_backend"))
-        kwargs.setdefault("reward_mode", "dense")  # the dissertation's reward; ManiSkill's default is normalized
         if kwargs.get("render_backend") is None:
             # Without a renderer, state-only use still works: SAPIEN then gets no render system at all.
             kwargs["render_backend"] = ("gpu" if torch.cuda.is_available() else "cpu") if renderer_available() else "none"
@@ -332,11 +332,14 @@ class Gen3ReachAvoidEnv(BaseEnv):
         return configs
 
     def _policy_shader(self) -> ShaderConfig:
-        """ManiSkill's minimal shader; where the observation has neither position nor depth, its combined texture
-        gives the segmentation alone. ManiSkill's transform also builds the depth and position images of every
-        frame (copies) that ``Camera.get_obs`` then drops: a tenth of the frame's fetch on this 64x64 camera."""
+        """ManiSkill's minimal shader (its default one where normal or albedo images are asked for: the minimal has
+        none); where the observation has neither position nor depth, its combined texture gives the segmentation
+        alone. ManiSkill's transform also builds the depth and position images of every frame (copies) that
+        ``Camera.get_obs`` then drops: a tenth of the frame's fetch on this 64x64 camera."""
         minimal = PREBUILT_SHADER_CONFIGS["minimal"]
         visual = self.obs_mode_struct.visual
+        if visual.normal or visual.albedo:
+            return PREBUILT_SHADER_CONFIGS["default"]
         if visual.position or visual.depth:
             return minimal
         transforms = dict(minimal.texture_transforms, PositionSegmentation=lambda data: {"segmentation": data[..., 3:4]})
@@ -463,9 +466,16 @@ class Gen3ReachAvoidEnv(BaseEnv):
     def _get_obs_with_sensor_data(self, info: dict, apply_texture_transforms: bool = True) -> dict:
         """ManiSkill's, with ``sensor_param`` only where ``sensor_params_in_obs``."""
         obs = dict(agent=self._get_obs_agent(), extra=self._get_obs_extra(info))
-        if self.sensor_params_in_obs:
+        if self.sensor_params_in_obs or self._obs_mode == "pointcloud":  # the point cloud is placed with them
             obs["sensor_param"] = self.get_sensor_params()
         obs["sensor_data"] = self._get_obs_sensor_data(apply_texture_transforms)
+        return obs
+
+    def _get_obs_agent(self):
+        """ManiSkill's, with a copy of the controller's live target pose (which its reset overwrites in place)."""
+        obs = self.agent.get_proprioception()
+        if "controller" in obs:
+            obs["controller"] = {key: value.clone() for key, value in obs["controller"].items()}
         return obs
 
     def _get_obs_extra(self, info: dict):
@@ -485,6 +495,26 @@ class Gen3ReachAvoidEnv(BaseEnv):
 
     def compute_normalized_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):
         return self.compute_dense_reward(obs, action, info) / self.success_reward
+
+    def reset(self, seed=None, options=None):
+        if seed is not None:  # gymnasium's np_random too (ManiSkill seeds its own generators only)
+            self._np_random, self._np_random_seed = seeding.np_random(int(np.ravel(seed)[0]))
+        obs, info = super().reset(seed=seed, options=options)
+        if options and "reset_to_env_states" in options:
+            obs, info = sim_state.after_reset_to_states(self, options, obs, info)
+        return obs, info
+
+    def get_state_dict(self) -> dict:
+        """The complete state, copies: ManiSkill's simulation state, ``controller`` and ``task`` (``task.sim_state``)."""
+        return sim_state.get_state_dict(self)
+
+    def set_state_dict(self, state: dict, env_idx: torch.Tensor = None):
+        sim_state.check(self, state, env_idx)
+        super().set_state_dict(state, env_idx)
+        sim_state.restore(self, state, env_idx)
+
+    def set_state(self, state, env_idx: torch.Tensor = None):
+        self.set_state_dict(sim_state.unflatten(self._init_raw_state, state), env_idx)
 
     def step(self, action):
         if action is not None and not isinstance(action, dict):

@@ -8,7 +8,7 @@ from __future__ import annotations
 import functools
 import sys
 
-CAMERA_OBS_MODES = ("sensor_data", "rgb", "depth", "segmentation", "rgbd", "albedo", "normal", "position")
+CAMERA_OBS_MODES = ("sensor_data", "rgb", "depth", "segmentation", "rgbd", "albedo", "normal", "position", "pointcloud")
 
 FIX = (
     "SAPIEN found no Vulkan device to render the camera with. On a machine without a GPU install Mesa's "
