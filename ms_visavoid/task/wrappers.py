@@ -78,6 +78,10 @@ class VisAvoidObservation(gym.ObservationWrapper):
             self.grey = self._grey_lookup(base)
             self.grey_numpy = self.grey.cpu().numpy()
             base.sensor_params_in_obs = False  # not read here (see Gen3ReachAvoidEnv.sensor_params_in_obs)
+        # The base env's spaces become this observation's (ManiSkill's update_obs_space), so that wrappers that read
+        # them (CPUGymWrapper, ManiSkillVectorEnv, gymnasium's check_env) see what is observed.
+        base.update_obs_space(self.observation(base._init_raw_obs))
+        base.single_observation_space, base.observation_space = self.single_observation_space, self.observation_space
 
     @staticmethod
     def _grey_lookup(base) -> torch.Tensor:
