@@ -1,5 +1,5 @@
 """ms_visavoid.tools.demos: demonstrations in ManiSkill's format, replayed into the segmentation camera by ManiSkill's own
-replay tool through the documented command, with the same outcomes."""
+replay tool through the documented command, with the same outcomes, env states and rewards."""
 
 from __future__ import annotations
 
@@ -11,6 +11,15 @@ import h5py
 import numpy as np
 
 from ms_visavoid.tools.demos import Args, record
+
+ATOL = 1e-5  # float32 physics after a restored state (tests/test_maniskill_suite.py)
+
+
+def datasets(group: h5py.Group, prefix: str = "") -> dict[str, np.ndarray]:
+    out = {}
+    for key, value in group.items():
+        out |= datasets(value, f"{prefix}{key}/") if isinstance(value, h5py.Group) else {prefix + key: value[()]}
+    return out
 
 
 def test_record_then_replay_into_segmentation_keeps_the_outcomes(tmp_path):
@@ -32,8 +41,14 @@ def test_record_then_replay_into_segmentation_keeps_the_outcomes(tmp_path):
     replayed = json.loads(converted.with_name(converted.name + ".json").read_text())
     assert [e["success"] for e in replayed["episodes"]] == [True, True]
     assert [e["episode_seed"] for e in replayed["episodes"]] == [e["episode_seed"] for e in meta["episodes"]]
-    with h5py.File(converted.with_name(converted.name + ".h5")) as f:
+    with h5py.File(converted.with_name(converted.name + ".h5")) as f, h5py.File(tmp_path / "expert.h5") as recorded:
         for i, a in enumerate(actions):
             seg = f[f"traj_{i}"]["obs"]["sensor_data"]["policy_camera"]["segmentation"]
             assert seg.shape == (len(a) + 1, 64, 64, 1)
             np.testing.assert_array_equal(f[f"traj_{i}"]["actions"][()], a)
+            states, original = datasets(f[f"traj_{i}"]["env_states"]), datasets(recorded[f"traj_{i}"]["env_states"])
+            assert states.keys() == original.keys() and "task/target_pos" in states
+            for key, value in original.items():  # every step, the first included
+                np.testing.assert_allclose(states[key], value, atol=ATOL, rtol=0, err_msg=f"traj_{i} {key}")
+            np.testing.assert_allclose(f[f"traj_{i}"]["rewards"][()], recorded[f"traj_{i}"]["rewards"][()],
+                                       atol=ATOL, rtol=0)
