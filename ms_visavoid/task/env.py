@@ -1,19 +1,13 @@
-"""Gen3ReachAvoid-v1: reach a random target with a Kinova Gen3 while avoiding a random sphere; and its variants.
+"""Gen3ReachAvoid-v1 and its variants: the ManiSkill hooks; the specification is ``Gen3ReachAvoidEnv``'s docstring.
 
-A ManiSkill3 rebuild of the task of Sanches & Romero (2021), "End-to-End Visual Obstacle Avoidance
-for a Robotic Manipulator using Deep Reinforcement Learning"; numbers are the dissertation's unless
-marked *project choice*. The specification (action and observation spaces, rewards, starting state,
-episode end, arguments) is the docstring of ``Gen3ReachAvoidEnv``: ``help(ms_visavoid.Gen3ReachAvoidEnv)``.
-
-This module holds the ManiSkill hooks; the arguments and registered variants are ``ms_visavoid.spec``'s, the scene and
-its draws ``scene``'s, the step's collisions, info and reward ``checks``'.
+The arguments and variants are ``ms_visavoid.spec``'s, the scene and its draws ``scene``'s, the step's collisions, info
+and reward ``checks``', the cameras and observation parts ``observations``', the complete state ``sim_state``'s.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import inspect
-import math
 from typing import Any
 
 import numpy as np
@@ -21,9 +15,6 @@ import sapien
 import torch
 from gymnasium.utils import seeding
 from mani_skill.envs.sapien_env import BaseEnv
-from mani_skill.render.shaders import PREBUILT_SHADER_CONFIGS, ShaderConfig
-from mani_skill.sensors.camera import CameraConfig
-from mani_skill.utils import sapien_utils
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs import Pose
 from mani_skill.utils.structs.types import SimConfig
@@ -33,17 +24,13 @@ from ms_visavoid.robot.agent import ArmCapsules, KinovaGen3
 from ms_visavoid.robot.constants import ARM_LINKS, SELF_COLLISION_PAIRS, START_QPOS, START_TCP, URDF_PATH
 from ms_visavoid.spec.label import OBSTACLE_SHAPES, LabelLayout
 from ms_visavoid.spec.variants import (
-    CAMERA_FAR,
-    CAMERA_NEAR,
-    CAMERA_POSES,
-    CAMERAS,
     MAX_EPISODE_STEPS,
     SUPPORTED_ROBOTS,
     TASK_ID,
     VARIANTS,
     TaskConfig,
 )
-from ms_visavoid.task import scene, sim_state
+from ms_visavoid.task import observations, scene, sim_state
 from ms_visavoid.task.checks import step_info
 from ms_visavoid.task.render_check import CAMERA_OBS_MODES, renderer_available, require_renderer
 
@@ -55,18 +42,17 @@ class Gen3ReachAvoidEnv(BaseEnv):
 
     ## Description
 
-    A 7-DOF Kinova Gen3 (no gripper) at the centre of the floor of a 2 m cube (floor and four walls)
-    moves its tool point to a target while avoiding a sphere. The policy moves the *agent*, a virtual
-    tool pose (the target pose of the ``pd_ee_target_delta_pose`` controller) that the arm follows
-    through inverse kinematics. Where the IK has no solution within the joint limits, the arm holds
-    its last valid configuration and the agent moves on alone: it is *decoupled*, and the arm tries
-    again at every step. A fixed top-down 64x64 camera sees the floor, the walls, the obstacle and the
-    arm, never the target or the agent. Control runs at 20 Hz over 100 Hz physics (5 sub-steps).
+    A 7-DOF Kinova Gen3 (no gripper) at the centre of the floor of a 2 m cube (floor and four walls) moves its tool
+    point to a target while avoiding a sphere. The policy moves the *agent*, a virtual tool pose (the target pose of the
+    ``pd_ee_target_delta_pose`` controller) that the arm follows through inverse kinematics. Where the IK has no
+    solution within the joint limits, the arm holds its last valid configuration and the agent moves on alone: it is
+    *decoupled*, and the arm tries again at every step. A fixed top-down 64x64 camera sees the floor, the walls, the
+    obstacle and the arm, never the target or the agent. Control runs at 20 Hz over 100 Hz physics (5 sub-steps).
 
-    The arguments (below) extend the dissertation's scene, whose limits it names itself (one sphere of one
-    size, one fixed camera): ``num_obstacles`` obstacles, each a sphere, an axis-aligned box or a vertical
-    capsule (``obstacle_shapes``) of sizes drawn from ``obstacle_size_range``, seen by one or two fixed
-    cameras (``camera_views``). The defaults are the dissertation's task, unchanged. Registered variants:
+    The arguments (below) extend the dissertation's scene, whose limits it names itself (one sphere of one size, one
+    fixed camera): ``num_obstacles`` obstacles, each a sphere, an axis-aligned box or a vertical capsule
+    (``obstacle_shapes``) of sizes drawn from ``obstacle_size_range``, seen by one or two fixed cameras
+    (``camera_views``). The defaults are the dissertation's task, unchanged. Registered variants:
 
     | id | differs from ``Gen3ReachAvoid-v1`` in (``VARIANTS``) |
     |---|---|
@@ -75,32 +61,29 @@ class Gen3ReachAvoidEnv(BaseEnv):
     | ``Gen3ReachAvoidTwoCam-v1`` | ``camera_views=("top", "side")`` |
     | ``Gen3ReachAvoidClutterTwoCam-v1`` | the clutter variant's arguments and ``camera_views=("top", "side")`` |
 
-    *Shapes, sizes and how they are drawn.* Every obstacle is axis-aligned: a box does not turn, a
-    capsule stands upright (its axis along z). Its size is ``half_extents``, the half sizes of its
-    axis-aligned bounding box: (r, r, r) for a sphere of radius r, the box's own, (r, r, r + l) for a
-    capsule of radius r and axis half-length l. SAPIEN fixes a primitive's size when it is built, so each
-    obstacle *slot* holds one kinematic actor per shape of ``obstacle_shapes``, built per sub-scene with
-    its own size (ManiSkill's ``set_scene_idxs`` / ``Actor.merge``); at every reset each slot draws its
-    shape and the unused actors wait at z = -10 m, below the floor and out of every camera. Sizes are
-    therefore drawn at each *reconfiguration* (ManiSkill's convention for object variety), per
-    sub-scene, from ManiSkill's per-sub-scene episode RNG, so a seed gives the same sizes on CPU and GPU:
-    with ``obstacle_size_range=(lo, hi)`` a sphere's radius, each half extent of a box, and a capsule's
-    radius and axis half-length are uniform in [lo, hi]; without one (the default) each of them is
-    ``obstacle_radius``. ``reconfiguration_freq=1`` redraws the sizes at every reset on the CPU backend, from
-    the reset's seed (each such reset rebuilds the scene).
-    ``ms_visavoid.vector`` reconfigures at every full reset of a task with a size range, so row i's sizes
-    follow from its first seed on either backend; ManiSkill cannot reconfigure on a partial reset, so GPU
-    batches keep their sizes between full resets. The sizes in use are ``info["obstacle_half_extents"]``
-    and the collision check reads them, per sub-scene.
+    *Shapes, sizes and how they are drawn.* Every obstacle is axis-aligned: a box does not turn, a capsule stands
+    upright (its axis along z). Its size is ``half_extents``, the half sizes of its axis-aligned bounding box: (r, r, r)
+    for a sphere of radius r, the box's own, (r, r, r + l) for a capsule of radius r and axis half-length l. SAPIEN
+    fixes a primitive's size when it is built, so each obstacle *slot* holds one kinematic actor per shape of
+    ``obstacle_shapes``, built per sub-scene with its own size (ManiSkill's ``set_scene_idxs`` / ``Actor.merge``); at
+    every reset each slot draws its shape and the unused actors wait at z = -10 m, below the floor and out of every
+    camera. Sizes are therefore drawn at each *reconfiguration* (ManiSkill's convention for object variety), per
+    sub-scene, from ManiSkill's per-sub-scene episode RNG, so a seed gives the same sizes on CPU and GPU: with
+    ``obstacle_size_range=(lo, hi)`` a sphere's radius, each half extent of a box, and a capsule's radius and axis
+    half-length are uniform in [lo, hi]; without one (the default) each of them is ``obstacle_radius``.
+    ``reconfiguration_freq=1`` redraws the sizes at every reset on the CPU backend, from the reset's seed (each such
+    reset rebuilds the scene). ``ms_visavoid.vector`` reconfigures at every full reset of a task with a size range, so
+    row i's sizes follow from its first seed on either backend; ManiSkill cannot reconfigure on a partial reset, so GPU
+    batches keep their sizes between full resets. The sizes in use are ``info["obstacle_half_extents"]`` and the
+    collision check reads them, per sub-scene.
 
-    This is the task of Sanches & Romero (2021), "End-to-End Visual Obstacle Avoidance for a Robotic
-    Manipulator using Deep Reinforcement Learning" (ICMC-USP), rebuilt on ManiSkill3; numbers are the
-    dissertation's unless marked *project choice*.
+    The task of Sanches & Romero (2021), "End-to-End Visual Obstacle Avoidance for a Robotic Manipulator using Deep
+    Reinforcement Learning" (ICMC-USP), rebuilt on ManiSkill3; numbers are the dissertation's unless *project choice*.
 
     ## Action Space
 
-    ``Box(-1, 1, (6,), float32)`` per environment, (N, 6) batched; values are clipped to [-1, 1]. A NaN
-    or infinite value raises ``ValueError`` before anything is applied.
+    ``Box(-1, 1, (6,), float32)`` per environment, (N, 6) batched; values are clipped to [-1, 1]. A NaN or infinite
+    value raises ``ValueError`` before anything is applied.
 
     | index | action (``pd_ee_target_delta_pose``, the default) | range | scaled to |
     |---|---|---|---|
@@ -111,17 +94,16 @@ class Gen3ReachAvoidEnv(BaseEnv):
     | 4 | agent rotation about y (XYZ Euler, base frame) | [-1, 1] | 2 degrees per step |
     | 5 | agent rotation about z (XYZ Euler, base frame) | [-1, 1] | 2 degrees per step |
 
-    ManiSkill's order, translation first; the dissertation lists (yaw, pitch, roll, dx, dy, dz). The
-    agent is clamped to the box [-1, 1] x [-1, 1] x [0, 2] m and to ``max_decoupling`` of the tool point
-    (a cap is a *project choice*; the original has none). Also available: ``pd_ee_delta_pose`` (deltas
-    from the current tool pose, no agent memory) and ``pd_joint_delta_pos``.
+    ManiSkill's order, translation first; the dissertation lists (yaw, pitch, roll, dx, dy, dz). The agent is clamped to
+    the box [-1, 1] x [-1, 1] x [0, 2] m and to ``max_decoupling`` of the tool point (a cap is a *project choice*; the
+    original has none). Also available: ``pd_ee_delta_pose`` (deltas from the current tool pose, no agent memory) and
+    ``pd_joint_delta_pos``.
 
     ## Observation Space
 
-    ManiSkill's own observation, ``obs_mode="state_dict"`` (``"state"`` is the same flattened in this
-    order: (N, 38 + 3K) for K obstacles, (N, 41) by default, plus K * F where ``obstacle_label`` is
-    there). Poses are position (3) then quaternion wxyz (4), in the sub-scene frame, whose origin is the
-    robot base:
+    ManiSkill's own observation, ``obs_mode="state"`` by default (ManiSkill's ``state_dict`` flattened in this order:
+    (N, 38 + 3K) for K obstacles, (N, 41) by default, plus K * F where ``obstacle_label`` is there). Poses are position
+    (3) then quaternion wxyz (4), in the sub-scene frame, whose origin is the robot base:
 
     | key | shape | meaning | unit |
     |---|---|---|---|
@@ -135,26 +117,32 @@ class Gen3ReachAvoidEnv(BaseEnv):
     | ``extra/obstacle_label`` | (N, K * F) | ``obstacle_label`` (state modes, only where K > 1 or F > 3) | m, - |
 
     ``obstacle_label`` describes every obstacle, F values each, nearest to the start tool point
-    (``robot.constants.START_TCP``) first: its centre (3); its half extents (3) where sizes can differ (a size range
-    or more than one shape); a one-hot of its shape over ``obstacle_shapes`` (one value per entry, in
-    that order) where there is more than one shape. So F = 3 and the label is the obstacle's centre for
-    the dissertation's task (and for any one-shape, one-size task); F = 9 for the clutter variant. The
-    order is a function of the scene alone (not of the slots, whose order is arbitrary), so that a
-    network that sees the scene can tell which obstacle each part of the label describes.
+    (``robot.constants.START_TCP``) first: its centre (3); its half extents (3) where sizes can differ (a size range or
+    more than one shape); a one-hot of its shape over ``obstacle_shapes`` (one value per entry, in that order) where
+    there is more than one shape. So F = 3 and the label is the obstacle's centre for the dissertation's task (and for
+    any one-shape, one-size task); F = 9 for the clutter variant. The order is a function of the scene alone (not of the
+    slots, whose order is arbitrary), so that a network that sees the scene can tell which obstacle each part of the
+    label describes.
 
-    Camera modes (``segmentation``, ``rgb``, ``rgb+segmentation``, ...) leave out ``obstacle_pos`` and
-    ``obstacle_label`` and add ``sensor_data/<camera>`` per camera (``segmentation``: int16
-    (N, 64, 64, 1); ``rgb``: uint8 (N, 64, 64, 3)) and ``sensor_param/<camera>`` (left out once
-    ``VisAvoidObservation`` wraps the task, which reads none of it). ``camera_views`` names them
-    (``CAMERAS``): ``"top"`` is ``policy_camera``, 2 m above the base looking straight down, 60 degree
-    field of view, near 0.01 m, far 2.5 m, image up +x (the dissertation's); ``"side"`` is
-    ``side_camera``, at (0.25, -0.98, 0.55) m just inside the -y wall looking along +y at
-    (0.25, 0, 0.55) m, 90 degree field of view, near 0.01 m, far 2.5 m, image up +z, image right +x:
-    it sees height, which the top view does not.
+    Camera modes (every ManiSkill mode: a sum of textures, ``rgbd``, ``pointcloud``, ``sensor_data``, each also with
+    ``+state``/``+state_dict``) leave out ``obstacle_pos`` and ``obstacle_label``; per camera, ``sensor_data/<camera>``
+    holds the textures asked for (``segmentation``: int16 (N, 64, 64, 1), the actor ids of ``segmentation_id_map``;
+    ``rgb``, ``albedo``: uint8 (N, 64, 64, 3); ``depth``: int16 (N, 64, 64, 1), mm; ``position``: int16 (N, 64, 64, 3),
+    mm, camera frame; ``normal``: float32 (N, 64, 64, 3); ``rgbd``: rgb and depth; ``sensor_data``: the shader's raw
+    ``Color`` and ``PositionSegmentation``), with ``sensor_param/<camera>`` (left out once ``VisAvoidObservation`` wraps
+    the task, which reads none of it). ``pointcloud`` gives instead ``pointcloud/xyzw`` float32 (N, V * 4096, 4): every
+    pixel's point in the sub-scene frame, w = 0 for the background (no actor), and per point ``pointcloud/rgb`` uint8
+    (N, P, 3) and ``pointcloud/segmentation`` int16 (N, P, 1), the actor id: an obstacle's points carry its actors'
+    ``per_scene_id`` (``env.obstacles``), an arm link's its link's. The minimal shader renders all of it but ``normal``
+    and ``albedo``, which come from ManiSkill's default shader. ``camera_views`` names the cameras (``CAMERAS``):
+    ``"top"`` is ``policy_camera``, 2 m above the base looking straight down, 60 degree field of view, near 0.01 m, far
+    2.5 m, image up +x (the dissertation's); ``"side"`` is ``side_camera``, at (0.25, -0.98, 0.55) m just inside the -y
+    wall looking along +y at (0.25, 0, 0.55) m, 90 degree field of view, near 0.01 m, far 2.5 m, image up +z, image
+    right +x: it sees height, which the top view does not.
 
-    ``ms_visavoid.task.wrappers.VisAvoidObservation(env, model="visual")`` (needs ``obs_mode="segmentation"``)
-    gives the dissertation's visual state, a dict (the image has one channel per entry of ``camera_views``, in
-    that order: V = 1 by default):
+    ``ms_visavoid.task.wrappers.VisAvoidObservation(env, model="visual")`` (needs ``obs_mode="segmentation"``) gives the
+    dissertation's visual state, a dict (the image has one channel per entry of ``camera_views``, in that order: V = 1
+    by default):
 
     | key / index | meaning | unit |
     |---|---|---|
@@ -166,16 +154,16 @@ class Gen3ReachAvoidEnv(BaseEnv):
     | ``state[16:19]`` | tool point position | m |
     | ``state[19:23]`` | tool orientation, quaternion wxyz with w >= 0 | - |
 
-    ``VisAvoidObservation(env, model="scalar")`` (needs ``obs_mode="state_dict"``) gives a float32
-    (N, K * F + 23) vector: ``obstacle_label`` (above; the obstacle position, 3 values, by default) then
-    the 23 state values above: (N, 26) for the dissertation's task, (N, 50) for the clutter variant. The
-    label is also ``info["obstacle_label"]``, the auxiliary head's training label (``info["obstacle_pos"]``
-    by default); the visual observation never contains it.
+    ``VisAvoidObservation(env, model="scalar")`` (needs ``obs_mode="state_dict"``) gives a float32 (N, K * F + 23)
+    vector: ``obstacle_label`` (above; the obstacle position, 3 values, by default) then the 23 state values above: (N,
+    26) for the dissertation's task, (N, 50) for the clutter variant. The label is also ``info["obstacle_label"]``, the
+    auxiliary head's training label (``info["obstacle_pos"]`` by default); the visual observation never contains it.
 
     ## Rewards
 
-    ``reward_mode="dense"`` (the task's default; ManiSkill's is ``"normalized_dense"``, which divides by
-    ``success_reward``). The reward is the sum of four terms, each in ``info`` at every step:
+    ``reward_mode="dense"`` (the task's default, also for ``reward_mode=None``; ``"normalized_dense"`` divides it by
+    ``success_reward``; ``"sparse"`` and ``"none"`` are ManiSkill's). The reward is the sum of four terms, each in
+    ``info`` at every step:
 
         reward = reward_target + reward_obstacle + reward_decoupling + reward_outcome
         reward_target     = -c_target * huber(d_target, huber_delta)
@@ -186,23 +174,21 @@ class Gen3ReachAvoidEnv(BaseEnv):
         huber(d, delta)   = d ** 2 / 2 if |d| <= delta, else delta * (|d| - delta / 2)
 
     with d_target the tool point's distance to the target, d_obstacle = d_obstacle_surface + obstacle_radius
-    (d_obstacle_surface: the tool point's distance to the nearest obstacle surface, 0 inside) and
-    d_decoupling the agent's distance to the tool point (m). For spheres of radius ``obstacle_radius``,
-    the dissertation's one sphere included, d_obstacle is the distance to the nearest sphere centre, the
-    dissertation's term unchanged (computed as that distance there); for every other obstacle the term
-    reads the distance to its surface, offset so that it has the value of the dissertation's sphere at
-    the same clearance. Weights by default:
-    c_target 10, c_obstacle 1, c_decoupling 1, huber_delta 0.5, d_ref 0.2, obstacle_power 8,
-    decoupling_deadband 0.02, success_reward +20, collision_reward -15.
+    (d_obstacle_surface: the tool point's distance to the nearest obstacle surface, 0 inside) and d_decoupling the
+    agent's distance to the tool point (m). For spheres of radius ``obstacle_radius``, the dissertation's one sphere
+    included, d_obstacle is the distance to the nearest sphere centre, the dissertation's term unchanged (computed as
+    that distance there); for every other obstacle the term reads the distance to its surface, offset so that it has the
+    value of the dissertation's sphere at the same clearance. Weights by default: c_target 10, c_obstacle 1,
+    c_decoupling 1, huber_delta 0.5, d_ref 0.2, obstacle_power 8, decoupling_deadband 0.02, success_reward +20,
+    collision_reward -15.
 
     ## Starting State and Randomizations
 
-    The arm starts at the fixed configuration ``ms_visavoid.robot.constants.START_QPOS`` (about 0.038, -1.780, 0,
-    2.282, -0.043, 1.069, 0 rad; zero velocity), which puts the tool point at (-0.029, -0.015, 0.473) m
-    with the tool axis along +x and joint 3 at 0 (the dissertation's start pose, solved for this URDF
-    by ``scripts/solve_start_pose.py``); the agent starts at the tool pose. The elbow (joint 4) is then
-    at 2.28 of its 2.57 rad limit, so moving the tool straight forward at the start height decouples
-    after about 8 cm. At every reset, uniformly:
+    The arm starts at the fixed configuration ``ms_visavoid.robot.constants.START_QPOS`` (about 0.038, -1.780, 0, 2.282,
+    -0.043, 1.069, 0 rad; zero velocity), which puts the tool point at (-0.029, -0.015, 0.473) m with the tool axis
+    along +x and joint 3 at 0 (the dissertation's start pose, solved for this URDF by ``scripts/solve_start_pose.py``);
+    the agent starts at the tool pose. The elbow (joint 4) is then at 2.28 of its 2.57 rad limit, so moving the tool
+    straight forward at the start height decouples after about 8 cm. At every reset, uniformly:
 
     - the target, in spherical coordinates around the start tool point with polar axis +x: r in
       [0.45, 0.625] m, inclination in [0, 100] deg, azimuth in [0, 180] deg from -y over the top to +y,
@@ -215,9 +201,11 @@ class Gen3ReachAvoidEnv(BaseEnv):
       the agent at the start, or hold the target, is resampled (the dissertation's sphere can never hold
       the target: its centre is at least 0.15 m from it).
 
-    ``env.reset(options=dict(target_pos=..., obstacle_pos=..., obstacle_shapes=...))`` fixes any of them
-    instead: ``obstacle_pos`` one (3,) centre for every obstacle or (K, 3), ``obstacle_shapes`` one name
-    or K names of ``obstacle_shapes`` (with the sizes built for that shape).
+    ``get_state_dict`` / ``set_state_dict`` (and the flat ``get_state`` / ``set_state``) carry all of it and what a step
+    reads besides the simulation, as copies (``ms_visavoid.task.sim_state``): a restored state steps on as the original.
+    ``env.reset(options=dict(target_pos=..., obstacle_pos=..., obstacle_shapes=...))`` fixes any of them instead:
+    ``obstacle_pos`` one (3,) centre for every obstacle or (K, 3), ``obstacle_shapes`` one name or K names of
+    ``obstacle_shapes`` (with the sizes built for that shape).
 
     ## Episode End
 
@@ -232,12 +220,11 @@ class Gen3ReachAvoidEnv(BaseEnv):
     - ``collision_self``: two links three or more apart in the chain touch (closer pairs share a joint
       housing and overlap by construction; *project choice*).
 
-    Collisions are decided analytically on the arm's capsule envelope, the capsules of ``gen3.urdf``
-    (*project choice*; the original checked Unity colliders): exact, batched, the same on CPU and GPU.
-    The obstacles have no physics shape. Every obstacle is a rounded axis-aligned box (a box core, possibly
-    a point or a vertical segment, swept by a ball), so one exact segment-to-box distance
-    (``ms_visavoid.geometry.segment_box_distance``) serves every shape; spheres keep the point-to-segment
-    distance. Every ``info`` key is described in ``ms_visavoid.task.checks.INFO_SCHEMA``.
+    Collisions are decided analytically on the arm's capsule envelope, the capsules of ``gen3.urdf`` (*project choice*;
+    the original checked Unity colliders): exact, batched, the same on CPU and GPU. The obstacles have no physics shape.
+    Every obstacle is a rounded axis-aligned box (a box core, possibly a point or a vertical segment, swept by a ball),
+    so one exact segment-to-box distance (``ms_visavoid.geometry.segment_box_distance``) serves every shape; spheres
+    keep the point-to-segment distance. Every ``info`` key is described in ``ms_visavoid.task.checks.INFO_SCHEMA``.
 
     ## Arguments
 
@@ -262,11 +249,11 @@ class Gen3ReachAvoidEnv(BaseEnv):
     | ``collision_reward`` | ``-15.0`` | added to the reward of a collision step |
     | ``camera_size`` | ``64`` | policy camera width and height (px) |
 
-    Plus ManiSkill's own (``num_envs``, ``obs_mode``, ``control_mode``, ``sim_backend``,
-    ``render_mode``, ...); ``render_backend`` defaults to ``"gpu"`` with CUDA, else ``"cpu"``, or
-    ``"none"`` where no renderer works (then only state modes are available). An unknown argument
-    raises ``TypeError`` listing both sets. Every task argument is a field of ``ms_visavoid.spec.TaskConfig``
-    (its default and its check); ``tests/test_task_docstring.py`` checks this table against it.
+    Plus ManiSkill's own (``num_envs``, ``obs_mode``, ``control_mode``, ``sim_backend``, ``render_mode``, ...);
+    ``render_backend`` defaults to ``"gpu"`` with CUDA, else ``"cpu"``, or ``"none"`` where no renderer works (then only
+    state modes are available). An unknown argument raises ``TypeError`` listing both sets. Every task argument is a
+    field of ``ms_visavoid.spec.TaskConfig`` (its default and its check); ``tests/test_task_docstring.py`` checks this
+    table against it.
 
     ## Version History
 
@@ -281,10 +268,9 @@ class Gen3ReachAvoidEnv(BaseEnv):
     config: TaskConfig
     """The task's arguments (``ms_visavoid.spec.TaskConfig``); each is also an attribute of the env."""
     numpy_on_cpu = True
-    """On the CPU backend (one scene per process) the step's small arithmetic (the agent, collisions, reward
-    terms) runs in numpy, several times faster than torch on arrays this small, from the same code as the
-    batched torch path (``ms_visavoid.arrays``). False runs the torch path on CPU, as the GPU does (the tests
-    compare the two)."""
+    """On the CPU backend (one scene per process) the step's small arithmetic (the agent, collisions, reward terms) runs
+    in numpy, several times faster than torch on arrays this small, from the same code as the batched torch path
+    (``ms_visavoid.arrays``). False runs the torch path on CPU, as the GPU does (the tests compare the two)."""
     sensor_params_in_obs = True
     """Whether camera observations carry ``sensor_param`` (the camera's matrices, ManiSkill's default).
     ``VisAvoidObservation`` reads none of them and sets it False: the camera is fixed, and ManiSkill would compute
@@ -322,33 +308,11 @@ class Gen3ReachAvoidEnv(BaseEnv):
 
     @property
     def _default_sensor_configs(self):
-        configs = []
-        for view in self.camera_views:
-            camera = CAMERA_POSES[view]
-            pose = sapien_utils.look_at(eye=list(camera["eye"]), target=list(camera["target"]), up=list(camera["up"]))
-            configs.append(CameraConfig(CAMERAS[view], pose, self.camera_size, self.camera_size,
-                                        math.radians(camera["fov_deg"]), CAMERA_NEAR, CAMERA_FAR,
-                                        shader_config=self._policy_shader()))
-        return configs
-
-    def _policy_shader(self) -> ShaderConfig:
-        """ManiSkill's minimal shader (its default one where normal or albedo images are asked for: the minimal has
-        none); where the observation has neither position nor depth, its combined texture gives the segmentation
-        alone. ManiSkill's transform also builds the depth and position images of every frame (copies) that
-        ``Camera.get_obs`` then drops: a tenth of the frame's fetch on this 64x64 camera."""
-        minimal = PREBUILT_SHADER_CONFIGS["minimal"]
-        visual = self.obs_mode_struct.visual
-        if visual.normal or visual.albedo:
-            return PREBUILT_SHADER_CONFIGS["default"]
-        if visual.position or visual.depth:
-            return minimal
-        transforms = dict(minimal.texture_transforms, PositionSegmentation=lambda data: {"segmentation": data[..., 3:4]})
-        return dataclasses.replace(minimal, texture_transforms=transforms)
+        return observations.sensor_configs(self.camera_views, self.camera_size, self.obs_mode_struct)
 
     @property
     def _default_human_render_camera_configs(self):
-        pose = sapien_utils.look_at(eye=[0.9, -0.9, 1.3], target=[0.0, 0.0, 0.45])
-        return CameraConfig("render_camera", pose, 512, 512, math.radians(70), 0.01, 10)
+        return observations.human_render_camera()
 
     @property
     def camera_names(self) -> list[str]:
@@ -439,25 +403,8 @@ class Gen3ReachAvoidEnv(BaseEnv):
         return controller._target_pose if getattr(controller, "_target_pose", None) is not None else self.agent.tcp_pose
 
     def task_state(self) -> dict:
-        """What a step's evaluation reads: the tool point, the agent, the target, the obstacles, the arm's
-        capsules and the IK's success, as copies (numpy on the numpy path, else torch), batched (N, ...)."""
-        ik_success = getattr(self.agent.controller, "ik_success", None)
-        if ik_success is None:  # a joint-space control mode: no IK, never decoupled
-            ik_success = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
-        if not self.numpy_path:
-            return dict(
-                tcp_pos=self.agent.tcp_pose.p, agent_pos=self.agent_pose.p.clone(), target_pos=self._target_pos.clone(),
-                obstacle_pos=self._obstacle_pos.clone(), obstacle_shape=self._obstacle_shape.clone(),
-                obstacle_half_extents=self._obstacle_half_extents.clone(), segments=self.arm.segments(),
-                radii=self.arm.radii, ik_success=ik_success.clone(),
-            )
-        return dict(
-            tcp_pos=self.agent.tcp._objs[0].entity_pose.p[None], agent_pos=self.agent_pose.p.numpy().copy(),
-            target_pos=self._target_pos.numpy().copy(), obstacle_pos=self._obstacle_pos.numpy().copy(),
-            obstacle_shape=self._obstacle_shape.numpy().copy(),
-            obstacle_half_extents=self._obstacle_half_extents.numpy().copy(),
-            segments=self.arm.segments_numpy(), radii=self.arm.radii.numpy(), ik_success=ik_success.numpy().copy(),
-        )
+        """What a step's evaluation reads (``sim_state.evaluation_state``)."""
+        return sim_state.evaluation_state(self)
 
     def evaluate(self) -> dict[str, Any]:
         info = step_info(self.config, self.task_state(), self._self_pairs)
@@ -472,23 +419,10 @@ class Gen3ReachAvoidEnv(BaseEnv):
         return obs
 
     def _get_obs_agent(self):
-        """ManiSkill's, with a copy of the controller's live target pose (which its reset overwrites in place)."""
-        obs = self.agent.get_proprioception()
-        if "controller" in obs:
-            obs["controller"] = {key: value.clone() for key, value in obs["controller"].items()}
-        return obs
+        return observations.obs_agent(self.agent)
 
     def _get_obs_extra(self, info: dict):
-        obs = dict(
-            tcp_pose=self.agent.tcp_pose.raw_pose,
-            agent_pose=self.agent_pose.raw_pose.clone(),
-            target_pos=self._target_pos.clone(),
-        )
-        if self.obs_mode_struct.use_state and self.num_obstacles:
-            obs["obstacle_pos"] = self._obstacle_pos.reshape(self.num_envs, -1).clone()
-            if self.label_layout.dim > 3:
-                obs["obstacle_label"] = info["obstacle_label"].clone()
-        return obs
+        return observations.obs_extra(self, info)
 
     def compute_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):
         return info["reward_target"] + info["reward_obstacle"] + info["reward_decoupling"] + info["reward_outcome"]

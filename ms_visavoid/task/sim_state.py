@@ -178,3 +178,25 @@ def after_reset_to_states(env, options: dict, obs, info):
         obs = env.get_obs(info)
         env._last_obs = obs
     return obs, info
+
+
+def evaluation_state(env) -> dict:
+    """What a step's evaluation reads: the tool point, the agent, the target, the obstacles, the arm's capsules and
+    the IK's success, as copies (numpy on the numpy path, else torch), batched (N, ...)."""
+    ik_success = getattr(env.agent.controller, "ik_success", None)
+    if ik_success is None:  # a joint-space control mode: no IK, never decoupled
+        ik_success = torch.ones(env.num_envs, dtype=torch.bool, device=env.device)
+    if not env.numpy_path:
+        return dict(
+            tcp_pos=env.agent.tcp_pose.p, agent_pos=env.agent_pose.p.clone(), target_pos=env._target_pos.clone(),
+            obstacle_pos=env._obstacle_pos.clone(), obstacle_shape=env._obstacle_shape.clone(),
+            obstacle_half_extents=env._obstacle_half_extents.clone(), segments=env.arm.segments(),
+            radii=env.arm.radii, ik_success=ik_success.clone(),
+        )
+    return dict(
+        tcp_pos=env.agent.tcp._objs[0].entity_pose.p[None], agent_pos=env.agent_pose.p.numpy().copy(),
+        target_pos=env._target_pos.numpy().copy(), obstacle_pos=env._obstacle_pos.numpy().copy(),
+        obstacle_shape=env._obstacle_shape.numpy().copy(),
+        obstacle_half_extents=env._obstacle_half_extents.numpy().copy(),
+        segments=env.arm.segments_numpy(), radii=env.arm.radii.numpy(), ik_success=ik_success.numpy().copy(),
+    )
