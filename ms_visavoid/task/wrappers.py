@@ -80,7 +80,8 @@ class VisAvoidObservation(gym.ObservationWrapper):
             base.sensor_params_in_obs = False  # not read here (see Gen3ReachAvoidEnv.sensor_params_in_obs)
         # The base env's spaces become this observation's (ManiSkill's update_obs_space), so that wrappers that read
         # them (CPUGymWrapper, ManiSkillVectorEnv, gymnasium's check_env) see what is observed.
-        base.update_obs_space(self.observation(base._init_raw_obs))
+        raw = base.__dict__.setdefault("_raw_init_obs", base._init_raw_obs)  # ManiSkill's, kept if wrapped again
+        base.update_obs_space(self.observation(raw))
         base.single_observation_space, base.observation_space = self.single_observation_space, self.observation_space
 
     @staticmethod
