@@ -36,8 +36,8 @@ from mani_skill.utils.geometry.rotation_conversions import (
 )
 from mani_skill.utils.structs import Articulation, Pose
 
-from ms_visavoid.arrays import like, namespace, norm, to_numpy, to_torch
-from ms_visavoid.geometry import quat_from_euler_xyz, quat_mul
+from ms_visavoid.arrays import namespace, to_numpy, to_torch
+from ms_visavoid.robot import agent_pose
 from ms_visavoid.robot.constants import (
     AGENT_HIGH,
     AGENT_LOW,
@@ -157,25 +157,18 @@ class AgentPoseController(PDEEPoseController):
         return np.array([np.concatenate([p.p, p.q]) for p in poses], dtype=np.float32)
 
     def _clip_and_scale_action(self, action):
-        scale = [self.config.pos_upper] * 3 + [self.config.rot_upper] * 3
-        return action.clip(-1.0, 1.0) * like(scale, action)
+        return agent_pose.scale_action(action, self.config.pos_upper, self.config.rot_upper)
 
     def move_agent(self, previous, action):
         """The agent (N, 7) after ``action`` (scaled) from the ``previous`` agent (N, 7)."""
         if not self.moves_in_base_frame:
             return super().compute_target_pose(Pose.create(previous), action).raw_pose
-        xp = namespace(previous)
-        q = quat_mul(quat_from_euler_xyz(action[:, 3:6]), previous[:, 3:])
-        return xp.concatenate([previous[:, :3] + action[:, :3], q / norm(q, axis=1, keepdims=True)], axis=1)
+        return agent_pose.move_agent(previous, action)
 
     def limit_agent(self, agent, tcp):
         """Clamp the agent (N, 7) to the workspace box and to ``max_decoupling`` metres from the tool point ``tcp``."""
-        xp = namespace(agent)
-        p = agent[:, :3].clip(like(self.config.agent_low, agent), like(self.config.agent_high, agent))
-        offset = p - tcp[:, :3]
-        dist = norm(offset, axis=1, keepdims=True)
-        scale = (self.config.max_decoupling / dist.clip(1e-9, None)).clip(None, 1.0)
-        return xp.concatenate([tcp[:, :3] + offset * scale, agent[:, 3:]], axis=1)
+        config = self.config
+        return agent_pose.limit_agent(agent, tcp, config.agent_low, config.agent_high, config.max_decoupling)
 
     def solve_ik(self, target, qpos_all):
         """Joint targets for ``target`` (N, 7, base frame) from the articulation's ``qpos_all``, and a success

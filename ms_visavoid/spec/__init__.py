@@ -16,6 +16,8 @@ from ms_visavoid.spec.state import (
     STATE_JOINTS,
     STATE_SLICES,
     AgentState,
+    canonical_quaternion,
+    state_from_poses,
     state_of,
 )
 from ms_visavoid.spec.variants import (
@@ -35,7 +37,8 @@ from ms_visavoid.spec.variants import (
 
 __all__ = [
     "OBSTACLE_SHAPES", "LabelLayout", "Obstacles", "GREY", "MODELS", "REQUIRED_OBS_MODE", "STATE_DIM", "STATE_FIELDS",
-    "STATE_JOINTS", "STATE_SLICES", "AgentState", "state_of", "CAMERA_POSES", "CAMERAS", "CLUTTER_TASK_ID",
-    "CLUTTER_TWO_CAMERA_TASK_ID", "MAX_EPISODE_STEPS", "SUPPORTED_ROBOTS", "TASK_ID", "TWO_CAMERA_TASK_ID", "VARIANTS",
-    "TaskConfig", "single_observation_space", "task_config",
+    "STATE_JOINTS", "STATE_SLICES", "AgentState", "canonical_quaternion", "state_from_poses", "state_of",
+    "CAMERA_POSES", "CAMERAS", "CLUTTER_TASK_ID", "CLUTTER_TWO_CAMERA_TASK_ID", "MAX_EPISODE_STEPS",
+    "SUPPORTED_ROBOTS", "TASK_ID", "TWO_CAMERA_TASK_ID", "VARIANTS", "TaskConfig", "single_observation_space",
+    "task_config",
 ]

@@ -2,11 +2,16 @@
 
 ``STATE_SLICES`` names each part of the 23 values; ``AgentState.of(obs)`` reads them from a visual observation (a dict
 with ``"state"``) or a scalar one (label then the 23 values), numpy or torch, so that no policy slices a state by hand.
+``state_from_poses`` builds them from the target, the agent and tool poses and the joints: the task's observation and
+the deployment (``ms_visavoid.deploy``) both use it.
 """
 
 from __future__ import annotations
 
 from typing import Any, NamedTuple
+
+import numpy as np
+import torch
 
 STATE_FIELDS = (
     ("target_pos", 3, "the target (m)"),
@@ -32,6 +37,22 @@ GREY = {"workspace": 0, "obstacle": 85, "arm": 255}
 REQUIRED_OBS_MODE = {"visual": "segmentation", "scalar": "state_dict"}
 """The ManiSkill observation mode each observation kind ("model") is made from."""
 MODELS = tuple(REQUIRED_OBS_MODE)
+
+
+def canonical_quaternion(q):
+    """q and -q are one rotation: pick the one with w >= 0 (wxyz, (N, 4)); numpy or torch."""
+    return (torch if isinstance(q, torch.Tensor) else np).where(q[:, :1] < 0, -q, q)
+
+
+def state_from_poses(target_pos, agent_pose, tcp_pose, qpos):
+    """The (N, 23) agent state in ``STATE_FIELDS`` order from the target (N, 3), the agent and tool poses (N, 7:
+    position, quaternion wxyz; base frame) and the seven joint angles (N, 7, rad); numpy or torch, as the inputs.
+    The task's observation (``task.wrappers.agent_state``) and ``ms_visavoid.deploy`` both build it here."""
+    xp = torch if isinstance(target_pos, torch.Tensor) else np
+    values = dict(target_pos=target_pos, agent_pos=agent_pose[:, :3], agent_quat=canonical_quaternion(agent_pose[:, 3:]),
+                  joints=qpos[:, STATE_JOINTS] / np.pi, tcp_pos=tcp_pose[:, :3],
+                  tcp_quat=canonical_quaternion(tcp_pose[:, 3:]))
+    return xp.concatenate([values[name] for name, _, _ in STATE_FIELDS], axis=1)
 
 
 def state_of(obs):

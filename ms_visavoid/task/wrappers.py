@@ -25,15 +25,9 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from ms_visavoid.arrays import namespace
 from ms_visavoid.robot.constants import ARM_LINKS, TOOL_LINKS
-from ms_visavoid.spec.state import GREY, REQUIRED_OBS_MODE, STATE_FIELDS, STATE_JOINTS
+from ms_visavoid.spec.state import GREY, REQUIRED_OBS_MODE, state_from_poses
 from ms_visavoid.spec.variants import single_observation_space
-
-
-def canonical_quaternion(q):
-    """q and -q are one rotation: pick the one with w >= 0; numpy or torch."""
-    return namespace(q).where(q[:, :1] < 0, -q, q)
 
 
 def agent_state(obs: dict) -> torch.Tensor:
@@ -45,9 +39,7 @@ def agent_state(obs: dict) -> torch.Tensor:
     parts = extra["target_pos"], extra["agent_pose"], extra["tcp_pose"], obs["agent"]["qpos"]
     cpu = parts[0].device.type == "cpu"
     target, agent, tcp, qpos = (p.numpy() for p in parts) if cpu else parts
-    values = dict(target_pos=target, agent_pos=agent[:, :3], agent_quat=canonical_quaternion(agent[:, 3:]),
-                  joints=qpos[:, STATE_JOINTS] / np.pi, tcp_pos=tcp[:, :3], tcp_quat=canonical_quaternion(tcp[:, 3:]))
-    state = namespace(target).concatenate([values[name] for name, _, _ in STATE_FIELDS], axis=1)
+    state = state_from_poses(target, agent, tcp, qpos)
     return torch.from_numpy(state.astype(np.float32, copy=False)) if cpu else state.float()
 
 
