@@ -16,29 +16,33 @@ Inputs, all in the robot's base frame (the task's sub-scene frame):
 - ``class_map``: ``{"arm": ids, "obstacle": ids}`` (``ClassMap``), every other id being the workspace (background);
   with ``"workspace": ids`` as well, an id in no class is refused instead;
 - ``joints``: the seven joint angles (rad); ``tool_pose``: the tool point (m) and its orientation (unit quaternion
-  wxyz), the task's ``tool_frame`` (6.46 cm beyond the flange); ``target_pos``: the target (m).
+  wxyz), the task's ``tool_frame`` (6.46 cm beyond the flange; ``tool_pose_from_joints`` computes it from the joints);
+  ``target_pos``: the target (m).
 
 What this does not do: inverse kinematics. Where the arm cannot reach the agent, the task's controller holds the arm
 while the agent moves on (decoupling, limited here as there); on a real arm, what happens then is its Cartesian
 controller's business. Malformed input raises ``DeployInputError`` with one line saying what is wrong.
 
-Imports torch, numpy and the package's simulator-free parts only (``spec``, ``robot.agent_pose``, ``policies``): it runs
-where ManiSkill and SAPIEN are not installed.
+Imports torch, numpy (and transforms3d) and the package's simulator-free parts only (``spec``, ``robot.agent_pose``,
+``robot.kinematics``, ``policies``): it runs where ManiSkill and SAPIEN are not installed.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
 import torch
+from transforms3d.quaternions import mat2quat
 
 from ms_visavoid.policies import load_policy
 from ms_visavoid.robot.agent_pose import limit_agent, move_agent, scale_action
 from ms_visavoid.robot.constants import AGENT_HIGH, AGENT_LOW, CONTROL_DT, POS_STEP, ROT_STEP
+from ms_visavoid.robot.kinematics import Gen3Model
 from ms_visavoid.spec import GREY, TASK_ID, state_from_poses, task_config
 
 QUATERNION_TOLERANCE = 1e-3
@@ -118,6 +122,22 @@ def resize_mask(mask: np.ndarray, size: int) -> np.ndarray:
     """The (H, W) ``mask`` sampled to (size, size) at the pixel centres of the smaller image (nearest neighbour; the
     simulator's camera samples the scene at its pixel centres)."""
     return mask[np.ix_(pixel_centres(mask.shape[0], size), pixel_centres(mask.shape[1], size))]
+
+
+@functools.cache
+def _gen3_model() -> Gen3Model:
+    return Gen3Model()
+
+
+def tool_pose_from_joints(joints: Any) -> np.ndarray:
+    """The tool pose (7,: the tool point's position, m, and its quaternion wxyz with w >= 0; base frame, float32) of the
+    seven joint angles (rad), by the package's forward kinematics of the task's own robot description (within 1e-6 of
+    the simulator's tool pose). On a real arm this needs only the joint angles, not the arm's tool-frame setting nor
+    its Euler-angle convention."""
+    qpos = _finite("joints (7 angles, rad)", joints, 7).astype(np.float64)
+    _, _, rotation, point = _gen3_model().fk(qpos[None])
+    quaternion = mat2quat(rotation[0])
+    return np.concatenate([point[0], quaternion * np.sign(quaternion[0] or 1.0)]).astype(np.float32)
 
 
 def _finite(name: str, value: Any, width: int) -> np.ndarray:

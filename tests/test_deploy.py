@@ -14,10 +14,17 @@ import numpy as np
 import pytest
 import torch
 
-from ms_visavoid.deploy import ClassMap, DeployedPolicy, DeployInputError, pixel_centres, resize_mask
+from ms_visavoid.deploy import (
+    ClassMap,
+    DeployedPolicy,
+    DeployInputError,
+    pixel_centres,
+    resize_mask,
+    tool_pose_from_joints,
+)
 from ms_visavoid.policies import load_policy
 from ms_visavoid.robot.constants import MAX_DECOUPLING, START_QPOS, START_TCP
-from ms_visavoid.spec import GREY, MAX_EPISODE_STEPS, TASK_ID
+from ms_visavoid.spec import GREY, MAX_EPISODE_STEPS, TASK_ID, canonical_quaternion
 from ms_visavoid.task.wrappers import VisAvoidObservation
 
 REPO = Path(__file__).resolve().parents[1]
@@ -52,6 +59,9 @@ def play(env, wrapper, seed: int, policy, deployed: DeployedPolicy | None = None
             frame = dict(joints=raw["agent"]["qpos"][0].numpy(), tool_pose=raw["extra"]["tcp_pose"][0].numpy(),
                          target_pos=raw["extra"]["target_pos"][0].numpy())
             np.testing.assert_array_equal(deployed.image(mask), obs["image"][0].numpy())
+            tool = frame["tool_pose"].copy()
+            tool[3:] = canonical_quaternion(tool[None, 3:])[0]
+            np.testing.assert_allclose(tool_pose_from_joints(frame["joints"]), tool, **TOLERANCE)
             np.testing.assert_allclose(deployed.state(**frame), obs["state"][0].numpy(), **TOLERANCE)
             out = deployed.act(mask, **frame)
             np.testing.assert_allclose(out.action, action[0].numpy(), **TOLERANCE, err_msg=f"step {step}")
@@ -165,17 +175,20 @@ def test_decoupling_and_workspace_limits():
 
 
 def test_runs_without_the_simulator():
-    """With SAPIEN and ManiSkill unimportable, a shipped student loads and acts, and neither is ever imported."""
+    """With SAPIEN and ManiSkill unimportable, a shipped student loads and acts on a 480x480 mask and the tool pose from
+    the joints, and neither is ever imported."""
     code = f"""
 import sys
 sys.modules["sapien"] = sys.modules["mani_skill"] = None
 import numpy as np
-from ms_visavoid.deploy import DeployedPolicy
+from ms_visavoid.deploy import DeployedPolicy, tool_pose_from_joints
 deployed = DeployedPolicy({str(STUDENT)!r}, dict(arm=range(1, 11), obstacle=[16]))
-tool = np.array({TOOL.tolist()})
+joints = np.array({START_QPOS.tolist()})
+tool = tool_pose_from_joints(joints)
+assert np.abs(tool[:3] - {list(START_TCP)}).max() < 1e-3, tool
 deployed.reset(tool)
 mask = np.zeros((480, 480), dtype=np.int16); mask[200:260, 300:360] = 16; mask[220:260, :240] = 3
-step = deployed.act(mask, np.array({START_QPOS.tolist()}), tool, (0.4, 0.3, 0.3))
+step = deployed.act(mask, joints, tool, (0.4, 0.3, 0.3))
 assert np.isfinite(step.agent_pose).all() and step.decoupling < 0.02
 loaded = sorted(name for name, module in sys.modules.items()
                 if module is not None and name.split(".")[0] in ("sapien", "mani_skill"))
