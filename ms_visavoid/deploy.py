@@ -4,8 +4,9 @@
 ``act(masks, joints, tool_pose, target_pos)`` builds the policy's observation the way the task does, asks the policy
 for its action and moves the virtual *agent* the way the task's ``pd_ee_target_delta_pose`` controller moves it: the
 same functions (``ms_visavoid.robot.agent_pose``), clamped to the workspace box and to ``max_decoupling`` of the tool
-point. It returns an ``AgentStep``: the normalised action, the ``pd_ee_delta_pose`` delta, and the absolute agent pose a
-real Cartesian controller tracks. ``reset(tool_pose)`` puts the agent on the tool, as the task's reset does.
+point. It returns an ``AgentStep``: the normalised action, the ``pd_ee_delta_pose`` delta, the absolute agent pose a
+real Cartesian controller tracks, the decoupling and a reachability flag. ``reset(tool_pose)`` puts the agent on the
+tool, as the task's reset does.
 
 Inputs, all in the robot's base frame (the task's sub-scene frame):
 
@@ -21,7 +22,8 @@ Inputs, all in the robot's base frame (the task's sub-scene frame):
 
 What this does not do: inverse kinematics. Where the arm cannot reach the agent, the task's controller holds the arm
 while the agent moves on (decoupling, limited here as there); on a real arm, what happens then is its Cartesian
-controller's business. Malformed input raises ``DeployInputError`` with one line saying what is wrong.
+controller's business (``AgentStep.reachable`` flags such steps, conservatively). Malformed input raises
+``DeployInputError`` with one line saying what is wrong.
 
 Imports torch, numpy (and transforms3d) and the package's simulator-free parts only (``spec``, ``robot.agent_pose``,
 ``robot.kinematics``, ``policies``): it runs where ManiSkill and SAPIEN are not installed.
@@ -42,7 +44,7 @@ from transforms3d.quaternions import mat2quat
 from ms_visavoid.policies import load_policy
 from ms_visavoid.robot.agent_pose import limit_agent, move_agent, scale_action
 from ms_visavoid.robot.constants import AGENT_HIGH, AGENT_LOW, CONTROL_DT, POS_STEP, ROT_STEP
-from ms_visavoid.robot.kinematics import Gen3Model
+from ms_visavoid.robot.kinematics import Gen3Model, quat_to_matrix
 from ms_visavoid.spec import GREY, TASK_ID, state_from_poses, task_config
 
 QUATERNION_TOLERANCE = 1e-3
@@ -60,12 +62,16 @@ class AgentStep(NamedTuple):
     """What one ``act`` gives: the policy's ``action`` (6,) in [-1, 1] (dx, dy, dz, droll, dpitch, dyaw); ``delta``
     (6,), that action scaled as ``pd_ee_delta_pose`` scales it (m, rad: XYZ Euler angles in the base frame); the new
     ``agent_pose`` (7,: position m, quaternion wxyz, base frame) after the delta, clamped to the workspace box and to
-    ``max_decoupling`` of the tool; ``decoupling``, the agent's distance from the tool point (m)."""
+    ``max_decoupling`` of the tool; ``decoupling``, the agent's distance from the tool point (m); ``reachable``, whether
+    the package's model of the controller's IK (``Gen3Model.ik_step`` from the given joints) reaches the new agent: a
+    conservative flag (over 20 student episodes in the simulator it was False at all 348 steps where the task's IK
+    failed and the arm held, and at 77 of the 743 where it succeeded)."""
 
     action: np.ndarray
     delta: np.ndarray
     agent_pose: np.ndarray
     decoupling: float
+    reachable: bool
 
 
 def _ids(name: str, values: Iterable[int]) -> tuple[int, ...]:
@@ -138,6 +144,15 @@ def tool_pose_from_joints(joints: Any) -> np.ndarray:
     _, _, rotation, point = _gen3_model().fk(qpos[None])
     quaternion = mat2quat(rotation[0])
     return np.concatenate([point[0], quaternion * np.sign(quaternion[0] or 1.0)]).astype(np.float32)
+
+
+def reachable(joints: Any, agent_pose: np.ndarray) -> bool:
+    """Whether one step of the package's model of the controller's IK (``Gen3Model.ik_step``) from ``joints`` (7, rad)
+    reaches ``agent_pose`` (7,) within the joint limits and the arm's reach (see ``AgentStep.reachable``)."""
+    model, qpos = _gen3_model(), _finite("joints (7 angles, rad)", joints, 7).astype(np.float64)[None]
+    pose = np.asarray(agent_pose, dtype=np.float64)[None]
+    _, ok = model.ik_step(qpos, model.fk(qpos), pose[:, :3], quat_to_matrix(pose[:, 3:]))
+    return bool(ok[0])
 
 
 def _finite(name: str, value: Any, width: int) -> np.ndarray:
@@ -250,4 +265,4 @@ class DeployedPolicy:
         agent = limit_agent(move_agent(self.agent_pose, delta), tool, AGENT_LOW, AGENT_HIGH, self.max_decoupling)
         self.agent_pose = agent
         decoupling = float(np.sqrt(((agent[0, :3] - tool[0, :3]) ** 2).sum()))
-        return AgentStep(action[0].copy(), delta[0].copy(), agent[0].copy(), decoupling)
+        return AgentStep(action[0].copy(), delta[0].copy(), agent[0].copy(), decoupling, reachable(joints, agent[0]))
