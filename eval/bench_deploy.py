@@ -6,7 +6,7 @@ Records one seeded episode of the task (the policy acting; the raw segmentation 
 every frame), then times ``DeployedPolicy.act`` over those frames in a loop, ``--calls`` times per mask size (each
 64x64 frame sampled up to the size by nearest neighbour first, outside the clock), on one torch thread pinned to one
 core. Prints and saves the median, p95 and max per call, the parts (the image from the mask, the policy's forward
-pass) and the share of the control period.
+pass), the share of the control period, and the machine's load average (other processes stretch the tail).
 """
 
 from __future__ import annotations
@@ -75,6 +75,7 @@ def main(args: Args) -> dict:
     policy = load_policy(args.policy)
     frames, class_map = record_frames(policy, args.seed)
     deployed = DeployedPolicy(policy, class_map)
+    load_before = os.getloadavg()
     results = {}
     for size in args.mask_sizes:
         index = pixel_centres(64, size)
@@ -105,6 +106,7 @@ def main(args: Args) -> dict:
                       f"{' '.join(map(str, args.mask_sizes))}",
            "policy": args.policy, "calls": args.calls, "episode_frames": len(frames), "torch_threads": 1,
            "control_period_ms": 1000 * CONTROL_DT, "torch": torch.__version__, "cpu": os.cpu_count(),
+           "load_average_1min_before_after": [load_before[0], os.getloadavg()[0]],
            "mask_sizes": results}
     print(json.dumps(out, indent=1))
     args.json.parent.mkdir(parents=True, exist_ok=True)
