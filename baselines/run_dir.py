@@ -197,9 +197,8 @@ def parse_resumable(cls: type, resolve: Any, argv: Any = None, upgrade: Any = No
     args = tyro.cli(cls, args=argv)
     latest = resolve(args).run_dir / "latest.pt"
     if args.resume and latest.is_file():
-        saved = dataclasses.replace(args_from_dict(cls, load_checkpoint(latest)["args"], upgrade), resume=True)
+        saved = dataclasses.replace(args_from_dict(cls, check_script(cls, latest)["args"], upgrade), resume=True)
         args = tyro.cli(cls, args=argv, default=saved)
-        check_script(cls, latest)
     return args
 
 
