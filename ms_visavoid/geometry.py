@@ -20,32 +20,57 @@ from ms_visavoid.arrays import namespace, norm
 from ms_visavoid.spec.label import OBSTACLE_SHAPES
 
 
-def point_segment_distance(p, a, b):
-    """Distance from points ``p`` to segments ``ab``; all (..., 3), broadcast; numpy or torch."""
-    ab = b - a
-    t = ((p - a) * ab).sum(-1) / (ab * ab).sum(-1).clip(1e-12, None)
-    closest = a + t.clip(0, 1)[..., None] * ab
-    return norm(p - closest)
+def coordinates_first(*arrays):
+    """``arrays`` (..., 3), broadcast against each other, as views (3, ...) with the coordinate axis first; numpy or
+    torch."""
+    ndim = max(x.ndim for x in arrays)
+    moved = [x.reshape((1,) * (ndim - x.ndim) + tuple(x.shape)) for x in arrays]
+    return [x.movedim(-1, 0) if isinstance(x, torch.Tensor) else np.moveaxis(x, -1, 0) for x in moved]
 
 
-def segment_segment_distance(a1, b1, a2, b2):
-    """Distance between segments ``a1b1`` and ``a2b2``; all (..., 3), broadcast; numpy or torch (Ericson, RTCD 5.1.9)."""
+def _last(coordinates: str) -> bool:
+    if coordinates not in ("last", "first"):
+        raise ValueError(f"coordinates must be 'last' (..., 3) or 'first' (3, ...), got {coordinates!r}")
+    return coordinates == "last"
+
+
+def _dot(u, v):
+    """Dot products of coordinate-first vectors (3, ...)."""
+    return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
+
+
+def point_segment_distance(p, a, b, coordinates: str = "last"):
+    """Distance from points ``p`` to segments ``ab``; all (..., 3), broadcast, or all (3, ...) with
+    ``coordinates="first"``; numpy or torch.
+
+    The arithmetic is done on coordinate-first views (three elementwise products instead of a reduction over a last
+    axis of 3): the expert's rollout calls it on (3, B, K, 8) arrays thousands of times per plan."""
+    if _last(coordinates):
+        p, a, b = coordinates_first(p, a, b)
+    ab, ap = b - a, p - a
+    t = (_dot(ap, ab) / _dot(ab, ab).clip(1e-12, None)).clip(0.0, 1.0)
+    d = ap - t * ab
+    return namespace(d).sqrt(_dot(d, d))
+
+
+def segment_segment_distance(a1, b1, a2, b2, coordinates: str = "last"):
+    """Distance between segments ``a1b1`` and ``a2b2``; all (..., 3), broadcast, or all (3, ...) with
+    ``coordinates="first"``; numpy or torch (Ericson, RTCD 5.1.9; coordinate-first arithmetic as
+    ``point_segment_distance``)."""
+    if _last(coordinates):
+        a1, b1, a2, b2 = coordinates_first(a1, b1, a2, b2)
     xp = namespace(a1, b1, a2, b2)
     d1, d2, r = b1 - a1, b2 - a2, a1 - a2
-    a = (d1 * d1).sum(-1).clip(1e-12, None)
-    e = (d2 * d2).sum(-1).clip(1e-12, None)
-    f = (d2 * r).sum(-1)
-    c = (d1 * r).sum(-1)
-    b = (d1 * d2).sum(-1)
-    denom = (a * e - b * b).clip(1e-12, None)
-    s = ((b * f - c * e) / denom).clip(0, 1)
+    a = _dot(d1, d1).clip(1e-12, None)
+    e = _dot(d2, d2).clip(1e-12, None)
+    f, c, b = _dot(d2, r), _dot(d1, r), _dot(d1, d2)
+    s = ((b * f - c * e) / (a * e - b * b).clip(1e-12, None)).clip(0.0, 1.0)
     t = (b * s + f) / e
     # Where t leaves [0, 1], clamp it and recompute s for that end of the second segment.
-    t_clamped = t.clip(0, 1)
-    s = xp.where(t != t_clamped, ((b * t_clamped - c) / a).clip(0, 1), s)
-    p1 = a1 + s[..., None] * d1
-    p2 = a2 + t_clamped[..., None] * d2
-    return norm(p1 - p2)
+    t_clamped = t.clip(0.0, 1.0)
+    s = xp.where(t != t_clamped, ((b * t_clamped - c) / a).clip(0.0, 1.0), s)
+    d = r + s * d1 - t_clamped * d2
+    return xp.sqrt(_dot(d, d))
 
 
 def sort_last(x):
@@ -149,3 +174,36 @@ def quat_from_euler_xyz(e):
     w, x, y, z = c[:, 0] * c[:, 1], s[:, 0] * c[:, 1], c[:, 0] * s[:, 1], s[:, 0] * s[:, 1]  # qx * qy
     return xp.stack([w * c[:, 2] - z * s[:, 2], x * c[:, 2] + y * s[:, 2], y * c[:, 2] - x * s[:, 2],
                      w * s[:, 2] + z * c[:, 2]], axis=-1)
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) of wxyz quaternions (..., 4), normalised first; numpy."""
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ], -1).reshape(q.shape[:-1] + (3, 3))  # fmt: skip
+
+
+def euler_xyz_matrix(e: np.ndarray) -> np.ndarray:
+    """Rx(e0) Ry(e1) Rz(e2), (B, 3) -> (B, 3, 3), the matrix of ``quat_from_euler_xyz``: the controller's rotation of
+    the agent per step; numpy."""
+    ca, cb, cc = np.cos(e[:, 0]), np.cos(e[:, 1]), np.cos(e[:, 2])
+    sa, sb, sc = np.sin(e[:, 0]), np.sin(e[:, 1]), np.sin(e[:, 2])
+    return np.stack([
+        cb * cc, -cb * sc, sb,
+        ca * sc + sa * sb * cc, ca * cc - sa * sb * sc, -sa * cb,
+        sa * sc - ca * sb * cc, sa * cc + ca * sb * sc, ca * cb,
+    ], 1).reshape(-1, 3, 3)  # fmt: skip
+
+
+def rotation_log(m: np.ndarray) -> np.ndarray:
+    """Rotation vectors (..., 3) of rotation matrices (..., 3, 3); numpy."""
+    cos = np.clip((np.trace(m, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)
+    angle = np.arccos(cos)
+    v = 0.5 * np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], -1)
+    sin = np.sin(angle)
+    scale = np.where(sin > 1e-6, angle / np.maximum(sin, 1e-12), 1.0)
+    return v * scale[..., None]

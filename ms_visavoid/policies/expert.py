@@ -56,9 +56,9 @@ import math
 import numpy as np
 import torch
 
-from ms_visavoid.geometry import obstacle_extent, segment_obstacle_distance
+from ms_visavoid.geometry import euler_xyz_matrix, obstacle_extent, quat_to_matrix, rotation_log, segment_obstacle_distance
 from ms_visavoid.robot.constants import ARM_DAMPING, ARM_STIFFNESS, CONTROL_DT, POS_STEP, ROT_STEP, SHOULDER
-from ms_visavoid.robot.kinematics import Gen3Model, euler_xyz_matrix, quat_to_matrix, rotation_log
+from ms_visavoid.robot.kinematics import Gen3Model
 from ms_visavoid.spec.label import LabelLayout, Obstacles
 
 TRACKING = 1.0 - np.exp(-CONTROL_DT * np.array(ARM_STIFFNESS) / np.array(ARM_DAMPING))

@@ -46,7 +46,6 @@ from ms_visavoid.robot.constants import (
     ARM_JOINTS,
     ARM_STIFFNESS,
     KINEMATICS_URDF_PATH,
-    MAX_DECOUPLING,
     POS_STEP,
     ROT_STEP,
     START_QPOS,
@@ -54,6 +53,7 @@ from ms_visavoid.robot.constants import (
     URDF_PATH,
 )
 from ms_visavoid.robot.kinematics import read_capsules
+from ms_visavoid.spec.variants import TaskConfig
 
 
 @functools.cache
@@ -246,7 +246,7 @@ class AgentPoseControllerConfig(PDEEPoseControllerConfig):
     """Lower corner of the box the agent is clamped to, in the robot's base frame (m)."""
     agent_high: tuple[float, float, float] = AGENT_HIGH
     """Upper corner of that box (m)."""
-    max_decoupling: float = MAX_DECOUPLING
+    max_decoupling: float = TaskConfig.max_decoupling
     """Largest distance (m) the agent may be from the tool point."""
     max_joint_step: float = float("inf")
     """Largest joint change (rad) accepted from one IK solve (off by default, as the original, whose arm goes to

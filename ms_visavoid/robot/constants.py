@@ -43,12 +43,12 @@ POS_STEP = 0.01
 """Largest agent translation per step (m): the dissertation's 1 cm."""
 ROT_STEP = float(np.deg2rad(2.0))
 """Largest agent rotation per step and axis (rad): the dissertation's 2 degrees."""
-AGENT_LOW = (-1.0, -1.0, 0.0)
+WORKSPACE_HALF = 1.0
+"""Half the side of the workspace cube around the base (m): floor at z = 0, walls at |x|, |y| = 1."""
+AGENT_LOW = (-WORKSPACE_HALF, -WORKSPACE_HALF, 0.0)
 """Lower corner of the box the agent is clamped to, in the robot's base frame (m): the 2 m workspace."""
-AGENT_HIGH = (1.0, 1.0, 2.0)
+AGENT_HIGH = (WORKSPACE_HALF, WORKSPACE_HALF, 2 * WORKSPACE_HALF)
 """Upper corner of that box (m)."""
-MAX_DECOUPLING = 0.3
-"""Largest distance (m) the agent may be from the tool point by default (*project choice*; the task's argument)."""
 
 ARM_STIFFNESS = (2000, 2000, 2000, 1500, 500, 500, 300)
 ARM_DAMPING = (200, 200, 200, 150, 40, 40, 25)

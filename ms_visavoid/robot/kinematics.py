@@ -14,10 +14,24 @@ from pathlib import Path
 import numpy as np
 from transforms3d.euler import euler2mat
 
-from ms_visavoid.geometry import point_obstacle_distance, segment_obstacle_distance
-from ms_visavoid.robot.constants import ARM_LINKS, KINEMATICS_URDF_PATH, SELF_COLLISION_PAIRS, URDF_PATH
+from ms_visavoid.geometry import (
+    point_obstacle_distance,
+    point_segment_distance,
+    quat_to_matrix,
+    segment_obstacle_distance,
+    segment_segment_distance,
+)
+from ms_visavoid.robot.constants import (
+    ARM_LINKS,
+    KINEMATICS_URDF_PATH,
+    REACH,
+    SELF_COLLISION_PAIRS,
+    URDF_PATH,
+    WORKSPACE_HALF,
+)
 from ms_visavoid.spec.label import OBSTACLE_SHAPES, Obstacles
 from ms_visavoid.spec.state import STATE_JOINTS
+from ms_visavoid.spec.variants import TaskConfig
 
 
 def read_capsules(urdf_path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
@@ -38,39 +52,6 @@ def read_capsules(urdf_path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarr
 
 
 
-# ------------------------------------------------------------------------------------------ small math
-def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """wxyz (..., 4) -> (..., 3, 3)."""
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], -1).reshape(q.shape[:-1] + (3, 3))  # fmt: skip
-
-
-def euler_xyz_matrix(e: np.ndarray) -> np.ndarray:
-    """Rx(e0) Ry(e1) Rz(e2), (B, 3) -> (B, 3, 3): the controller's rotation of the agent per step."""
-    ca, cb, cc = np.cos(e[:, 0]), np.cos(e[:, 1]), np.cos(e[:, 2])
-    sa, sb, sc = np.sin(e[:, 0]), np.sin(e[:, 1]), np.sin(e[:, 2])
-    return np.stack([
-        cb * cc, -cb * sc, sb,
-        ca * sc + sa * sb * cc, ca * cc - sa * sb * sc, -sa * cb,
-        sa * sc - ca * sb * cc, sa * cc + ca * sb * sc, ca * cb,
-    ], 1).reshape(-1, 3, 3)  # fmt: skip
-
-
-def rotation_log(m: np.ndarray) -> np.ndarray:
-    """Rotation vector of rotation matrices (..., 3, 3)."""
-    cos = np.clip((np.trace(m, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)
-    angle = np.arccos(cos)
-    v = 0.5 * np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], -1)
-    sin = np.sin(angle)
-    scale = np.where(sin > 1e-6, angle / np.maximum(sin, 1e-12), 1.0)
-    return v * scale[..., None]
-
-
 # ------------------------------------------------------------------------------------------ kinematics
 def _origin(joint) -> np.ndarray:
     o = joint.find("origin")
@@ -89,7 +70,8 @@ class Gen3Model:
     (B, 8, 3) in ARM_LINKS order (base frame), and the tool frame's rotation (B, 3, 3) and point (B, 3).
     """
 
-    def __init__(self, kinematics_urdf=KINEMATICS_URDF_PATH, capsule_urdf=URDF_PATH, obstacle_radius: float = 0.075):
+    def __init__(self, kinematics_urdf=KINEMATICS_URDF_PATH, capsule_urdf=URDF_PATH,
+                 obstacle_radius: float = TaskConfig.obstacle_radius):
         root = ET.parse(kinematics_urdf).getroot()
         joints = {j.get("name"): j for j in root.iter("joint")}
         names = [f"joint_{i}" for i in range(1, 8)]
@@ -185,7 +167,7 @@ class Gen3Model:
         """The controller's IK, modelled: one damped least-squares step from ``q`` (kinematic state
         ``state``) to tool pose (p, R), the minimum-norm joint motion the controller's CLIK converges to
         for small moves. Success needs the joint limits and the wrist centre within the arm's reach
-        (shoulder to wrist distance in (0.237, 0.7345) m: elbow at its limit / stretched).
+        (the shoulder to wrist distance strictly inside ``REACH``: elbow at its limit / stretched).
         Returns (q_target, success)."""
         err = self.pose_error(state, p, r)
         j = self.jacobian(state)
@@ -195,7 +177,7 @@ class Gen3Model:
         q_new = q + dq * np.minimum(1.0, max_step / np.maximum(big, 1e-12))[:, None]
         w = p + (r @ self.wrist_in_tool) - state[1][:, 2]
         reach = np.sqrt((w * w).sum(1))
-        ok = (q_new >= self.lower).all(1) & (q_new <= self.upper).all(1) & (reach < 0.7345) & (reach > 0.237)
+        ok = (q_new >= self.lower).all(1) & (q_new <= self.upper).all(1) & (reach < REACH[1]) & (reach > REACH[0])
         return q_new, ok & (big < max_step)
 
     # collision model ----------------------------------------------------------------
@@ -214,7 +196,8 @@ class Gen3Model:
         if (obstacle.shape == OBSTACLE_SHAPES.index("sphere")).all():
             o = np.moveaxis(obstacle.centre, 2, 0)[..., None]  # (3, B, K, 1)
             radius = obstacle.half[..., 0]  # (B, K)
-            arm = (_psd(o, a[:, :, None], b[:, :, None]) - (self.radii + radius[..., None])).min(2).min(1)
+            gap = point_segment_distance(o, a[:, :, None], b[:, :, None], coordinates="first")  # (B, K, 8)
+            arm = (gap - (self.radii + radius[..., None])).min(2).min(1)
             da = agent_pos[:, None] - obstacle.centre
             agent = (np.sqrt((da * da).sum(2)) - radius).min(1)
         else:  # exact for every shape
@@ -224,39 +207,12 @@ class Gen3Model:
             agent = point_obstacle_distance(agent_pos[:, None], *obstacle).min(1)
         if self_check:
             i, j = self.pair_i, self.pair_j
-            selfc = (_ssd(a[:, :, i], b[:, :, i], a[:, :, j], b[:, :, j]) - self.pair_r).min(1)
+            gap = segment_segment_distance(a[:, :, i], b[:, :, i], a[:, :, j], b[:, :, j], coordinates="first")
+            selfc = (gap - self.pair_r).min(1)
         else:
             selfc = np.full(len(agent), np.inf)
         floor = np.minimum(a[2, :, 1:] - self.radii[1:], b[2, :, 1:] - self.radii[1:]).min(1)
         ext = np.maximum(np.maximum(np.abs(a[0, :, 1:]), np.abs(a[1, :, 1:])),
                          np.maximum(np.abs(b[0, :, 1:]), np.abs(b[1, :, 1:])))
-        wall = 1.0 - (ext + self.radii[1:]).max(1)
+        wall = WORKSPACE_HALF - (ext + self.radii[1:]).max(1)
         return arm, agent, selfc, np.minimum(floor, wall)
-
-
-def _dot(u, v):
-    return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
-
-
-def _psd(p, a, b):
-    """Point-segment distance on coordinate-first arrays (3, ...), as ``collision.point_segment_distance``."""
-    ab, ap = b - a, p - a
-    t = np.minimum(np.maximum(_dot(ap, ab) / np.maximum(_dot(ab, ab), 1e-12), 0.0), 1.0)
-    d = ap - t * ab
-    return np.sqrt(_dot(d, d))
-
-
-def _ssd(a1, b1, a2, b2):
-    """Segment-segment distance on coordinate-first arrays (3, ...), as ``collision.segment_segment_distance``."""
-    d1, d2, r = b1 - a1, b2 - a2, a1 - a2
-    a = np.maximum(_dot(d1, d1), 1e-12)
-    e = np.maximum(_dot(d2, d2), 1e-12)
-    f, c, b = _dot(d2, r), _dot(d1, r), _dot(d1, d2)
-    s = np.minimum(np.maximum((b * f - c * e) / np.maximum(a * e - b * b, 1e-12), 0.0), 1.0)
-    t = (b * s + f) / e
-    tc = np.minimum(np.maximum(t, 0.0), 1.0)
-    s = np.where(t != tc, np.minimum(np.maximum((b * tc - c) / a, 0.0), 1.0), s)
-    d = r + s * d1 - tc * d2
-    return np.sqrt(_dot(d, d))
-
-

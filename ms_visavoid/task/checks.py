@@ -16,6 +16,7 @@ from ms_visavoid.geometry import (
     segment_box_distance,
     segment_segment_distance,
 )
+from ms_visavoid.robot.constants import WORKSPACE_HALF
 from ms_visavoid.spec.variants import TaskConfig
 
 INFO_SCHEMA = {
@@ -77,7 +78,7 @@ def collisions(config: TaskConfig, state: dict, self_pairs) -> dict:
         obstacle = xp.zeros_like(a[:, 0, 0], dtype=bool)
     ends = xp.concatenate([a[:, 1:], b[:, 1:]], axis=1)  # every link but the fixed base
     r = xp.concatenate([radii[1:], radii[1:]])
-    floor_or_wall = ((ends[..., 2] - r) <= 0).any(-1) | ((abs(ends[..., :2]) + r[:, None]) >= 1.0).any(-1).any(-1)
+    floor_or_wall = ((ends[..., 2] - r) <= 0).any(-1) | ((abs(ends[..., :2]) + r[:, None]) >= WORKSPACE_HALF).any(-1).any(-1)
     i, j = self_pairs
     gap = segment_segment_distance(a[:, i], b[:, i], a[:, j], b[:, j]) - radii[i] - radii[j]
     self_collision = (gap <= 0).any(-1)

@@ -15,15 +15,13 @@ import torch
 from mani_skill.utils.structs import Actor
 
 from ms_visavoid.geometry import obstacle_core, point_box_distance, point_segment_distance, segment_box_distance
-from ms_visavoid.robot.constants import START_QPOS
+from ms_visavoid.robot.constants import START_QPOS, WORKSPACE_HALF
 from ms_visavoid.robot.kinematics import Gen3Model
 from ms_visavoid.spec.label import OBSTACLE_SHAPES
 from ms_visavoid.spec.variants import TASK_ID, TaskConfig
 
 PARKED_Z = -10.0
 """Height (m) where an obstacle actor of a shape not drawn this episode waits: below the floor, beyond every camera."""
-WORKSPACE_HALF = 1.0
-"""Half the side of the workspace cube (m): floor at z = 0, walls at |x|, |y| = 1."""
 COLORS = dict(floor=[0.55, 0.55, 0.55, 1], wall=[0.8, 0.8, 0.8, 1], obstacle=[0.85, 0.15, 0.1, 1],
               target=[0.1, 0.8, 0.2, 1])
 
