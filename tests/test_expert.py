@@ -60,7 +60,7 @@ def test_expert_turns_the_tool_where_holding_it_collides(env):
     expert = ExpertPolicy()
     result = play(env, expert, ROTATION_SCENE)
     assert result["success"], result
-    assert expert.plans[0]["info"]["mode"] != 0  # the chosen plan rotates the agent
+    assert expert.plans[0].mode != 0  # the chosen plan rotates the agent
 
 
 def test_expert_is_deterministic(env):
@@ -143,7 +143,7 @@ def test_expert_goes_around_a_box_or_capsule_where_naive_collides(clutter_env, s
     expert = ExpertPolicy()
     result = play_clutter(clutter_env, expert, scene, shapes)
     assert result["success"], result
-    assert expert.plans[0]["key"].shape == (27 + 3,)  # the plan is keyed on every obstacle and the target
+    assert expert.plans[0].key.shape == (27 + 3,)  # the plan is keyed on every obstacle and the target
 
 
 def test_kinematic_model_checks_every_obstacle_with_the_exact_shape_distance():
