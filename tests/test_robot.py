@@ -101,3 +101,66 @@ def test_urdf_masses_and_limits(env):
     assert masses["bracelet_link"] == pytest.approx(0.364, abs=1e-4)
     limits = robot.get_qlimits()[0].cpu().numpy()
     np.testing.assert_allclose(limits[[1, 3, 5]], [[-2.24, 2.24], [-2.57, 2.57], [-2.09, 2.09]], atol=1e-5)
+
+
+def _matrix(q) -> np.ndarray:
+    from ms_visavoid.geometry import quat_to_matrix
+
+    return quat_to_matrix(np.asarray(q, dtype=np.float64))
+
+
+def test_numpy_model_link_poses_match_sapien(env):
+    """The numpy model's forward kinematics (``Gen3Model.fk``) gives SAPIEN's pose of every capsule link and of the tool
+    frame, at the named poses and at random configurations within the limits."""
+    from ms_visavoid.robot.constants import ARM_LINKS, TCP_LINK
+    from ms_visavoid.robot.kinematics import Gen3Model
+
+    kin = Gen3Model()
+    rng = np.random.default_rng(3)
+    configs = [KinovaGen3.keyframes[name].qpos for name in ("zero", "home", "retract", "start")]
+    configs += list(rng.uniform(np.maximum(kin.lower, -np.pi), np.minimum(kin.upper, np.pi), (6, 7)))
+    robot = env.agent.robot
+    for q in configs:
+        robot.set_qpos(torch.as_tensor(q, dtype=torch.float32)[None])
+        rot, pos, tool_rot, tool_pos = kin.fk(np.asarray(q, dtype=np.float32).astype(np.float64)[None])
+        for i, name in enumerate(ARM_LINKS):
+            pose = robot.links_map[name].pose
+            np.testing.assert_allclose(pos[0, i], pose.p[0].numpy(), atol=1e-5, err_msg=name)
+            np.testing.assert_allclose(rot[0, i], _matrix(pose.q[0].numpy()), atol=1e-5, err_msg=name)
+        tool = robot.links_map[TCP_LINK].pose
+        np.testing.assert_allclose(tool_pos[0], tool.p[0].numpy(), atol=1e-5)
+        np.testing.assert_allclose(tool_rot[0], _matrix(tool.q[0].numpy()), atol=1e-5)
+
+
+def test_numpy_model_jacobian_and_ik_step():
+    """``Gen3Model.jacobian`` is the derivative of the tool pose (finite differences), and ``ik_step`` towards a pose
+    a small move away lands on it to first order; a pose far beyond ``REACH`` fails."""
+    from ms_visavoid.geometry import rotation_log
+    from ms_visavoid.robot.constants import REACH, SHOULDER
+    from ms_visavoid.robot.kinematics import Gen3Model
+
+    kin = Gen3Model()
+    rng = np.random.default_rng(4)
+    q = rng.uniform(kin.lower / 2, kin.upper / 2, (5, 7))
+    state = kin.fk(q)
+    jac = kin.jacobian(state)
+    h = 1e-6
+    for k in range(7):
+        dq = np.zeros(7)
+        dq[k] = h
+        moved = kin.fk(q + dq)
+        np.testing.assert_allclose((moved[3] - state[3]) / h, jac[:, :3, k], atol=1e-5)
+        spin = rotation_log(moved[2] @ np.swapaxes(state[2], 1, 2)) / h
+        np.testing.assert_allclose(spin, jac[:, 3:, k], atol=1e-5)
+    goal_p = state[3] + rng.uniform(-0.005, 0.005, (5, 3))
+    q_new, ok = kin.ik_step(q, state, goal_p, state[2])
+    assert ok.all()
+    after = kin.fk(q_new)
+    assert np.abs(after[3] - goal_p).max() < 1e-4
+    assert np.abs(rotation_log(after[2] @ np.swapaxes(state[2], 1, 2))).max() < 1e-3
+    # The start pose's tool point, pushed out radially from the shoulder past the stretched arm's reach: no solution.
+    start = kin.fk(START_QPOS[None])
+    out = start[3] - SHOULDER
+    far = SHOULDER + out / np.linalg.norm(out) * (REACH[1] + 0.3)
+    _, ok = kin.ik_step(START_QPOS[None], start, far, start[2])
+    assert not ok.any()

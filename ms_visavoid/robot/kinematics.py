@@ -186,7 +186,13 @@ class Gen3Model:
 
         ``obstacle``: ``Obstacles`` (B, K), every one checked (spheres with the point-segment distance, other shapes
         with ``geometry.segment_obstacle_distance``), or centres (B, 3) of spheres of ``obstacle_radius``.
-        ``self_check=False`` skips the (costlier) self-collision term (returned as +inf)."""
+        ``self_check=False`` skips the (costlier) self-collision term (returned as +inf).
+
+        The same capsule model as the task's ``task.checks.collisions`` and the same distance functions
+        (``ms_visavoid.geometry``), but as float64 margins for planning (the expert scores them against its margins and
+        keeps their least over a rollout) where the task decides booleans on its float32 batch, numpy or torch: one
+        function for both would change the rounding of one of them, and with it the reference rollouts or the expert's
+        plans."""
         ends = self.capsules(state)
         a = np.moveaxis(ends[0], 2, 0)  # (3, B, 8): coordinates first, elementwise arithmetic below
         b = np.moveaxis(ends[1], 2, 0)

@@ -41,9 +41,9 @@ import rerun as rr
 import rerun.blueprint as rrb
 import torch
 
-from ms_visavoid.robot.constants import ARM_LINKS, URDF_PATH
+from ms_visavoid.robot.constants import ARM_LINKS, URDF_PATH, WORKSPACE_HALF
 from ms_visavoid.robot.kinematics import read_capsules
-from ms_visavoid.spec import GREY, OBSTACLE_SHAPES
+from ms_visavoid.spec import GREY, OBSTACLE_SHAPES, TaskConfig
 from ms_visavoid.tools.evaluation import COLLISION_KINDS, collision_kind, outcome
 
 CLASSES = [
@@ -52,7 +52,6 @@ CLASSES = [
     (GREY["arm"], "arm", (70, 140, 250)),
 ]
 """Segmentation class id (the observation's grey level), label and colour."""
-OBSTACLE_RADIUS = 0.075
 REWARD_TERMS = {"total": None, "target": "reward_target", "obstacle": "reward_obstacle",
                 "decoupling": "reward_decoupling", "outcome": "reward_outcome"}
 DISTANCES = {"target": "d_target", "obstacle": "d_obstacle", "decoupling": "d_decoupling"}
@@ -172,7 +171,7 @@ class EpisodeRecorder:
     """
 
     def __init__(self, path: str | Path, max_episodes: int | None = None, app_id: str = "ms_visavoid", rgb: bool = False,
-                 jpeg_quality: int = 85, recording_id: str | None = None, obstacle_radius: float = OBSTACLE_RADIUS,
+                 jpeg_quality: int = 85, recording_id: str | None = None, obstacle_radius: float = TaskConfig.obstacle_radius,
                  outcomes: Sequence[str] | None = None, camera_views: Sequence[str] = ("top",)):
         unknown = set(outcomes or ()) - set(OUTCOMES)
         if unknown:
@@ -204,8 +203,8 @@ class EpisodeRecorder:
         rec.log("/camera", rr.AnnotationContext([rr.AnnotationInfo(id=i, label=label, color=color)
                                                  for i, label, color in CLASSES]), static=True)
         rec.log("/world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-        rec.log("/world/workspace", rr.Boxes3D(centers=[[0, 0, 1]], half_sizes=[[1, 1, 1]], colors=[(150, 150, 150)],
-                                               fill_mode="majorwireframe"), static=True)
+        rec.log("/world/workspace", rr.Boxes3D(centers=[[0, 0, WORKSPACE_HALF]], half_sizes=[[WORKSPACE_HALF] * 3],
+                                               colors=[(150, 150, 150)], fill_mode="majorwireframe"), static=True)
         rec.log("/world/arm", rr.LineStrips3D.from_fields(colors=[(70, 140, 250)]), static=True)
         rec.log("/world/tool_point", rr.Points3D.from_fields(radii=[0.015], colors=[(250, 200, 40)]), static=True)
         rec.log("/world/agent", rr.Points3D.from_fields(radii=[0.012], colors=[(200, 60, 220)]), static=True)
