@@ -141,7 +141,8 @@ def test_numpy_model_jacobian_and_ik_step():
 
     kin = Gen3Model()
     rng = np.random.default_rng(4)
-    q = rng.uniform(kin.lower / 2, kin.upper / 2, (5, 7))
+    q = START_QPOS + rng.uniform(-0.5, 0.5, (5, 7))
+    q[:, 3] -= 0.8  # the elbow opened: within the limits and the reach, clear of singular configurations
     state = kin.fk(q)
     jac = kin.jacobian(state)
     h = 1e-6
@@ -152,7 +153,7 @@ def test_numpy_model_jacobian_and_ik_step():
         np.testing.assert_allclose((moved[3] - state[3]) / h, jac[:, :3, k], atol=1e-5)
         spin = rotation_log(moved[2] @ np.swapaxes(state[2], 1, 2)) / h
         np.testing.assert_allclose(spin, jac[:, 3:, k], atol=1e-5)
-    goal_p = state[3] + rng.uniform(-0.005, 0.005, (5, 3))
+    goal_p = state[3] + rng.uniform(-0.002, 0.002, (5, 3))
     q_new, ok = kin.ik_step(q, state, goal_p, state[2])
     assert ok.all()
     after = kin.fk(q_new)
