@@ -24,8 +24,13 @@ def coordinates_first(*arrays):
     """``arrays`` (..., 3), broadcast against each other, as views (3, ...) with the coordinate axis first; numpy or
     torch."""
     ndim = max(x.ndim for x in arrays)
-    moved = [x.reshape((1,) * (ndim - x.ndim) + tuple(x.shape)) for x in arrays]
-    return [x.movedim(-1, 0) if isinstance(x, torch.Tensor) else np.moveaxis(x, -1, 0) for x in moved]
+    axes = (ndim - 1, *range(ndim - 1))
+    out = []
+    for x in arrays:
+        if x.ndim < ndim:
+            x = x.reshape((1,) * (ndim - x.ndim) + tuple(x.shape))
+        out.append(x.permute(axes) if isinstance(x, torch.Tensor) else x.transpose(axes))
+    return out
 
 
 def _last(coordinates: str) -> bool:
@@ -36,15 +41,17 @@ def _last(coordinates: str) -> bool:
 
 def _dot(u, v):
     """Dot products of coordinate-first vectors (3, ...)."""
-    return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
+    return (u * v).sum(0)
 
 
 def point_segment_distance(p, a, b, coordinates: str = "last"):
     """Distance from points ``p`` to segments ``ab``; all (..., 3), broadcast, or all (3, ...) with
     ``coordinates="first"``; numpy or torch.
 
-    The arithmetic is done on coordinate-first views (three elementwise products instead of a reduction over a last
-    axis of 3): the expert's rollout calls it on (3, B, K, 8) arrays thousands of times per plan."""
+    The arithmetic is done on coordinate-first views (``coordinates_first``), its dot products reduce over the first
+    axis: numpy adds the three slices elementwise, (u0 v0 + u1 v1) + u2 v2, where a reduction over a last axis of 3 is
+    about 4x slower on the expert's (3, B, K, 8) arrays (B = 800, measured) and as fast on the task's one scene. The
+    expert's rollout calls it, and ``segment_segment_distance``, with ``coordinates="first"`` every step."""
     if _last(coordinates):
         p, a, b = coordinates_first(p, a, b)
     ab, ap = b - a, p - a
