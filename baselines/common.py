@@ -1,5 +1,6 @@
 """What baselines/td3.py and baselines/dagger.py share around their algorithm: the environments, the in-training
-evaluation (logged, best.pt when it scores best), the frame of ``main`` and the command line's errors.
+evaluation (logged, best.pt when it scores best) and the frame of ``main`` (the command line's errors:
+``ms_visavoid.tools.cli``).
 
 The run directory itself (checkpoints, resume, provenance, the log file): ``ms_visavoid.baselines.run_dir``.
 """
@@ -88,11 +89,3 @@ def run_summary(args: Any, learner: Any, state: TrainState) -> dict[str, Any]:
     return {"global_step": state.global_step, "num_updates": learner.num_updates, "best_return": state.best_return,
             "eval_history": state.eval_history, "run_dir": args.run_dir, "log": read_log(args.run_dir / "log.jsonl")}
 
-
-def run_command_line(main: Callable[[], Any], script: str) -> None:
-    """Run a script's ``main`` from the command line (``python baselines/td3.py`` or its console script): bad input (a
-    ``ValueError`` or ``FileNotFoundError``) ends it with one line, "``script``: error: ...", without a traceback."""
-    try:
-        main()
-    except (ValueError, FileNotFoundError) as e:
-        raise SystemExit(f"{script}: error: {e}") from None

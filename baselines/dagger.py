@@ -62,13 +62,14 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ms_visavoid.baselines.common import evaluate_and_log, make_envs, run_command_line, run_summary, training_envs
+from ms_visavoid.baselines.common import evaluate_and_log, make_envs, run_summary, training_envs
 from ms_visavoid.baselines.replay import LabelledStates
 from ms_visavoid.baselines.run_dir import Means, TrainState, begin_run, log_line, parse_resumable, save_latest, start_state
 from ms_visavoid.policies import DetourPolicy, PolicySpec
 from ms_visavoid.policies.expert import ExpertPolicy
 from ms_visavoid.policies.networks import Actor, Obs, count_parameters, net_kwargs, obs_to
 from ms_visavoid.spec import TASK_ID, LabelLayout
+from ms_visavoid.tools.cli import run_command_line
 
 
 @dataclass

@@ -27,10 +27,10 @@ from typing import Any
 import tyro
 
 from ms_visavoid.baselines import dagger, td3
-from ms_visavoid.baselines.common import run_command_line
 from ms_visavoid.baselines.run_dir import args_to_dict
 from ms_visavoid.policies.checkpoint import export_policy, written_by
 from ms_visavoid.spec import TASK_ID
+from ms_visavoid.tools.cli import run_command_line
 
 
 @dataclass

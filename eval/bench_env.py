@@ -48,6 +48,7 @@ import tyro
 
 import ms_visavoid  # noqa: F401
 from ms_visavoid import vector
+from ms_visavoid.spec import SPHERE_RADIUS
 from ms_visavoid.task.wrappers import VisAvoidObservation
 from ms_visavoid.tools.evaluation import git_commit
 from ms_visavoid.vector import VisAvoidVecEnv
@@ -218,7 +219,7 @@ def render_floor(frames: int, size: int = 64) -> float:
     for half, p in [([0.025, 1, 1], [1.025, 0, 1]), ([0.025, 1, 1], [-1.025, 0, 1]),
                     ([1, 0.025, 1], [0, 1.025, 1]), ([1, 0.025, 1], [0, -1.025, 1])]:
         body(sapien.Pose(p), lambda b, m, half=half: b.add_box_visual(half_size=half, material=m))
-    body(sapien.Pose([0.3, 0, 0.5]), lambda b, m: b.add_sphere_visual(radius=0.075, material=m))
+    body(sapien.Pose([0.3, 0, 0.5]), lambda b, m: b.add_sphere_visual(radius=SPHERE_RADIUS, material=m))
     links = [body(sapien.Pose([0, 0, 0.1 * i]), lambda b, m: b.add_cylinder_visual(radius=0.04, half_length=0.08,
                                                                                     material=m)) for i in range(8)]
     camera = scene.add_camera("floor_camera", size, size, np.deg2rad(60), 0.01, 2.5)

@@ -31,6 +31,7 @@ from scipy.stats import binomtest
 
 from ms_visavoid.eval.evaluate import EVAL_SEED_BASE, SEED_STRIDE
 from ms_visavoid.robot.constants import START_TCP
+from ms_visavoid.tools.cli import run_command_line
 from ms_visavoid.tools.evaluation import PERCEPTION_KEYS, SCENE_KEYS, record_outcome
 
 
@@ -170,10 +171,7 @@ def main(args: Args) -> dict[str, Any]:
 
 def cli() -> None:
     """``python eval/compare.py`` and the console script ``ms-visavoid-compare``."""
-    try:
-        main(tyro.cli(Args))
-    except (ValueError, FileNotFoundError) as e:  # bad input: say what was wrong, without a traceback
-        raise SystemExit(f"eval/compare.py: error: {e}") from None
+    run_command_line(lambda: main(tyro.cli(Args)), "eval/compare.py")
 
 
 if __name__ == "__main__":

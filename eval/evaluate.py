@@ -26,6 +26,7 @@ import tyro
 
 from ms_visavoid.policies import PolicySpec
 from ms_visavoid.spec import TASK_ID, VARIANTS, task_config
+from ms_visavoid.tools.cli import run_command_line
 from ms_visavoid.tools.evaluation import PERCEPTION_KEYS, evaluate, git_commit, mean_std, record_outcome
 from ms_visavoid.vector import make_vec_env
 
@@ -253,10 +254,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
 def cli() -> None:
     """``python eval/evaluate.py`` and the console script ``ms-visavoid-evaluate``."""
-    try:
-        main()
-    except (ValueError, FileNotFoundError) as e:  # bad input: say what was wrong, without a traceback
-        raise SystemExit(f"eval/evaluate.py: error: {e}") from None
+    run_command_line(main, "eval/evaluate.py")
 
 
 if __name__ == "__main__":

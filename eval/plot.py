@@ -31,6 +31,7 @@ import numpy as np  # noqa: E402
 import tyro  # noqa: E402
 
 from ms_visavoid.policies.checkpoint import load_checkpoint  # noqa: E402
+from ms_visavoid.tools.cli import run_command_line
 
 PANELS = [("success_rate", "success rate (%)", 100.0), ("episodic_reward", "episodic reward", 1.0),
           ("episode_length", "episode length", 1.0)]
@@ -198,10 +199,7 @@ def main(args: Args) -> list[Path]:
 
 def cli() -> None:
     """``python eval/plot.py`` and the console script ``ms-visavoid-plot``."""
-    try:
-        main(tyro.cli(Args))
-    except (ValueError, FileNotFoundError) as e:  # bad input: say what was wrong, without a traceback
-        raise SystemExit(f"eval/plot.py: error: {e}") from None
+    run_command_line(lambda: main(tyro.cli(Args)), "eval/plot.py")
 
 
 if __name__ == "__main__":

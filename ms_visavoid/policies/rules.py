@@ -9,11 +9,8 @@ import torch
 
 from ms_visavoid.geometry import obstacle_extent, point_obstacle_distance, segment_obstacle_distance
 from ms_visavoid.robot.constants import POS_STEP, ROT_STEP
-from ms_visavoid.spec import AgentState, LabelLayout, Obstacles, TaskConfig, state_of
-
-SPHERE_RADIUS = TaskConfig().obstacle_radius
-"""The dissertation's sphere radius (m; the task's default ``obstacle_radius``): the reference the detour rule's
-trigger and clearance are set for."""
+from ms_visavoid.spec import AgentState, LabelLayout, Obstacles, state_of
+from ms_visavoid.spec.label import SPHERE_RADIUS  # the reference the detour rule's trigger and clearance are set for
 
 
 class RandomPolicy:
@@ -90,7 +87,7 @@ class DetourPolicy:
 
     Other obstacles (a variant's label, ``LabelLayout``): d is the segment's distance to the obstacle's surface plus
     the dissertation's radius (``SPHERE_RADIUS``; the task's d_obstacle convention: the sphere's d at the same
-    clearance; exact for every shape, ``collision.segment_obstacle_distance``), the detour goes around the obstacle
+    clearance; exact for every shape, ``geometry.segment_obstacle_distance``), the detour goes around the obstacle
     of least d, and its point lies ``clearance`` + (the obstacle's extent in that direction - ``SPHERE_RADIUS``) from
     the centre. With several obstacles the detour direction is turned about the segment, 45 degrees at a time, to
     the first whose point is at least ``trigger`` - ``SPHERE_RADIUS`` (10 cm) from every other obstacle's surface

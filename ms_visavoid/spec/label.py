@@ -16,6 +16,8 @@ from ms_visavoid.robot.constants import START_TCP
 
 OBSTACLE_SHAPES = ("sphere", "box", "capsule")
 """Obstacle shapes; a shape's id (``info["obstacle_shape"]``) is its index here, in every task."""
+SPHERE_RADIUS = 0.075
+"""The dissertation's sphere radius (m; its 15 cm sphere): the task's default ``obstacle_radius``."""
 
 
 class Obstacles(NamedTuple):
@@ -42,7 +44,7 @@ class LabelLayout:
     num_obstacles: int = 1
     shapes: tuple[str, ...] = ("sphere",)
     sized: bool = False
-    radius: float = 0.075
+    radius: float = SPHERE_RADIUS
 
     @classmethod
     def of(cls, env_id: str) -> LabelLayout:

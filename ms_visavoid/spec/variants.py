@@ -11,7 +11,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from ms_visavoid.spec.label import OBSTACLE_SHAPES, LabelLayout
+from ms_visavoid.spec.label import OBSTACLE_SHAPES, SPHERE_RADIUS, LabelLayout
 from ms_visavoid.spec.state import STATE_DIM
 
 TASK_ID = "Gen3ReachAvoid-v1"
@@ -39,7 +39,7 @@ class TaskConfig:
 
     robot_uids: str = "kinova_gen3"
     num_obstacles: int = 1
-    obstacle_radius: float = 0.075
+    obstacle_radius: float = SPHERE_RADIUS
     obstacle_shapes: tuple[str, ...] = ("sphere",)
     obstacle_size_range: tuple[float, float] | None = None
     camera_views: tuple[str, ...] = ("top",)

@@ -37,6 +37,7 @@ from tqdm import tqdm
 from ms_visavoid.policies import load_policy
 from ms_visavoid.spec import TASK_ID
 from ms_visavoid.task.wrappers import VisAvoidObservation
+from ms_visavoid.tools.cli import run_command_line
 
 
 @dataclass
@@ -108,10 +109,7 @@ def record(args: Args) -> dict:
 
 def cli() -> None:
     """``python -m ms_visavoid.tools.demos`` and the console script ``ms-visavoid-demos``."""
-    try:
-        record(tyro.cli(Args))
-    except (ValueError, FileNotFoundError) as e:  # bad input: say what was wrong, without a traceback
-        raise SystemExit(f"ms_visavoid.tools.demos: error: {e}") from None
+    run_command_line(lambda: record(tyro.cli(Args)), "ms_visavoid.tools.demos")
 
 
 if __name__ == "__main__":
