@@ -40,6 +40,7 @@ import tyro
 
 from ms_visavoid.eval.compare import path_offset
 from ms_visavoid.policies import DetourPolicy, ModularPolicy, load_policy
+from ms_visavoid.spec import TASK_ID, LabelLayout
 from ms_visavoid.tools.evaluation import evaluate, git_commit
 from ms_visavoid.vector import make_vec_env
 
@@ -74,6 +75,10 @@ class Args:
     """where the rows, the command and the commit go"""
 
 
+LABEL = LabelLayout.of(TASK_ID)
+"""The one-sphere task's label (the obstacle position, 3 values): what the perturbations move."""
+
+
 class PerturbedObstacle:
     """``rule`` reading the obstacle position plus a per-episode bias ~ N(0, diag(sd)^2): a new bias wherever a row's
     true obstacle position changes (a new episode; the obstacle does not move within one)."""
@@ -86,14 +91,15 @@ class PerturbedObstacle:
 
     def __call__(self, obs) -> torch.Tensor:
         obs = torch.as_tensor(obs["state"] if isinstance(obs, dict) else obs, dtype=torch.float64).clone()
-        true = obs[:, :3].clone()
+        label = LABEL.split(obs)[0]  # a view: the obstacle position, moved in place below
+        true = label.clone()
         new = (torch.ones(len(true), dtype=torch.bool) if self.last is None
                else (true != self.last).any(1))
         if self.bias is None:
             self.bias = torch.zeros_like(true)
         self.bias[new] = torch.randn(int(new.sum()), 3, generator=self.generator, dtype=torch.float64) * self.sd
         self.last = true
-        obs[:, :3] = true + self.bias
+        label[:] = true + self.bias
         return self.rule(obs)
 
 
@@ -111,7 +117,7 @@ class AveragedOverNoise:
     def __call__(self, obs) -> torch.Tensor:
         obs = torch.as_tensor(obs["state"] if isinstance(obs, dict) else obs, dtype=torch.float64)
         many = obs.repeat(self.k, 1)
-        many[:, :3] += torch.randn(len(many), 3, generator=self.generator, dtype=torch.float64) * self.sd
+        LABEL.split(many)[0].add_(torch.randn(len(many), 3, generator=self.generator, dtype=torch.float64) * self.sd)
         return self.rule(many).reshape(self.k, len(obs), -1).mean(0)
 
 
