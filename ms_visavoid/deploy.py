@@ -41,10 +41,11 @@ import numpy as np
 import torch
 from transforms3d.quaternions import mat2quat
 
+from ms_visavoid.geometry import quat_to_matrix
 from ms_visavoid.policies import load_policy
 from ms_visavoid.robot.agent_pose import limit_agent, move_agent, scale_action
 from ms_visavoid.robot.constants import AGENT_HIGH, AGENT_LOW, CONTROL_DT, POS_STEP, ROT_STEP
-from ms_visavoid.robot.kinematics import Gen3Model, quat_to_matrix
+from ms_visavoid.robot.kinematics import Gen3Model
 from ms_visavoid.spec import GREY, TASK_ID, state_from_poses, task_config
 
 QUATERNION_TOLERANCE = 1e-3

@@ -23,13 +23,14 @@ from ms_visavoid.deploy import (
     tool_pose_from_joints,
 )
 from ms_visavoid.policies import load_policy
-from ms_visavoid.robot.constants import MAX_DECOUPLING, START_QPOS, START_TCP
-from ms_visavoid.spec import GREY, MAX_EPISODE_STEPS, TASK_ID, canonical_quaternion
+from ms_visavoid.robot.constants import START_QPOS, START_TCP
+from ms_visavoid.spec import GREY, MAX_EPISODE_STEPS, TASK_ID, TaskConfig, canonical_quaternion
 from ms_visavoid.task.wrappers import VisAvoidObservation
 
 REPO = Path(__file__).resolve().parents[1]
 STUDENT = REPO / "baselines" / "policies" / "dagger_visual_s0.pt"
 TOLERANCE = dict(rtol=0, atol=1e-5)
+MAX_DECOUPLING = TaskConfig.max_decoupling
 TOOL = np.array([*START_TCP, 0.70710677, 0.0, 0.70710677, 0.0], dtype=np.float32)
 """The start pose's tool point, tool axis along +x."""
 
