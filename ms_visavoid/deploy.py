@@ -76,7 +76,13 @@ class AgentStep(NamedTuple):
 
 
 def _ids(name: str, values: Iterable[int]) -> tuple[int, ...]:
-    ids = tuple(int(v) for v in np.asarray(list(values)).ravel())
+    try:
+        array = np.asarray(list(values))
+    except TypeError:
+        raise DeployInputError(f"class map: {name} must be a list of integer ids, got {values!r}") from None
+    if array.size and not np.issubdtype(array.dtype, np.integer):
+        raise DeployInputError(f"class map: {name} must be a list of integer ids, got {values!r}")
+    ids = tuple(int(v) for v in array.ravel())
     if any(v < 0 for v in ids):
         raise DeployInputError(f"class map: {name} ids must be >= 0, got {sorted(v for v in ids if v < 0)}")
     return ids
@@ -126,8 +132,8 @@ def pixel_centres(size: int, new_size: int) -> np.ndarray:
 
 
 def resize_mask(mask: np.ndarray, size: int) -> np.ndarray:
-    """The (H, W) ``mask`` sampled to (size, size) at the pixel centres of the smaller image (nearest neighbour; the
-    simulator's camera samples the scene at its pixel centres)."""
+    """The (H, W) ``mask`` sampled to (size, size): each output pixel reads the input pixel under its centre (nearest
+    neighbour; the simulator's camera samples the scene at its pixel centres)."""
     return mask[np.ix_(pixel_centres(mask.shape[0], size), pixel_centres(mask.shape[1], size))]
 
 

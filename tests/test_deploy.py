@@ -238,6 +238,10 @@ def test_refuses_wrong_policy_class_map_and_order():
         DeployedPolicy(REPO / "baselines" / "policies" / "scalar_s0.pt", dict(arm=[1], obstacle=[2]))
     with pytest.raises(DeployInputError, match="more than one class"):
         DeployedPolicy(STUDENT, dict(arm=[1, 2], obstacle=[2]))
+    with pytest.raises(DeployInputError, match="obstacle must be a list of integer ids"):
+        DeployedPolicy(STUDENT, dict(arm=[1], obstacle=3))
+    with pytest.raises(DeployInputError, match="arm must be a list of integer ids"):
+        DeployedPolicy(STUDENT, dict(arm=[1.5], obstacle=[2]))
     with pytest.raises(DeployInputError, match="give \\{'arm': ids"):
         DeployedPolicy(STUDENT, dict(robot=[1], obstacle=[2]))
     with pytest.raises(DeployInputError, match="sees images \\(2, 64, 64\\)"):
