@@ -25,7 +25,7 @@ while the agent moves on (decoupling, limited here as there); on a real arm, wha
 controller's business (``AgentStep.reachable`` flags such steps, conservatively). Malformed input raises
 ``DeployInputError`` with one line saying what is wrong.
 
-Imports torch, numpy (and transforms3d) and the package's simulator-free parts only (``spec``, ``robot.agent_pose``,
+Imports torch, numpy (gymnasium, transforms3d) and the package's simulator-free parts only (``spec``, ``robot.agent_pose``,
 ``robot.kinematics``, ``policies``): it runs where ManiSkill and SAPIEN are not installed.
 """
 
