@@ -150,8 +150,8 @@ class AgentPoseController(PDEEPoseController):
         return Pose.create(torch.from_numpy(self.ee_raw_pose_at_base()).to(self.device))
 
     def ee_raw_pose_at_base(self) -> np.ndarray:
-        """The tool pose in the base frame (N, 7) on a CPU backend, by SAPIEN's own pose algebra (ManiSkill's
-        batched Pose inverse and product cost ~0.5 ms here)."""
+        """The tool pose in the base frame (N, 7) on a CPU backend, by SAPIEN's own pose algebra, cheaper on one
+        scene than ManiSkill's batched Pose inverse and product."""
         pairs = zip(self.root_link._objs, self.ee_link._objs, strict=True)
         poses = [root.entity_pose.inv() * ee.entity_pose for root, ee in pairs]
         return np.array([np.concatenate([p.p, p.q]) for p in poses], dtype=np.float32)
@@ -291,7 +291,7 @@ class KinovaGen3(BaseAgent):
     def tcp_pose(self) -> Pose:
         if self.scene.gpu_sim_enabled:
             return self.tcp.pose
-        # CPU: one scene; ManiSkill's Link.pose builds the batch from a list of SAPIEN poses (~35 us here).
+        # CPU: one scene; ManiSkill's Link.pose builds the batch from a list of SAPIEN poses, which costs more.
         pose = self.tcp._objs[0].entity_pose
         return Pose.create(torch.from_numpy(np.concatenate([pose.p, pose.q])[None]).to(self.device))
 
@@ -349,7 +349,7 @@ class ArmCapsules:
 
     def segments_numpy(self) -> tuple[np.ndarray, np.ndarray]:
         """``segments`` as numpy arrays, on a CPU backend: one array from the scenes' SAPIEN link poses
-        (ManiSkill's batched ``Link.pose`` costs ~35 us a call here)."""
+        (ManiSkill's batched ``Link.pose`` builds a batch at every call)."""
         poses = [obj.entity_pose.to_transformation_matrix() for link in self.links for obj in link._objs]
         mats = np.array(poses, dtype=np.float32).reshape(len(self.links), -1, 4, 4).transpose(1, 0, 2, 3)
         p, rot = mats[..., :3, 3], mats[..., :3, :3]
