@@ -10,7 +10,7 @@ from ms_visavoid.spec import TaskConfig
 from ms_visavoid.task import Gen3ReachAvoidEnv
 
 SECTIONS = ["## Description", "## Action Space", "## Observation Space", "## Rewards",
-            "## Starting State and Randomizations", "## Episode End", "## Arguments", "## Version History"]
+            "## Starting State and Randomizations", "## Reality Gap", "## Episode End", "## Arguments", "## Version History"]
 
 
 def documented_arguments(doc: str) -> dict[str, object]:

@@ -24,6 +24,7 @@ from ms_visavoid.spec.variants import (
     CLUTTER_TASK_ID,
     CLUTTER_TWO_CAMERA_TASK_ID,
     MAX_EPISODE_STEPS,
+    RANDOMIZED_TASK_ID,
     SUPPORTED_ROBOTS,
     TASK_ID,
     TWO_CAMERA_TASK_ID,
@@ -36,6 +37,6 @@ from ms_visavoid.spec.variants import (
 __all__ = [
     "OBSTACLE_SHAPES", "LabelLayout", "Obstacles", "GREY", "MODELS", "REQUIRED_OBS_MODE", "STATE_DIM", "STATE_FIELDS",
     "STATE_JOINTS", "STATE_SLICES", "AgentState", "state_of", "CAMERA_POSES", "CAMERAS", "CLUTTER_TASK_ID",
-    "CLUTTER_TWO_CAMERA_TASK_ID", "MAX_EPISODE_STEPS", "SUPPORTED_ROBOTS", "TASK_ID", "TWO_CAMERA_TASK_ID", "VARIANTS",
-    "TaskConfig", "single_observation_space", "task_config",
+    "CLUTTER_TWO_CAMERA_TASK_ID", "MAX_EPISODE_STEPS", "RANDOMIZED_TASK_ID", "SUPPORTED_ROBOTS", "TASK_ID",
+    "TWO_CAMERA_TASK_ID", "VARIANTS", "TaskConfig", "single_observation_space", "task_config",
 ]

@@ -17,6 +17,7 @@ from ms_visavoid.spec.state import STATE_DIM
 TASK_ID = "Gen3ReachAvoid-v1"
 CLUTTER_TASK_ID = "Gen3ReachAvoidClutter-v1"
 TWO_CAMERA_TASK_ID = "Gen3ReachAvoidTwoCam-v1"
+RANDOMIZED_TASK_ID = "Gen3ReachAvoidRandomized-v1"
 CLUTTER_TWO_CAMERA_TASK_ID = "Gen3ReachAvoidClutterTwoCam-v1"
 MAX_EPISODE_STEPS = 250
 SUPPORTED_ROBOTS = ("kinova_gen3",)
@@ -55,6 +56,16 @@ class TaskConfig:
     success_reward: float = 20.0
     collision_reward: float = -15.0
     camera_size: int = 64
+    camera_offset_cm: tuple[float, float] = (0.0, 0.0)
+    camera_tilt_deg: tuple[float, float] = (0.0, 0.0)
+    camera_fov_deg: tuple[float, float] = (0.0, 0.0)
+    segmentation_boundary_px: tuple[int, int] = (0, 0)
+    segmentation_speckle: float = 0.0
+    segmentation_drop: float = 0.0
+    segmentation_patch: float = 0.0
+    joint_noise_deg: float = 0.0
+    tool_noise_mm: float = 0.0
+    action_latency: tuple[int, int] = (0, 0)
 
     def __post_init__(self):
         def put(name, value):
@@ -85,6 +96,7 @@ class TaskConfig:
             raise ValueError(f"{TASK_ID}: camera_views must be distinct names of {tuple(CAMERAS)}, "
                              f"got {self.camera_views!r}.")
         put("camera_views", views)
+        check_reality_gap(self, put)
         put("num_obstacles", int(self.num_obstacles))
         put("camera_size", int(self.camera_size))
         for f in dataclasses.fields(self):
@@ -114,6 +126,17 @@ class TaskConfig:
         return self.spheres_only and self.obstacle_size_range is None
 
     @property
+    def camera_randomized(self) -> bool:
+        """Whether the cameras' poses are drawn per episode (``camera_offset_cm`` or ``camera_tilt_deg`` not 0)."""
+        return self.camera_offset_cm[1] > 0 or self.camera_tilt_deg[1] > 0
+
+    @property
+    def observation_noise(self) -> bool:
+        """Whether the policy's observation is disturbed (a segmentation or proprioception argument not 0)."""
+        return (self.segmentation_boundary_px != (0, 0) or self.joint_noise_deg > 0 or self.tool_noise_mm > 0
+                or max(self.segmentation_speckle, self.segmentation_drop, self.segmentation_patch) > 0)
+
+    @property
     def camera_names(self) -> list[str]:
         """The ManiSkill sensor names of ``camera_views``, in image channel order."""
         return [CAMERAS[view] for view in self.camera_views]
@@ -122,6 +145,34 @@ class TaskConfig:
         """One environment's observation space of the ``model`` kind ("visual": image + 23 values; "scalar": label +
         23 values)."""
         return single_observation_space(model, self.camera_size, len(self.camera_views), self.label_layout.dim)
+
+
+GAP_RANGES = {"camera_offset_cm": (0.0, float), "camera_tilt_deg": (0.0, float), "camera_fov_deg": (-30.0, float),
+              "segmentation_boundary_px": (-16, int), "action_latency": (0, int)}
+"""The reality-gap arguments that are (lo, hi) ranges: the least lo each admits, and the type of its values."""
+GAP_PROBABILITIES = ("segmentation_speckle", "segmentation_drop", "segmentation_patch")
+
+
+def check_reality_gap(config: TaskConfig, put) -> None:
+    """Check and normalise the reality-gap arguments (``ms_visavoid.task.reality_gap``): one ValueError line naming the
+    argument and what it admits."""
+    for name, (least, kind) in GAP_RANGES.items():
+        value = getattr(config, name)
+        try:
+            lo, hi = (kind(v) for v in value)
+            exact = all(kind(v) == v for v in value)
+        except (TypeError, ValueError):
+            lo, hi, exact = 0, -1, False
+        if not exact or not least <= lo <= hi:
+            raise ValueError(f"{TASK_ID}: {name} must be a range (lo, hi) of {kind.__name__}s with {least} <= lo <= hi, "
+                             f"got {value!r}.")
+        put(name, (lo, hi))
+    for name in GAP_PROBABILITIES:
+        if not 0 <= getattr(config, name) <= 1:
+            raise ValueError(f"{TASK_ID}: {name} is a probability per step, in [0, 1]; got {getattr(config, name)!r}.")
+    for name in ("joint_noise_deg", "tool_noise_mm"):
+        if not getattr(config, name) >= 0:
+            raise ValueError(f"{TASK_ID}: {name} is a standard deviation, >= 0; got {getattr(config, name)!r}.")
 
 
 def single_observation_space(model: str, camera_size: int = 64, num_views: int = 1, obstacle_dim: int = 3) -> gym.Space:
@@ -145,6 +196,12 @@ VARIANTS: dict[str, dict[str, Any]] = {
 """Registered task id -> its arguments beyond ``Gen3ReachAvoid-v1``'s defaults (ManiSkill's ``register_env`` keyword
 arguments: ``gym.make(id, ...)`` takes the same arguments, and these as its defaults)."""
 VARIANTS[CLUTTER_TWO_CAMERA_TASK_ID] = dict(VARIANTS[CLUTTER_TASK_ID], **VARIANTS[TWO_CAMERA_TASK_ID])
+VARIANTS[RANDOMIZED_TASK_ID] = dict(
+    camera_offset_cm=(0.0, 2.0), camera_tilt_deg=(0.0, 3.0), camera_fov_deg=(-1.0, 1.0), segmentation_boundary_px=(-1, 1),
+    segmentation_speckle=0.001, segmentation_drop=0.02, segmentation_patch=0.02, joint_noise_deg=0.1, tool_noise_mm=1.0,
+    action_latency=(0, 1),
+)
+"""The dissertation's task with a real setup's gap (the ranges are justified in ``ms_visavoid.task.reality_gap``)."""
 
 
 def task_config(env_id: str = TASK_ID, **overrides) -> TaskConfig:

@@ -8,6 +8,7 @@ from ms_visavoid.spec.variants import (
     CAMERAS,
     CLUTTER_TASK_ID,
     CLUTTER_TWO_CAMERA_TASK_ID,
+    RANDOMIZED_TASK_ID,
     TASK_ID,
     TWO_CAMERA_TASK_ID,
     VARIANTS,
@@ -15,5 +16,6 @@ from ms_visavoid.spec.variants import (
 from ms_visavoid.task.checks import INFO_KEYS, INFO_SCHEMA
 from ms_visavoid.task.env import Gen3ReachAvoidEnv
 
-__all__ = ["CAMERAS", "CLUTTER_TASK_ID", "CLUTTER_TWO_CAMERA_TASK_ID", "TASK_ID", "TWO_CAMERA_TASK_ID", "VARIANTS",
+__all__ = ["CAMERAS", "CLUTTER_TASK_ID", "CLUTTER_TWO_CAMERA_TASK_ID", "RANDOMIZED_TASK_ID",
+           "TASK_ID", "TWO_CAMERA_TASK_ID", "VARIANTS",
            "INFO_KEYS", "INFO_SCHEMA", "Gen3ReachAvoidEnv"]

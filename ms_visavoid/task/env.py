@@ -30,7 +30,7 @@ from ms_visavoid.spec.variants import (
     VARIANTS,
     TaskConfig,
 )
-from ms_visavoid.task import observations, scene, sim_state
+from ms_visavoid.task import observations, reality_gap, scene, sim_state
 from ms_visavoid.task.checks import step_info
 from ms_visavoid.task.render_check import CAMERA_OBS_MODES, renderer_available, require_renderer
 
@@ -60,6 +60,7 @@ class Gen3ReachAvoidEnv(BaseEnv):
     | | ``obstacle_size_range=(0.05, 0.1)`` |
     | ``Gen3ReachAvoidTwoCam-v1`` | ``camera_views=("top", "side")`` |
     | ``Gen3ReachAvoidClutterTwoCam-v1`` | the clutter variant's arguments and ``camera_views=("top", "side")`` |
+    | ``Gen3ReachAvoidRandomized-v1`` | the reality gap's arguments on (Reality Gap, below) |
 
     *Shapes, sizes and how they are drawn.* Every obstacle is axis-aligned: a box does not turn, a capsule stands
     upright (its axis along z). Its size is ``half_extents``, the half sizes of its axis-aligned bounding box: (r, r, r)
@@ -207,6 +208,15 @@ class Gen3ReachAvoidEnv(BaseEnv):
     ``obstacle_pos`` one (3,) centre for every obstacle or (K, 3), ``obstacle_shapes`` one name or K names of
     ``obstacle_shapes`` (with the sizes built for that shape).
 
+    ## Reality Gap
+
+    For a real arm (``ms_visavoid.task.reality_gap`` has the details and the real setup behind the ranges of
+    ``Gen3ReachAvoidRandomized-v1``, the dissertation's task with all of them on): the cameras' poses and fields of view
+    drawn per episode and sub-scene (each camera on a kinematic mount); a segmentation error model (boundary erosion or
+    dilation, speckle, dropped frames, wrong-class patches) and proprioceptive noise applied by ``VisAvoidObservation``
+    to the policy's observation only (never to ``info``, the reward or ``obstacle_label``); ``action_latency`` applied
+    in ``step``. Each is drawn from ManiSkill's seeded episode RNG and carried by ``get_state_dict``; all 0 by default.
+
     ## Episode End
 
     | outcome | condition | ``info`` |
@@ -248,6 +258,16 @@ class Gen3ReachAvoidEnv(BaseEnv):
     | ``success_reward`` | ``20.0`` | reward of a success step |
     | ``collision_reward`` | ``-15.0`` | added to the reward of a collision step |
     | ``camera_size`` | ``64`` | policy camera width and height (px) |
+    | ``camera_offset_cm`` | ``(0.0, 0.0)`` | each camera moves by a length in [lo, hi] cm, random direction, per episode |
+    | ``camera_tilt_deg`` | ``(0.0, 0.0)`` | each camera's optical axis tilts by [lo, hi] degrees, per episode |
+    | ``camera_fov_deg`` | ``(0.0, 0.0)`` | each camera's field of view changes by [lo, hi] degrees, per episode |
+    | ``segmentation_boundary_px`` | ``(0, 0)`` | k in lo .. hi per episode: obstacle, arm dilated (k > 0) / eroded k px |
+    | ``segmentation_speckle`` | ``0.0`` | probability a pixel of the policy's image takes a random class, per step |
+    | ``segmentation_drop`` | ``0.0`` | probability a camera's image repeats the last one, per step |
+    | ``segmentation_patch`` | ``0.0`` | probability of a 4-12 px square of one random class, per step and camera |
+    | ``joint_noise_deg`` | ``0.0`` | std of the Gaussian noise on the joint values of the 23, per step (degrees) |
+    | ``tool_noise_mm`` | ``0.0`` | std of the Gaussian noise on the tool point of the 23, per step (mm) |
+    | ``action_latency`` | ``(0, 0)`` | k in lo .. hi per episode: each step applies the action of k steps before |
 
     Plus ManiSkill's own (``num_envs``, ``obs_mode``, ``control_mode``, ``sim_backend``, ``render_mode``, ...);
     ``render_backend`` defaults to ``"gpu"`` with CUDA, else ``"cpu"``, or ``"none"`` where no renderer works (then only
@@ -258,7 +278,8 @@ class Gen3ReachAvoidEnv(BaseEnv):
     ## Version History
 
     - v1: the dissertation's task on ManiSkill3 (``ms_visavoid`` 0.1.0); obstacle shapes, sizes and cameras
-      added as arguments with defaults that leave it unchanged, and the Clutter and TwoCam variants.
+      added as arguments with defaults that leave it unchanged, and the Clutter and TwoCam variants; the reality gap's
+      arguments (off by default) and the Randomized variant.
     """
 
     SUPPORTED_ROBOTS = list(SUPPORTED_ROBOTS)
@@ -308,7 +329,7 @@ class Gen3ReachAvoidEnv(BaseEnv):
 
     @property
     def _default_sensor_configs(self):
-        return observations.sensor_configs(self.camera_views, self.camera_size, self.obs_mode_struct)
+        return observations.sensor_configs(self.camera_views, self.camera_size, self.obs_mode_struct, self.camera_mounts)
 
     @property
     def _default_human_render_camera_configs(self):
@@ -343,6 +364,7 @@ class Gen3ReachAvoidEnv(BaseEnv):
 
     def _load_scene(self, options: dict):
         self.workspace = scene.build_workspace(self.scene)
+        self.camera_mounts = reality_gap.build_camera_mounts(self)
         # Obstacles carry no physics shape: contact is decided analytically on the same capsules
         # (project choice: the episode ends at the first touch, so no contact response is needed).
         rng = self._batched_episode_rng if self.obstacle_size_range is not None else None
@@ -359,6 +381,7 @@ class Gen3ReachAvoidEnv(BaseEnv):
 
     # ------------------------------------------------------------------ episodes
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
+        reality_gap.draw_episode(self, env_idx)
         with torch.device(self.device):
             n, k = len(env_idx), self.num_obstacles
             qpos = torch.as_tensor(START_QPOS, dtype=torch.float32).repeat(n, 1)
@@ -459,7 +482,7 @@ class Gen3ReachAvoidEnv(BaseEnv):
                     f"{TASK_ID}: the action has NaN or infinite values (rows {bad}); nothing was applied. "
                     "Check the policy's output (e.g. torch.nan_to_num or an assertion upstream)."
                 )
-        return super().step(action)
+        return super().step(reality_gap.delay_action(self, action))
 
 
 for _env_id, _defaults in VARIANTS.items():

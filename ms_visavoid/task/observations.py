@@ -11,6 +11,7 @@ from mani_skill.sensors.camera import CameraConfig
 from mani_skill.utils import sapien_utils
 
 from ms_visavoid.spec.variants import CAMERA_FAR, CAMERA_NEAR, CAMERA_POSES, CAMERAS
+from ms_visavoid.task.reality_gap import camera_pose
 
 
 def policy_shader(obs_mode_struct) -> ShaderConfig:
@@ -28,14 +29,14 @@ def policy_shader(obs_mode_struct) -> ShaderConfig:
     return dataclasses.replace(minimal, texture_transforms=transforms)
 
 
-def sensor_configs(camera_views, camera_size: int, obs_mode_struct) -> list[CameraConfig]:
-    """One camera per entry of ``camera_views`` (``spec.CAMERA_POSES``), square, ``camera_size`` pixels."""
+def sensor_configs(camera_views, camera_size: int, obs_mode_struct, mounts: dict | None = None) -> list[CameraConfig]:
+    """One camera per entry of ``camera_views`` (``spec.CAMERA_POSES``), square, ``camera_size`` pixels; on its mount
+    where ``mounts`` has one (``reality_gap.build_camera_mounts``: the pose drawn per episode)."""
     configs = []
     for view in camera_views:
-        camera = CAMERA_POSES[view]
-        pose = sapien_utils.look_at(eye=list(camera["eye"]), target=list(camera["target"]), up=list(camera["up"]))
-        configs.append(CameraConfig(CAMERAS[view], pose, camera_size, camera_size, math.radians(camera["fov_deg"]),
-                                    CAMERA_NEAR, CAMERA_FAR, shader_config=policy_shader(obs_mode_struct)))
+        pose, mount = camera_pose(view, mounts or {})
+        configs.append(CameraConfig(CAMERAS[view], pose, camera_size, camera_size, math.radians(CAMERA_POSES[view]["fov_deg"]),
+                                    CAMERA_NEAR, CAMERA_FAR, mount=mount, shader_config=policy_shader(obs_mode_struct)))
     return configs
 
 

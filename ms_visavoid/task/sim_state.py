@@ -8,7 +8,8 @@ velocities) with two more entries, every value a copy, float32 (N, D):
   decoupling reads it); ``target_qpos`` (N, 7), the arm's last valid joint targets (held where the IK fails);
   ``ik_success`` (N, 1), 1 or 0; each where the control mode has it;
 - ``task``: ``target_pos`` (N, 3); ``obstacle_pos`` (N, 3K) and ``obstacle_half_extents`` (N, 3K), slot order;
-  ``obstacle_shape`` (N, K), an index of ``spec.OBSTACLE_SHAPES``; ``elapsed_steps`` (N, 1).
+  ``obstacle_shape`` (N, K), an index of ``spec.OBSTACLE_SHAPES``; ``elapsed_steps`` (N, 1); and the per-episode draws of
+  the reality-gap arguments, where they are on (``ms_visavoid.task.reality_gap``, State).
 
 ``set_state_dict`` restores all of it, so the next observation, reward, info and steps are the recorded episode's
 (ManiSkill 3.0.1's own ignores ``controller``). The obstacle sizes an env can show are fixed when its scene is built
@@ -24,6 +25,7 @@ import torch
 from mani_skill.utils.structs import Pose
 
 from ms_visavoid.spec.label import OBSTACLE_SHAPES
+from ms_visavoid.task import reality_gap
 
 TASK_KEYS = ("target_pos", "obstacle_pos", "obstacle_shape", "obstacle_half_extents", "elapsed_steps")
 
@@ -48,6 +50,7 @@ def task_state(env) -> dict[str, torch.Tensor]:
         state.update(obstacle_pos=env._obstacle_pos.reshape(n, -1).clone(), obstacle_shape=env._obstacle_shape.float(),
                      obstacle_half_extents=env._obstacle_half_extents.reshape(n, -1).clone())
     state["elapsed_steps"] = env._elapsed_steps.float()[:, None]
+    state.update(reality_gap.task_state(env))
     return state
 
 
@@ -74,7 +77,7 @@ def _rows(value, env_idx, num_envs: int, device) -> torch.Tensor:
 def check(env, state: dict, env_idx=None) -> None:
     """Raise ``ValueError`` where ``state`` cannot be restored into ``env`` exactly (before anything is changed)."""
     task = state.get("task")
-    needed = [k for k in TASK_KEYS if env.num_obstacles or not k.startswith("obstacle")]
+    needed = [k for k in TASK_KEYS if env.num_obstacles or not k.startswith("obstacle")] + reality_gap.state_keys(env)
     if task is None or any(k not in task for k in needed):
         raise ValueError(
             f"{env.spec.id if env.spec else type(env).__name__}: the state has no complete 'task' entry (it needs "
@@ -130,6 +133,7 @@ def restore(env, state: dict, env_idx=None) -> None:
         env._obstacle_half_extents[rows] = _rows(task["obstacle_half_extents"], env_idx, n, device).float().reshape(
             -1, k, 3)
     env._elapsed_steps[rows] = _rows(task["elapsed_steps"], env_idx, n, device)[:, 0].to(env._elapsed_steps.dtype)
+    reality_gap.restore(env, task, env_idx, lambda value: _rows(value, env_idx, n, device))
 
 
 def unflatten(template: dict, flat) -> dict:

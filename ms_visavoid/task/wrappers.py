@@ -29,6 +29,7 @@ from ms_visavoid.arrays import namespace
 from ms_visavoid.robot.constants import ARM_LINKS, TOOL_LINKS
 from ms_visavoid.spec.state import GREY, REQUIRED_OBS_MODE, STATE_FIELDS, STATE_JOINTS
 from ms_visavoid.spec.variants import single_observation_space
+from ms_visavoid.task.reality_gap import ObservationNoise
 
 
 def canonical_quaternion(q):
@@ -66,6 +67,7 @@ class VisAvoidObservation(gym.ObservationWrapper):
                 f"got obs_mode={base.obs_mode!r}."
             )
         self.model = model
+        self.noise = None  # the first observation (below) is the spaces' example: undisturbed
         self.cameras = base.camera_names
         self.obstacle_dim = base.obstacle_label_dim
         self.single_observation_space = single_observation_space(model, base.camera_size, len(self.cameras),
@@ -80,6 +82,7 @@ class VisAvoidObservation(gym.ObservationWrapper):
         raw = base.__dict__.setdefault("_raw_init_obs", base._init_raw_obs)  # ManiSkill's, kept if wrapped again
         base.update_obs_space(self.observation(raw))
         base.single_observation_space, base.observation_space = self.single_observation_space, self.observation_space
+        self.noise = ObservationNoise(base) if base.config.observation_noise else None
 
     @staticmethod
     def _grey_lookup(base) -> torch.Tensor:
@@ -96,6 +99,8 @@ class VisAvoidObservation(gym.ObservationWrapper):
 
     def observation(self, obs: dict):
         state = agent_state(obs)
+        if self.noise is not None and self.model == "scalar":
+            _, state = self.noise(None, state)
         if self.model == "scalar":
             extra = obs["extra"]
             obstacle = extra.get("obstacle_label", extra.get("obstacle_pos"))
@@ -105,6 +110,9 @@ class VisAvoidObservation(gym.ObservationWrapper):
         data = obs["sensor_data"]
         views = [data[name]["segmentation"][..., 0] for name in self.cameras]  # (N, H, W) each
         if views[0].device.type == "cpu":  # numpy's lookup: a fraction of torch's on one 64x64 frame
-            return dict(image=torch.from_numpy(self.grey_numpy[np.stack([v.numpy() for v in views], axis=1)]),
-                        state=state)
-        return dict(image=self.grey[torch.stack(views, dim=1).long()], state=state)
+            image = self.grey_numpy[np.stack([v.numpy() for v in views], axis=1)]
+        else:
+            image = self.grey[torch.stack(views, dim=1).long()]
+        if self.noise is not None:  # the reality gap's segmentation and proprioception noise (task.reality_gap)
+            image, state = self.noise(image, state)
+        return dict(image=torch.from_numpy(image) if isinstance(image, np.ndarray) else image, state=state)
