@@ -82,6 +82,10 @@ class Args:
     """the results, written after every level"""
     plot: Path | None = Path("results/sensitivity.png")
     """the plot of success rate against level (None: no plot)"""
+    md: Path | None = None
+    """also write the table (success per factor, level and policy) as Markdown here"""
+    replot: list[Path] = field(default_factory=list)
+    """play nothing: plot the policies of these JSON files (written by this script) together into --plot"""
     stop_at: str | None = None
     """machine-clock time HH:MM (today) after which no new evaluation starts: the JSON keeps what was measured, with
     "complete": false"""
@@ -215,6 +219,28 @@ def write(out: dict[str, Any], args: Args, t0: float) -> None:
     args.json_path.write_text(json.dumps(out, indent=1) + "\n")
     if args.plot is not None:
         plot(out, args.plot)
+    if args.md is not None:
+        args.md.parent.mkdir(parents=True, exist_ok=True)
+        args.md.write_text(markdown(out))
+
+
+def markdown(out: dict[str, Any]) -> str:
+    """One row per factor and level, one column per policy: success rate (%, mean ± std over its seeds), collisions
+    with the obstacle (%), and the evaluation's wall time; "-" where a level was not measured."""
+    policies = list(out["policies"])
+    names = [f"{Path(p).stem} (seed{'s' * (len(out['policies'][p]['seeds']) > 1)} "
+             f"{','.join(map(str, out['policies'][p]['seeds']))})" for p in policies]
+    lines = ["| factor | level | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(policies)]
+    for factor, values in out["levels"].items():
+        for level in values:
+            cells = []
+            for p in policies:
+                r = out["policies"][p]["results"].get(factor, {}).get(f"{level:g}")
+                cells.append("-" if r is None else
+                             f"{100 * r['success_rate']['mean']:.1f} ± {100 * r['success_rate']['std']:.1f} "
+                             f"(obstacle {100 * r['collision_obstacle_rate']['mean']:.1f}; {r['wall_time_s']:.0f} s)")
+            lines.append(f"| {factor} | {level:g} {out['units'][factor]} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def plot(out: dict[str, Any], path: Path) -> None:
@@ -255,8 +281,31 @@ def plot(out: dict[str, Any], path: Path) -> None:
     plt.close(fig)
 
 
+def merged(paths: list[Path]) -> dict[str, Any]:
+    """The runs of ``paths`` as one: every file's policies, each factor's levels and units (the files' own levels)."""
+    runs = [json.loads(Path(p).read_text()) for p in paths]
+    out: dict[str, Any] = {"levels": {}, "units": {}, "policies": {}}
+    for r in runs:
+        for factor, values in r["levels"].items():
+            out["levels"].setdefault(factor, [])
+            out["levels"][factor] += [v for v in values if v not in out["levels"][factor]]
+            out["units"][factor] = r["units"][factor]
+        out["policies"].update(r["policies"])
+    return out
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    return run(tyro.cli(Args, args=argv), argv)
+    args = tyro.cli(Args, args=argv)
+    if args.replot:
+        if args.plot is None:
+            raise ValueError("--replot needs --plot (where to write the figure)")
+        out = merged(args.replot)
+        plot(out, args.plot)
+        if args.md is not None:
+            args.md.parent.mkdir(parents=True, exist_ok=True)
+            args.md.write_text(markdown(out))
+        return out
+    return run(args, argv)
 
 
 def cli() -> None:

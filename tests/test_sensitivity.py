@@ -26,6 +26,12 @@ def test_a_tiny_run_writes_the_json_and_the_plot(tmp_path):
     assert student["results"]["camera_tilt"]["0"]["task_kwargs"] == {}
     assert 0 <= tilted["success_rate"]["mean"] <= 1 and out["policies"].keys() == saved["policies"].keys()
     assert (tmp_path / "s.png").stat().st_size > 10_000
+    both = sensitivity.main(["--replot", str(tmp_path / "s.json"), str(tmp_path / "s.json"),
+                             "--plot", str(tmp_path / "both.png"), "--md", str(tmp_path / "both.md")])
+    assert both["policies"].keys() == saved["policies"].keys() and (tmp_path / "both.png").stat().st_size > 10_000
+    rows = (tmp_path / "both.md").read_text().splitlines()
+    assert rows[0] == "| factor | level | naive (seed 0) | dagger_visual_s{seed} (seed 1) |" and len(rows) == 5
+    assert rows[3].startswith("| camera_tilt | 5 degrees | ") and rows[4].startswith("| latency | 2 control steps | ")
 
 
 def test_no_evaluation_starts_after_stop_at(tmp_path):

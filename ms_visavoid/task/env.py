@@ -210,12 +210,10 @@ class Gen3ReachAvoidEnv(BaseEnv):
 
     ## Reality Gap
 
-    For a real arm (``ms_visavoid.task.reality_gap`` has the details and the real setup behind the ranges of
-    ``Gen3ReachAvoidRandomized-v1``, the dissertation's task with all of them on): the cameras' poses and fields of view
-    drawn per episode and sub-scene (each camera on a kinematic mount); a segmentation error model (boundary erosion or
-    dilation, speckle, dropped frames, wrong-class patches) and proprioceptive noise applied by ``VisAvoidObservation``
-    to the policy's observation only (never to ``info``, the reward or ``obstacle_label``); ``action_latency`` applied
-    in ``step``. Each is drawn from ManiSkill's seeded episode RNG and carried by ``get_state_dict``; all 0 by default.
+    For a real arm, all 0 by default (``ms_visavoid.task.reality_gap``: the details, and the real setup behind
+    ``Gen3ReachAvoidRandomized-v1``'s ranges): camera poses and fields of view drawn per episode and sub-scene;
+    segmentation errors and proprioceptive noise on the policy's observation only (``VisAvoidObservation``; never
+    ``info``, the reward or ``obstacle_label``); action latency in ``step``. Seeded draws, carried by the state.
 
     ## Episode End
 
