@@ -20,11 +20,12 @@ CONSOLE_SCRIPTS = {
     "ms-visavoid-evaluate": "ms_visavoid.eval.evaluate:cli",
     "ms-visavoid-compare": "ms_visavoid.eval.compare:cli",
     "ms-visavoid-plot": "ms_visavoid.eval.plot:cli",
+    "ms-visavoid-sensitivity": "ms_visavoid.eval.sensitivity:cli",
     "ms-visavoid-demos": "ms_visavoid.tools.demos:cli",
     "ms-visavoid-replay": "ms_visavoid.tools.replay_trajectory:cli",
 }
-"""The console scripts an install offers: training, DAgger, export, evaluation, comparison, plots, demonstrations and
-their replay (pyproject's [project.scripts])."""
+"""The console scripts an install offers: training, DAgger, export, evaluation, comparison, plots, the sensitivity
+evaluation, demonstrations and their replay (pyproject's [project.scripts])."""
 INSTALLED_AS = {"ms_visavoid": "ms_visavoid", "baselines": "ms_visavoid/baselines", "eval": "ms_visavoid/eval",
                 "assets": "ms_visavoid/assets"}
 """Each source folder of the checkout and where it lands in site-packages."""

@@ -4,6 +4,7 @@ policy's observation only, carried by the state; and DAgger trains on the Random
 from __future__ import annotations
 
 import math
+import types
 
 import gymnasium as gym
 import numpy as np
@@ -99,6 +100,27 @@ def test_boundaries_dilate_and_erode_by_k_pixels_in_numpy_and_torch():
                           reality_gap.shift_boundaries(image, 2))
     full = np.full((1, 1, 4, 4), OBSTACLE, np.uint8)  # beyond the border counts as the class: nothing erodes
     assert np.array_equal(reality_gap.shift_boundaries(full, -1), full)
+
+
+def test_the_batched_torch_path_draws_what_the_numpy_path_draws():
+    # the GPU path's arithmetic (torch images, several sub-scenes, per-row boundary errors) on CPU tensors
+    config = TaskConfig(segmentation_boundary_px=(-1, 1), segmentation_speckle=0.01, segmentation_drop=0.5,
+                        segmentation_patch=0.5, joint_noise_deg=0.1, tool_noise_mm=1.0)
+
+    def fake_task():
+        rng = types.SimpleNamespace(rngs=[np.random.RandomState(i) for i in range(3)])
+        return types.SimpleNamespace(config=config, num_envs=3, _batched_episode_rng=rng,
+                                     _segmentation_boundary_px=torch.tensor([1, -1, 0]),
+                                     _gap_fresh=torch.ones(3, dtype=torch.bool))
+
+    image = np.zeros((3, 1, 64, 64), np.uint8)
+    image[:, :, 10:20, 10:20], image[:, :, 30:40, 30:34] = OBSTACLE, ARM
+    on_numpy, on_torch = reality_gap.ObservationNoise(fake_task()), reality_gap.ObservationNoise(fake_task())
+    for _ in range(5):
+        (a, sa), (b, sb) = on_numpy(image, torch.zeros(3, 23)), on_torch(torch.from_numpy(image), torch.zeros(3, 23))
+        assert isinstance(a, np.ndarray) and isinstance(b, torch.Tensor)
+        assert np.array_equal(a, b.numpy()) and torch.equal(sa, sb)
+    assert (a[0] == OBSTACLE).sum() > (a[2] == OBSTACLE).sum() > (a[1] == OBSTACLE).sum()
 
 
 def test_the_task_image_shows_the_boundary_error():

@@ -16,7 +16,7 @@ import tyro
 from ms_visavoid.baselines import export_policy as export
 from ms_visavoid.baselines import td3
 from ms_visavoid.baselines.run_dir import TrainState, checkpoint_payload
-from ms_visavoid.eval import bench_env, bench_td3, compare, label_fit, plot, tune_detour
+from ms_visavoid.eval import bench_env, bench_td3, compare, label_fit, plot, sensitivity, tune_detour
 from ms_visavoid.eval import evaluate as cli
 from ms_visavoid.policies import DetourPolicy, load_policy
 from ms_visavoid.policies.checkpoint import CHECKPOINT_FORMAT, atomic_save
@@ -281,13 +281,13 @@ def test_tune_detour_plays_every_setting_on_the_true_and_the_estimated_obstacle(
 
 
 RESEARCH_SCRIPTS = {"eval/tune_detour.py": tune_detour, "eval/label_fit.py": label_fit, "eval/bench_env.py": bench_env,
-                    "eval/bench_td3.py": bench_td3}
+                    "eval/bench_td3.py": bench_td3, "eval/sensitivity.py": sensitivity}
 """Scripts run from a checkout, whose command lines the docs quote (argparse before, tyro now)."""
 
 
 def documented_command_lines() -> list[tuple[str, list[str]]]:
     """(script, arguments) of every command line of ``RESEARCH_SCRIPTS`` in the README, docs/ and their docstrings."""
-    pattern = re.compile(r"python (eval/(?:tune_detour|label_fit|bench_env|bench_td3)\.py)([^`#|&\n\\\[]*)")
+    pattern = re.compile(r"python (eval/(?:tune_detour|label_fit|bench_env|bench_td3|sensitivity)\.py)([^`#|&\n\\\[]*)")
     texts = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md")), *(REPO / s for s in RESEARCH_SCRIPTS)]
     return [(m.group(1), shlex.split(m.group(2))) for path in texts for m in pattern.finditer(path.read_text())]
 
