@@ -282,15 +282,21 @@ def plot(out: dict[str, Any], path: Path) -> None:
 
 
 def merged(paths: list[Path]) -> dict[str, Any]:
-    """The runs of ``paths`` as one: every file's policies, each factor's levels and units (the files' own levels)."""
+    """The runs of ``paths`` as one: every policy's levels of every factor (a later file's level replaces an earlier
+    one's), each factor's levels in increasing order, and the files' commands and commits."""
     runs = [json.loads(Path(p).read_text()) for p in paths]
-    out: dict[str, Any] = {"levels": {}, "units": {}, "policies": {}}
+    out: dict[str, Any] = {"levels": {}, "units": {}, "policies": {}, "runs": []}
     for r in runs:
         for factor, values in r["levels"].items():
-            out["levels"].setdefault(factor, [])
-            out["levels"][factor] += [v for v in values if v not in out["levels"][factor]]
+            out["levels"][factor] = sorted(set(out["levels"].get(factor, [])) | set(values))
             out["units"][factor] = r["units"][factor]
-        out["policies"].update(r["policies"])
+        for policy, entry in r["policies"].items():
+            mine = out["policies"].setdefault(policy, {"seeds": entry["seeds"], "results": {}})
+            if mine["seeds"] != entry["seeds"]:
+                raise ValueError(f"{policy}: played on seeds {mine['seeds']} in one file and {entry['seeds']} in another")
+            for factor, levels in entry["results"].items():
+                mine["results"].setdefault(factor, {}).update(levels)
+        out["runs"].append({k: r.get(k) for k in ("command", "git_commit", "wall_time_s", "complete")})
     return out
 
 

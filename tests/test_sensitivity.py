@@ -29,6 +29,7 @@ def test_a_tiny_run_writes_the_json_and_the_plot(tmp_path):
     both = sensitivity.main(["--replot", str(tmp_path / "s.json"), str(tmp_path / "s.json"),
                              "--plot", str(tmp_path / "both.png"), "--md", str(tmp_path / "both.md")])
     assert both["policies"].keys() == saved["policies"].keys() and (tmp_path / "both.png").stat().st_size > 10_000
+    assert both["runs"][0]["command"] == saved["command"] and len(both["runs"]) == 2
     rows = (tmp_path / "both.md").read_text().splitlines()
     assert rows[0] == "| factor | level | naive (seed 0) | dagger_visual_s{seed} (seed 1) |" and len(rows) == 5
     assert rows[3].startswith("| camera_tilt | 5 degrees | ") and rows[4].startswith("| latency | 2 control steps | ")
