@@ -85,7 +85,7 @@ class Args:
     md: Path | None = None
     """also write the table (success per factor, level and policy) as Markdown here"""
     replot: list[Path] = field(default_factory=list)
-    """play nothing: plot the policies of these JSON files (written by this script) together into --plot"""
+    """play nothing: merge these JSON files (written by this script) into --json, and plot them together into --plot"""
     stop_at: str | None = None
     """machine-clock time HH:MM (today) after which no new evaluation starts: the JSON keeps what was measured, with
     "complete": false"""
@@ -296,7 +296,8 @@ def merged(paths: list[Path]) -> dict[str, Any]:
                 raise ValueError(f"{policy}: played on seeds {mine['seeds']} in one file and {entry['seeds']} in another")
             for factor, levels in entry["results"].items():
                 mine["results"].setdefault(factor, {}).update(levels)
-        out["runs"].append({k: r.get(k) for k in ("command", "git_commit", "wall_time_s", "complete")})
+        out["runs"].append({k: r.get(k) for k in ("command", "git_commit", "env_id", "episodes_per_seed", "levels",
+                                                  "wall_time_s", "complete")})
     return out
 
 
@@ -306,6 +307,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         if args.plot is None:
             raise ValueError("--replot needs --plot (where to write the figure)")
         out = merged(args.replot)
+        args.json_path.parent.mkdir(parents=True, exist_ok=True)
+        args.json_path.write_text(json.dumps(out, indent=1) + "\n")
         plot(out, args.plot)
         if args.md is not None:
             args.md.parent.mkdir(parents=True, exist_ok=True)

@@ -27,7 +27,9 @@ def test_a_tiny_run_writes_the_json_and_the_plot(tmp_path):
     assert 0 <= tilted["success_rate"]["mean"] <= 1 and out["policies"].keys() == saved["policies"].keys()
     assert (tmp_path / "s.png").stat().st_size > 10_000
     both = sensitivity.main(["--replot", str(tmp_path / "s.json"), str(tmp_path / "s.json"),
-                             "--plot", str(tmp_path / "both.png"), "--md", str(tmp_path / "both.md")])
+                             "--json", str(tmp_path / "both.json"), "--plot", str(tmp_path / "both.png"),
+                             "--md", str(tmp_path / "both.md")])
+    assert json.loads((tmp_path / "both.json").read_text())["policies"] == both["policies"]
     assert both["policies"].keys() == saved["policies"].keys() and (tmp_path / "both.png").stat().st_size > 10_000
     assert both["runs"][0]["command"] == saved["command"] and len(both["runs"]) == 2
     rows = (tmp_path / "both.md").read_text().splitlines()
