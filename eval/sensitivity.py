@@ -46,6 +46,7 @@ import tyro
 from ms_visavoid.eval.evaluate import EVAL_SEED_BASE, MAX_SEED, METRICS, SEED_STRIDE
 from ms_visavoid.policies import PolicySpec
 from ms_visavoid.spec import TASK_ID, VARIANTS
+from ms_visavoid.tools.cli import run_command_line
 from ms_visavoid.tools.evaluation import evaluate, git_commit, mean_std
 from ms_visavoid.vector import make_vec_env
 
@@ -319,10 +320,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
 def cli() -> None:
     """``python eval/sensitivity.py`` and the console script ``ms-visavoid-sensitivity``."""
-    try:
-        main()
-    except (ValueError, FileNotFoundError) as e:  # bad input: one line, no traceback
-        raise SystemExit(f"eval/sensitivity.py: error: {e}") from None
+    run_command_line(main, "eval/sensitivity.py")
 
 
 if __name__ == "__main__":
