@@ -61,9 +61,8 @@ from ms_visavoid.baselines.common import (
 from ms_visavoid.baselines.replay import Batch, NStepReturns, ReplayBuffer, replace_rows, replay_memory_bytes
 from ms_visavoid.baselines.run_dir import Means, TrainState, begin_run, log_line, parse_resumable, save_latest, start_state
 from ms_visavoid.policies.networks import Actor, Critic, Obs, count_parameters, net_kwargs, obs_to
+from ms_visavoid.spec import MODELS
 from ms_visavoid.tools.cli import run_command_line
-
-MODELS = ("visual", "scalar")
 
 
 @dataclass

@@ -27,7 +27,6 @@ import torch
 
 from ms_visavoid.robot.constants import ARM_LINKS, TOOL_LINKS
 from ms_visavoid.spec.state import GREY, REQUIRED_OBS_MODE, state_from_poses
-from ms_visavoid.spec.variants import single_observation_space
 from ms_visavoid.task.reality_gap import ObservationNoise
 
 
@@ -62,8 +61,7 @@ class VisAvoidObservation(gym.ObservationWrapper):
         self.noise = None  # the first observation (below) is the spaces' example: undisturbed
         self.cameras = base.camera_names
         self.obstacle_dim = base.obstacle_label_dim
-        self.single_observation_space = single_observation_space(model, base.camera_size, len(self.cameras),
-                                                                 self.obstacle_dim)
+        self.single_observation_space = base.config.observation_space(model)
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, base.num_envs)
         if model == "visual":
             self.grey = self._grey_lookup(base)
