@@ -16,6 +16,19 @@ environments and the in-training evaluation (shared with dagger.py) ``ms_visavoi
 - Warm-up: ``learning_starts`` transitions with uniform random actions; then the actor plus N(0,
   exploration_noise), clipped to [-1, 1]. ``replay_ratio`` updates per collected transition, fractions carried.
 
+Levers beyond the dissertation, off by default (the defaults are its Table 2; eval/bench_td3.py times each learner):
+
+- ``--critic-input privileged``: the twin critics are MLPs on the obstacle label and the 23 state values (the scalar
+  model's observation) instead of the actor's image: an asymmetric actor-critic (Pinto et al., 2018). Privileged
+  information only in training, as the auxiliary label already is; the visual actor, its auxiliary step and what it
+  sees are unchanged, and the critics' CNNs and auxiliary steps are gone.
+- ``--critic-layer-norm``: a LayerNorm after each hidden layer of the critics (RLPD's critic), for higher replay ratios.
+- RL fine-tuning of a trained policy (e.g. a DAgger student): ``--init-actor`` starts the actor and its target from
+  it (its warm-up transitions are then its own, with exploration noise, and it is evaluated at step 0);
+  ``--actor-delay N`` holds the actor for the first N critic updates, so the critics first learn its values; and
+  ``--anchor-weight w`` makes the actor's loss -Q / mean|Q| + w * MSE(pi(s), pi_init(s)) (TD3+BC's form, Fujimoto
+  and Gu 2021, anchored to the frozen initial policy instead of dataset actions).
+
 Deliberate differences from the original code (fpadula/visualcollisionarm):
 
 - time limits bootstrap (``--bootstrap-on-truncation``, on by default); the original marks them terminal;
@@ -60,6 +73,7 @@ from ms_visavoid.baselines.common import (
 )
 from ms_visavoid.baselines.replay import Batch, NStepReturns, ReplayBuffer, replace_rows, replay_memory_bytes
 from ms_visavoid.baselines.run_dir import Means, TrainState, begin_run, log_line, parse_resumable, save_latest, start_state
+from ms_visavoid.policies.checkpoint import load_actor
 from ms_visavoid.policies.networks import Actor, Critic, Obs, count_parameters, net_kwargs, obs_to
 from ms_visavoid.spec import MODELS
 from ms_visavoid.tools.cli import run_command_line
@@ -132,6 +146,24 @@ class Args:
     torch_threads: int = 0
     """torch CPU threads in this process (0: PyTorch's default)"""
 
+    # Levers beyond the dissertation (all off by default: the defaults are its Table 2)
+    critic_input: Literal["observation", "privileged"] = "observation"
+    """what the twin critics see: observation (the dissertation's: the actor's own input, a visual critic with its own
+    CNN and auxiliary step) or privileged (visual model: the obstacle label and the 23 state values, an MLP; an
+    asymmetric actor-critic, Pinto et al. 2018: privileged only in training, the actor and what it sees unchanged)"""
+    critic_layer_norm: bool = False
+    """a LayerNorm after each hidden layer of the critics (RLPD's critic; for higher replay ratios)"""
+    init_actor: Path | None = None
+    """RL fine-tuning: start the actor and its target from this trained policy (a shipped .pt or a run's checkpoint,
+    same model and spaces); the warm-up transitions are then the actor's with exploration noise, not uniform ones, and
+    the first evaluation is at step 0"""
+    anchor_weight: float = 0.0
+    """with --init-actor: the actor's loss is -Q / mean|Q| + anchor_weight * MSE(pi(s), pi_init(s)), pi_init the
+    frozen initial actor (TD3+BC's form, Fujimoto and Gu 2021, anchored to the initial policy); 0: TD3's -Q"""
+    actor_delay: int = 0
+    """critic updates before the first actor update (the actor and its target frozen until then): with --init-actor,
+    the critics first learn the initial actor's values instead of steering it with untrained ones"""
+
 
 def resolve_args(args: Args) -> Args:
     """Fill in the default run directory and reject values the loop cannot run with."""
@@ -146,6 +178,16 @@ def resolve_args(args: Args) -> Args:
         raise ValueError(f"--n-step must be <= 255 (the replay buffer stores it as uint8), got {args.n_step}")
     if args.replay_ratio <= 0 or args.num_envs > args.buffer_size or args.model not in MODELS:
         raise ValueError(f"need replay_ratio > 0, num_envs <= buffer_size and model in {list(MODELS)}: {args}")
+    if args.critic_input == "privileged" and args.model != "visual":
+        raise ValueError("--critic-input privileged gives a visual actor's critics the obstacle label and the state; "
+                         "the scalar model's critics see them already: leave it out with --model scalar")
+    if args.anchor_weight < 0 or args.actor_delay < 0:
+        raise ValueError(f"--anchor-weight and --actor-delay must be >= 0, got {args.anchor_weight}, {args.actor_delay}")
+    if args.anchor_weight > 0 and args.init_actor is None:
+        raise ValueError("--anchor-weight anchors the actor to its initial policy: give that policy with --init-actor")
+    if args.init_actor is not None and not Path(args.init_actor).is_file():
+        raise FileNotFoundError(f"--init-actor {args.init_actor}: no such file; pass a shipped policy "
+                                "(baselines/policies/*.pt) or a run's best.pt / latest.pt")
     return args
 
 
@@ -163,6 +205,15 @@ def soft_update(target: nn.Module, online: nn.Module, tau: float) -> None:
             t.mul_(1.0 - tau).add_(p, alpha=tau)
 
 
+def critic_kwargs(actor_kwargs: dict[str, Any], critic_input: str, layer_norm: bool) -> dict[str, Any]:
+    """The critics' sizes: the actor's (``critic_input`` observation), or an MLP on the obstacle label and the state
+    values (privileged: the scalar model's observation, label first)."""
+    kwargs = dict(actor_kwargs, layer_norm=layer_norm)
+    if critic_input == "privileged":
+        kwargs.update(state_dim=actor_kwargs["obstacle_dim"] + actor_kwargs["state_dim"], image_shape=None)
+    return kwargs
+
+
 class TD3:
     """Actor, twin critics, their targets and optimisers; ``update(batch)`` is one TD3 + auxiliary step."""
 
@@ -170,23 +221,28 @@ class TD3:
                  policy_noise: float = 0.2, noise_clip: float = 0.5, policy_frequency: int = 2,
                  exploration_noise: float = 0.2, actor_lr: float = 1e-4, critic_lr: float = 1e-4,
                  aux_lr: float | None = None, hidden_dim: int = 256, feature_dim: int = 128,
-                 device: torch.device | str = "cpu"):
+                 critic_input: str = "observation", critic_layer_norm: bool = False, anchor_weight: float = 0.0,
+                 actor_delay: int = 0, device: torch.device | str = "cpu"):
         self.device = torch.device(device)
         self.gamma, self.tau, self.policy_noise, self.noise_clip = gamma, tau, policy_noise, noise_clip
         self.policy_frequency, self.exploration_noise = policy_frequency, exploration_noise
+        self.critic_input, self.anchor_weight, self.actor_delay = critic_input, anchor_weight, actor_delay
         self.net_kwargs = net_kwargs(observation_space, action_space, hidden_dim, feature_dim)
+        self.critic_kwargs = critic_kwargs(self.net_kwargs, critic_input, critic_layer_norm)
         self.actor = Actor(**self.net_kwargs).to(self.device)
         self.model = self.actor.model
-        self.qf1 = Critic(**self.net_kwargs).to(self.device)
-        self.qf2 = Critic(**self.net_kwargs).to(self.device)
+        self.qf1 = Critic(**self.critic_kwargs).to(self.device)
+        self.qf2 = Critic(**self.critic_kwargs).to(self.device)
         self.actor_target, self.qf1_target, self.qf2_target = (copy.deepcopy(n) for n in (self.actor, self.qf1, self.qf2))
         for net in (self.actor_target, self.qf1_target, self.qf2_target):
             net.requires_grad_(False)
+        self.anchor: Actor | None = None
+        """the frozen initial actor of a fine-tuning run with an anchor (``start_from``)"""
         self.actor_optimizer = torch.optim.Adam(self.actor.rl_parameters(), lr=actor_lr)
         self.critic_optimizer = torch.optim.Adam(self.qf1.rl_parameters() + self.qf2.rl_parameters(), lr=critic_lr)
         aux_lr = critic_lr if aux_lr is None else aux_lr
         self.aux_optimizers = {name: torch.optim.Adam(getattr(self, name).aux_parameters(), lr=aux_lr)
-                               for name in ("actor", "qf1", "qf2") if self.model == "visual"}
+                               for name in ("actor", "qf1", "qf2") if getattr(self, name).encoder is not None}
         self.num_updates = 0
 
     @classmethod
@@ -195,7 +251,26 @@ class TD3:
         return cls(observation_space, action_space, gamma=args.gamma, tau=args.tau, policy_noise=args.policy_noise,
                    noise_clip=args.noise_clip, policy_frequency=args.policy_frequency,
                    exploration_noise=args.exploration_noise, actor_lr=args.actor_lr, critic_lr=args.critic_lr,
-                   aux_lr=args.aux_lr, device=device)
+                   aux_lr=args.aux_lr, critic_input=args.critic_input, critic_layer_norm=args.critic_layer_norm,
+                   anchor_weight=args.anchor_weight, actor_delay=args.actor_delay, device=device)
+
+    def start_from(self, actor: Actor) -> None:
+        """RL fine-tuning: the actor and its target become a copy of ``actor`` (same sizes), and the anchor too where
+        ``anchor_weight`` > 0."""
+        self.actor.load_state_dict(actor.state_dict())
+        self.actor_target.load_state_dict(actor.state_dict())
+        if self.anchor_weight > 0:
+            self.anchor = copy.deepcopy(self.actor).requires_grad_(False)
+
+    def critic_obs(self, obs: Obs, label: torch.Tensor) -> Obs:
+        """What the critics see of a state: the observation, or (privileged) the obstacle label and the state values."""
+        if self.critic_input == "privileged":
+            return torch.cat([label, obs["state"]], dim=1)
+        return obs
+
+    def actor_learns(self) -> bool:
+        """Whether this update moves the actor: every ``policy_frequency``-th, after the first ``actor_delay``."""
+        return self.num_updates > self.actor_delay and self.num_updates % self.policy_frequency == 0
 
     def networks(self) -> dict[str, nn.Module]:
         names = ("actor", "qf1", "qf2", "actor_target", "qf1_target", "qf2_target")
@@ -210,9 +285,12 @@ class TD3:
         return action
 
     def aux_step(self, batch: Batch) -> dict[str, float]:
-        """One MSE step per network between Fc2's output and the obstacle position (encoder and Fc2 only)."""
+        """One MSE step per visual network between Fc2's output and the obstacle position (encoder and Fc2 only); the
+        actor's waits for the end of ``actor_delay``, so that a delayed actor does not move at all."""
         losses = {}
         for name, optimizer in self.aux_optimizers.items():
+            if name == "actor" and self.num_updates <= self.actor_delay and self.actor_delay > 0:
+                continue
             loss = F.mse_loss(getattr(self, name).predict_obstacle(batch.obs), batch.obstacle_pos)
             optimizer.zero_grad()
             loss.backward()
@@ -226,7 +304,8 @@ class TD3:
     def critic_target(self, batch: Batch) -> torch.Tensor:
         """r + gamma^m (1 - done) min(Q1', Q2')(s', smoothed pi'(s')); m = batch.n_steps (1 unless n-step returns)."""
         next_action = smoothed_target_action(self.actor_target(batch.next_obs), self.policy_noise, self.noise_clip)
-        q_next = torch.min(self.qf1_target(batch.next_obs, next_action), self.qf2_target(batch.next_obs, next_action))
+        next_obs = self.critic_obs(batch.next_obs, batch.next_obstacle_pos)
+        q_next = torch.min(self.qf1_target(next_obs, next_action), self.qf2_target(next_obs, next_action))
         discount = self.gamma if batch.n_steps is None else self.gamma ** batch.n_steps.to(q_next.dtype)
         return batch.reward + discount * (1.0 - batch.done) * q_next
 
@@ -234,7 +313,8 @@ class TD3:
         self.num_updates += 1
         losses = self.aux_step(batch)
         target = self.critic_target(batch)
-        q1, q2 = self.qf1(batch.obs, batch.action), self.qf2(batch.obs, batch.action)
+        critic_obs = self.critic_obs(batch.obs, batch.obstacle_pos)
+        q1, q2 = self.qf1(critic_obs, batch.action), self.qf2(critic_obs, batch.action)
         critic_loss = F.mse_loss(q1, target) + F.mse_loss(q2, target)
         self.critic_optimizer.zero_grad()
         critic_loss.backward()
@@ -242,23 +322,42 @@ class TD3:
         losses.update(critic_loss=critic_loss.item(), q1_mean=q1.mean().item(), q2_mean=q2.mean().item())
 
         if self.num_updates % self.policy_frequency == 0:
-            self.qf1.requires_grad_(False)  # the actor's loss needs no critic gradients (a visual critic's are costly)
-            actor_loss = -self.qf1(batch.obs, self.actor(batch.obs)).mean()
-            self.actor_optimizer.zero_grad()
-            actor_loss.backward()
-            self.actor_optimizer.step()
-            self.qf1.requires_grad_(True)
+            if self.actor_learns():
+                losses.update(self.actor_step(batch, critic_obs))
             for online, target_net in ((self.actor, self.actor_target), (self.qf1, self.qf1_target),
                                        (self.qf2, self.qf2_target)):
                 soft_update(target_net, online, self.tau)
-            losses["actor_loss"] = actor_loss.item()
+        return losses
+
+    def actor_step(self, batch: Batch, critic_obs: Obs) -> dict[str, float]:
+        """One Adam step of the actor on -Q1(s, pi(s)), or with an anchor on -Q1 / mean|Q1| + anchor_weight * MSE(pi(s),
+        pi_init(s))."""
+        self.qf1.requires_grad_(False)  # the actor's loss needs no critic gradients (a visual critic's are costly)
+        action = self.actor(batch.obs)
+        q = self.qf1(critic_obs, action)
+        losses = {}
+        if self.anchor is None:
+            actor_loss = -q.mean()
+        else:
+            with torch.no_grad():
+                initial_action = self.anchor(batch.obs)
+            anchor_loss = F.mse_loss(action, initial_action)
+            actor_loss = -q.mean() / q.abs().mean().detach().clamp_min(1e-6) + self.anchor_weight * anchor_loss
+            losses["anchor_loss"] = anchor_loss.item()
+        self.actor_optimizer.zero_grad()
+        actor_loss.backward()
+        self.actor_optimizer.step()
+        self.qf1.requires_grad_(True)
+        losses["actor_loss"] = actor_loss.item()
         return losses
 
     def state_dict(self) -> dict[str, Any]:
         return {**{name: net.state_dict() for name, net in self.networks().items()},
                 "actor_optimizer": self.actor_optimizer.state_dict(), "critic_optimizer": self.critic_optimizer.state_dict(),
                 "aux_optimizers": {k: o.state_dict() for k, o in self.aux_optimizers.items()},
-                "num_updates": self.num_updates, "net_kwargs": dict(self.net_kwargs)}
+                "num_updates": self.num_updates, "net_kwargs": dict(self.net_kwargs),
+                "critic_kwargs": dict(self.critic_kwargs),
+                **({"anchor": self.anchor.state_dict()} if self.anchor is not None else {})}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         for name, net in self.networks().items():
@@ -268,6 +367,9 @@ class TD3:
         for k, optimizer in self.aux_optimizers.items():
             optimizer.load_state_dict(state["aux_optimizers"][k])
         self.num_updates = int(state["num_updates"])
+        if "anchor" in state:
+            self.anchor = copy.deepcopy(self.actor).requires_grad_(False)
+            self.anchor.load_state_dict(state["anchor"])
 
 
 # ------------------------------------------------------------------------------------------------ training loop
@@ -275,7 +377,7 @@ def collect_step(envs, obs: Obs, label: torch.Tensor, agent: TD3, buffer: Replay
                  args: Args, global_step: int, stats: Means) -> tuple[Obs, torch.Tensor]:
     """One step of every environment, stored in the buffer (through ``nstep``); returns the next observation and its
     label."""
-    if global_step < args.learning_starts:
+    if global_step < args.learning_starts and args.init_actor is None:
         action = torch.rand((envs.num_envs, *envs.single_action_space.shape)) * 2.0 - 1.0
     else:
         action = agent.act(obs).cpu()
@@ -314,6 +416,8 @@ def train_loop(args: Args, agent: TD3, buffer: ReplayBuffer, rng: np.random.Gene
     pbar = tqdm(total=args.total_timesteps, initial=state.global_step, unit="step", dynamic_ncols=True)
     obs, info = envs.reset(seed=train_seed)
     label = info["obstacle_pos"]
+    if args.init_actor is not None and state.global_step == 0:
+        evaluate()  # the initial policy's own score, the curve's first point
     while state.global_step < args.total_timesteps:
         obs, label = collect_step(envs, obs, label, agent, buffer, nstep, args, state.global_step, stats)
         state.global_step += n
@@ -343,6 +447,17 @@ def train_loop(args: Args, agent: TD3, buffer: ReplayBuffer, rng: np.random.Gene
     pbar.close()
 
 
+def initial_actor(path: Path, agent: TD3) -> Actor:
+    """The actor of a trained policy, checked to have the sizes of ``agent``'s."""
+    actor = load_actor(path)
+    shapes = {k: tuple(v.shape) for k, v in actor.state_dict().items()}
+    if shapes != {k: tuple(v.shape) for k, v in agent.actor.state_dict().items()}:
+        raise ValueError(f"--init-actor {path}: its actor ({actor.model}, {count_parameters(actor):,} parameters) does "
+                         f"not fit this run's spaces ({agent.model}, {count_parameters(agent.actor):,}); pass a policy "
+                         f"trained on the same task with --model {agent.model}")
+    return actor
+
+
 def main(args: Args | None = None, env_fn: EnvFn = make_envs) -> dict[str, Any]:
     """Train (or resume) one run; returns a summary. ``env_fn(args, num_envs, seed)`` makes a vector env."""
     args = resolve_args(parse_args() if args is None else args)
@@ -352,9 +467,11 @@ def main(args: Args | None = None, env_fn: EnvFn = make_envs) -> dict[str, Any]:
     with training_envs(args, env_fn, train_seed) as (envs, eval_envs):
         obs_space, act_space = envs.single_observation_space, envs.single_action_space
         agent = TD3.from_args(args, obs_space, act_space, device)
+        if args.init_actor is not None:
+            agent.start_from(initial_actor(args.init_actor, agent))
         buffer = ReplayBuffer(args.buffer_size, obs_space, act_space)
         replay_gb = replay_memory_bytes(args.buffer_size, obs_space, act_space) / 1e9
-        print(f"td3 {args.model}: actor {count_parameters(agent.actor):,} params, critics 2 x "
+        print(f"td3 {args.model}: actor {count_parameters(agent.actor):,} params, critics ({args.critic_input}) 2 x "
               f"{count_parameters(agent.qf1):,}, replay buffer {args.buffer_size:,} transitions = {replay_gb:.2f} GB; "
               f"device {device}; run dir {args.run_dir}")
         state = start_state(args, agent, buffer, rng, resuming, device)

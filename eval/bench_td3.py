@@ -7,7 +7,8 @@ processes, as `baselines/td3.py` defaults), per model; (2) gradient updates/s of
 (auxiliary steps + critic update, actor and targets every 2nd) at batch 128 from a filled buffer, per
 model; (3) from those, the share of a training second spent in the learner at replay ratio 0.04; (4) updates/s
 at each of ``--batch-sizes`` (what a larger batch costs per update: the input to "what it buys per hour"); (5) beside
-them, the supervised step of ``baselines/dagger.py`` (the same actor; action MSE + auxiliary MSE) at its batch of 256.
+them, the supervised step of ``baselines/dagger.py`` (the same actor; action MSE + auxiliary MSE) at its batch of 256;
+(6) the update rate at batch 128 of every learner variant of ``LEARNERS`` (td3.py's levers beside the dissertation's).
 Collection and updates run one after the other in the training loop, so
 time per 25 transitions = 25 / collection rate + 1 / update rate.
 """
@@ -34,6 +35,20 @@ from ms_visavoid.vector import make_vec_env
 
 ROOT = Path(__file__).resolve().parents[1]
 ACTION_SPACE = gym.spaces.Box(-1.0, 1.0, (6,), np.float32)
+LEARNERS = {
+    "visual": {
+        "dissertation (critics on the observation, each with its CNN)": {},
+        "privileged critics (--critic-input privileged)": dict(critic_input="privileged"),
+        "privileged critics + LayerNorm": dict(critic_input="privileged", critic_layer_norm=True),
+        "fine-tuning (privileged critics, anchor to the initial actor)": dict(critic_input="privileged",
+                                                                              anchor_weight=1.0),
+    },
+    "scalar": {
+        "dissertation": {},
+        "LayerNorm critics (--critic-layer-norm)": dict(critic_layer_norm=True),
+    },
+}
+"""model -> learner variant -> ``td3.TD3`` keyword arguments (``baselines/td3.py``'s flags of the same names)."""
 
 
 @dataclass
@@ -69,7 +84,7 @@ def collection_rate(model: str, num_envs: int, num_workers: int, steps: int) -> 
     return rate
 
 
-def update_rate(model: str, batch_size: int, updates: int) -> float:
+def update_rate(model: str, batch_size: int, updates: int, **learner) -> float:
     rng = np.random.default_rng(0)
     buffer = ReplayBuffer(4096, single_observation_space(model), ACTION_SPACE)
     n = 4096
@@ -79,7 +94,9 @@ def update_rate(model: str, batch_size: int, updates: int) -> float:
     else:
         obs, next_obs = torch.randn(n, 26), torch.randn(n, 26)
     buffer.add(obs, torch.rand(n, 6) * 2 - 1, torch.randn(n), next_obs, torch.zeros(n), torch.randn(n, 3), torch.randn(n, 3))
-    agent = td3.TD3(single_observation_space(model), ACTION_SPACE)
+    agent = td3.TD3(single_observation_space(model), ACTION_SPACE, **learner)
+    if learner.get("anchor_weight"):
+        agent.start_from(agent.actor)
     for _ in range(5):
         agent.update(buffer.sample(batch_size, rng))
     start = time.perf_counter()
@@ -123,6 +140,8 @@ def main(args: Args) -> None:
         for batch in args.batch_sizes:
             row["updates_per_s_by_batch"][batch] = round(update_rate(model, batch, max(args.updates * 128 // batch, 10)), 1)
         row["dagger_updates_per_s_batch256"] = round(dagger_update_rate(model, 256, max(args.updates // 2, 10)), 1)
+        row["updates_per_s_batch128_by_learner"] = {
+            name: round(update_rate(model, 128, args.updates, **learner), 1) for name, learner in LEARNERS[model].items()}
         out["models"][model] = row
         print(model, row, flush=True)
     args.json_path.parent.mkdir(parents=True, exist_ok=True)

@@ -259,3 +259,83 @@ def test_cli_flags():
     assert (defaults.bootstrap_on_truncation, defaults.aux_lr, defaults.num_workers) == (True, None, 2)
     with pytest.raises(ValueError, match="--batch-size"):
         td3.resolve_args(td3.Args(batch_size=0))
+
+
+# ---------------------------------------------------------------------------------------------- levers beyond the dissertation
+def test_privileged_critics_see_the_label_and_the_state_not_the_image():
+    agent = tiny_agent("visual", critic_input="privileged")
+    assert agent.qf1.encoder is None and agent.qf1.fc3.in_features == 3 + 23 + 6
+    assert set(agent.aux_optimizers) == {"actor"}  # only the actor has an encoder to train
+    batch = make_batch("visual")
+    q = agent.qf1(agent.critic_obs(batch.obs, batch.obstacle_pos), batch.action)
+    blank = {"image": torch.zeros_like(batch.obs["image"]), "state": batch.obs["state"]}
+    torch.testing.assert_close(agent.qf1(agent.critic_obs(blank, batch.obstacle_pos), batch.action), q)
+    moved = agent.qf1(agent.critic_obs(batch.obs, batch.obstacle_pos + 1.0), batch.action)
+    assert not torch.allclose(moved, q)
+    target = agent.critic_target(batch)  # the target's critics read the next label
+    assert not torch.allclose(agent.critic_target(batch._replace(next_obstacle_pos=batch.next_obstacle_pos + 1.0)),
+                              target)
+    actor0 = params(agent.actor)
+    assert {"critic_loss", "aux_loss_actor"} <= agent.update(batch).keys()
+    assert "actor_loss" in agent.update(batch) and not same(params(agent.actor), actor0)
+    with pytest.raises(ValueError, match="privileged"):
+        td3.resolve_args(td3.Args(model="scalar", critic_input="privileged"))
+
+
+def test_layer_norm_critic_is_invariant_to_the_scale_of_its_hidden_layers():
+    agent = tiny_agent("scalar", critic_layer_norm=True)
+    batch = make_batch("scalar")
+    q = agent.qf1(batch.obs, batch.action)
+    with torch.no_grad():
+        agent.qf1.fc3.weight.mul_(10.0)
+        agent.qf1.fc3.bias.mul_(10.0)
+    torch.testing.assert_close(agent.qf1(batch.obs, batch.action), q, rtol=1e-4, atol=1e-4)
+    plain = tiny_agent("scalar")
+    assert sum(p.numel() for p in agent.qf1.parameters()) == sum(p.numel() for p in plain.qf1.parameters()) + 4 * 16
+
+
+def test_fine_tuning_starts_from_the_policy_holds_the_actor_during_the_delay_and_anchors_it():
+    student = tiny_agent("visual").actor
+    with torch.no_grad():
+        for p in student.parameters():  # a policy of its own, not the fresh agent's initialisation
+            p.add_(0.05 * torch.randn_like(p))
+    agent = tiny_agent("visual", critic_input="privileged", anchor_weight=1.0, actor_delay=4, actor_lr=1e-2)
+    agent.start_from(student)
+    assert same(params(agent.actor), params(student)) and same(params(agent.actor_target), params(student))
+    batch = make_batch("visual")
+    for _ in range(4):
+        losses = agent.update(batch)
+        assert "actor_loss" not in losses and "aux_loss_actor" not in losses
+    assert same(params(agent.actor), params(student)) and same(params(agent.anchor), params(student))
+    losses = agent.update(batch)  # update 5: the actor's auxiliary step resumes; its RL step waits for update 6
+    assert "aux_loss_actor" in losses and "actor_loss" not in losses
+    losses = agent.update(batch)
+    assert {"actor_loss", "anchor_loss"} <= losses.keys() and not same(params(agent.actor), params(student))
+    for _ in range(6):  # to update 12, an actor step
+        losses = agent.update(batch)
+    assert losses["anchor_loss"] > 0
+    assert same(params(agent.anchor), params(student))  # the anchor stays the initial policy
+
+    restored = tiny_agent("visual", critic_input="privileged", anchor_weight=1.0, actor_delay=4)
+    restored.load_state_dict(agent.state_dict())
+    assert same(params(restored.anchor), params(student)) and same(params(restored.actor), params(agent.actor))
+
+
+def test_fine_tuning_run_evaluates_the_initial_policy_first_and_warms_up_with_it(tmp_path):
+    td3.main(loop_args(tmp_path / "scratch", model="scalar", total_timesteps=80, eval_freq=80), env_fn=env_fn())
+    args = loop_args(tmp_path / "tuned", model="scalar", total_timesteps=80, eval_freq=80, exploration_noise=0.0,
+                     init_actor=tmp_path / "scratch" / "latest.pt", anchor_weight=0.5)
+    td3.main(td3.resolve_args(args), env_fn=env_fn())
+    log = read_log(tmp_path / "tuned" / "log.jsonl")
+    assert [r["step"] for r in log if r["kind"] == "eval"] == [0, 80]
+    initial = load_policy(tmp_path / "scratch" / "latest.pt").actor
+    with np.load(tmp_path / "tuned" / "replay.npz") as f:  # warm-up (40 steps) by the initial actor, noise 0
+        warm = slice(0, 40)
+        expected = initial(torch.as_tensor(f["obs_state"][warm])).detach().numpy()
+        np.testing.assert_allclose(f["action"][warm], expected, atol=1e-5)
+    with pytest.raises(ValueError, match="init-actor"):
+        td3.main(loop_args(tmp_path / "bad", init_actor=tmp_path / "scratch" / "latest.pt"), env_fn=env_fn())
+    with pytest.raises(ValueError, match="--init-actor"):
+        td3.resolve_args(td3.Args(anchor_weight=1.0))
+    with pytest.raises(FileNotFoundError, match="no such file"):
+        td3.resolve_args(td3.Args(init_actor=tmp_path / "missing.pt"))

@@ -157,18 +157,22 @@ class Actor(_ObsNet):
 
 
 class Critic(_ObsNet):
-    """[Fc1(image), state, action] -> Fc3 -> Fc4 -> Fc5 (1, linear): Q(s, a) of shape (N,)."""
+    """[Fc1(image), state, action] -> Fc3 -> Fc4 -> Fc5 (1, linear): Q(s, a) of shape (N,). With ``layer_norm``, a
+    LayerNorm after Fc3 and Fc4 (before the activation; the critic of RLPD, Ball et al. 2023), which keeps Q bounded at
+    high replay ratios; the dissertation's critic has none."""
 
     def __init__(self, state_dim: int, action_dim: int, image_shape: list[int] | None = None, hidden_dim: int = 256,
-                 feature_dim: int = 128, obstacle_dim: int = OBSTACLE_DIM):
+                 feature_dim: int = 128, obstacle_dim: int = OBSTACLE_DIM, layer_norm: bool = False):
         super().__init__(state_dim, image_shape, feature_dim, obstacle_dim)
         self.fc3 = nn.Linear(self.obs_dim + action_dim, hidden_dim)
         self.fc4 = nn.Linear(hidden_dim, hidden_dim)
         self.fc5 = nn.Linear(hidden_dim, 1)
+        self.norm3, self.norm4 = ((nn.LayerNorm(hidden_dim), nn.LayerNorm(hidden_dim)) if layer_norm
+                                  else (nn.Identity(), nn.Identity()))
 
     def forward(self, obs: Obs, action: torch.Tensor) -> torch.Tensor:
-        x = F.leaky_relu(self.fc3(torch.cat([self.embed(obs), action], dim=1)))
-        x = F.leaky_relu(self.fc4(x))
+        x = F.leaky_relu(self.norm3(self.fc3(torch.cat([self.embed(obs), action], dim=1))))
+        x = F.leaky_relu(self.norm4(self.fc4(x)))
         return self.fc5(x).squeeze(-1)
 
 
