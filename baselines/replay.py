@@ -199,6 +199,16 @@ class NStepReturns:
         return obs0, action0, ret, last_obs, last_done, label0, last_label, steps
 
 
+def concat_batches(*batches: Batch) -> Batch:
+    """One batch of the rows of ``batches``, in order (a batch drawn from two buffers: RLPD's symmetric sampling)."""
+    def cat(values: list) -> Any:
+        if isinstance(values[0], dict):
+            return {k: torch.cat([v[k] for v in values]) for k in values[0]}
+        return torch.cat(values)
+
+    return Batch(*(cat(list(values)) for values in zip(*batches, strict=True)))
+
+
 def replace_rows(obs: Obs, final_obs: Obs, rows: torch.Tensor) -> Obs:
     """``obs`` with the rows ``rows`` (bool) replaced by those of ``final_obs``."""
     if isinstance(obs, dict):

@@ -28,6 +28,9 @@ Levers beyond the dissertation, off by default (the defaults are its Table 2; ev
   ``--actor-delay N`` holds the actor for the first N critic updates, so the critics first learn its values; and
   ``--anchor-weight w`` makes the actor's loss -Q / mean|Q| + w * MSE(pi(s), pi_init(s)) (TD3+BC's form, Fujimoto
   and Gu 2021, anchored to the frozen initial policy instead of dataset actions).
+- Demonstrations: ``--demos FILE.h5`` (``python -m ms_visavoid.tools.demos``'s ManiSkill-format file) is replayed
+  into a buffer of its own at the start (``ms_visavoid.baselines.demonstrations``), and every batch draws
+  ``--demo-ratio`` (0.5) of its rows from it: RLPD's symmetric sampling (Ball et al., 2023).
 
 Deliberate differences from the original code (fpadula/visualcollisionarm):
 
@@ -71,7 +74,15 @@ from ms_visavoid.baselines.common import (
     run_summary,
     training_envs,
 )
-from ms_visavoid.baselines.replay import Batch, NStepReturns, ReplayBuffer, replace_rows, replay_memory_bytes
+from ms_visavoid.baselines.demonstrations import load_demonstrations
+from ms_visavoid.baselines.replay import (
+    Batch,
+    NStepReturns,
+    ReplayBuffer,
+    concat_batches,
+    replace_rows,
+    replay_memory_bytes,
+)
 from ms_visavoid.baselines.run_dir import Means, TrainState, begin_run, log_line, parse_resumable, save_latest, start_state
 from ms_visavoid.policies.checkpoint import load_actor
 from ms_visavoid.policies.networks import Actor, Critic, Obs, count_parameters, net_kwargs, obs_to
@@ -163,6 +174,12 @@ class Args:
     actor_delay: int = 0
     """critic updates before the first actor update (the actor and its target frozen until then): with --init-actor,
     the critics first learn the initial actor's values instead of steering it with untrained ones"""
+    demos: Path | None = None
+    """demonstrations (a ManiSkill-format .h5 of python -m ms_visavoid.tools.demos, its .json beside it), replayed into
+    their own buffer at the start (ms_visavoid.baselines.demonstrations); each batch then draws --demo-ratio of its
+    rows from them (RLPD's symmetric sampling, Ball et al. 2023)"""
+    demo_ratio: float = 0.5
+    """with --demos: the share of every batch drawn from the demonstrations (the rest from the replay buffer)"""
 
 
 def resolve_args(args: Args) -> Args:
@@ -185,6 +202,8 @@ def resolve_args(args: Args) -> Args:
         raise ValueError(f"--anchor-weight and --actor-delay must be >= 0, got {args.anchor_weight}, {args.actor_delay}")
     if args.anchor_weight > 0 and args.init_actor is None:
         raise ValueError("--anchor-weight anchors the actor to its initial policy: give that policy with --init-actor")
+    if not 0.0 < args.demo_ratio < 1.0:
+        raise ValueError(f"--demo-ratio must be in (0, 1), got {args.demo_ratio}")
     if args.init_actor is not None and not Path(args.init_actor).is_file():
         raise FileNotFoundError(f"--init-actor {args.init_actor}: no such file; pass a shipped policy "
                                 "(baselines/policies/*.pt) or a run's best.pt / latest.pt")
@@ -395,13 +414,22 @@ def collect_step(envs, obs: Obs, label: torch.Tensor, agent: TD3, buffer: Replay
     return next_obs, info["obstacle_pos"]
 
 
+def sample_batch(buffer: ReplayBuffer, demos: ReplayBuffer | None, args: Args, rng: np.random.Generator,
+                 device: torch.device) -> Batch:
+    """``batch_size`` transitions from the replay buffer, or with demonstrations ``demo_ratio`` of them from those."""
+    if demos is None:
+        return buffer.sample(args.batch_size, rng, device)
+    k = round(args.batch_size * args.demo_ratio)
+    return concat_batches(buffer.sample(args.batch_size - k, rng, device), demos.sample(k, rng, device))
+
+
 def next_after(step: int, freq: int) -> int:
     """The first multiple of ``freq`` after ``step``."""
     return (step // freq + 1) * freq
 
 
 def train_loop(args: Args, agent: TD3, buffer: ReplayBuffer, rng: np.random.Generator, state: TrainState,
-               envs, eval_envs, train_seed: int) -> None:
+               envs, eval_envs, train_seed: int, demos: ReplayBuffer | None = None) -> None:
     run_dir, log_path, n = args.run_dir, args.run_dir / "log.jsonl", envs.num_envs
     next_log, next_eval, next_ckpt = (next_after(state.global_step, freq)
                                       for freq in (args.log_freq, args.eval_freq, args.checkpoint_freq))
@@ -424,7 +452,7 @@ def train_loop(args: Args, agent: TD3, buffer: ReplayBuffer, rng: np.random.Gene
         if state.global_step >= args.learning_starts and buffer.size >= args.batch_size:
             state.update_fraction += args.replay_ratio * n
             while state.update_fraction >= 1.0:
-                stats.add(agent.update(buffer.sample(args.batch_size, rng, agent.device)))
+                stats.add(agent.update(sample_batch(buffer, demos, args, rng, agent.device)))
                 state.update_fraction -= 1.0
         state.wall_time = wall0 + time.time() - start
         sps = (state.global_step - step0) / max(time.time() - start, 1e-9)
@@ -475,7 +503,13 @@ def main(args: Args | None = None, env_fn: EnvFn = make_envs) -> dict[str, Any]:
               f"{count_parameters(agent.qf1):,}, replay buffer {args.buffer_size:,} transitions = {replay_gb:.2f} GB; "
               f"device {device}; run dir {args.run_dir}")
         state = start_state(args, agent, buffer, rng, resuming, device)
-        train_loop(args, agent, buffer, rng, state, envs, eval_envs, train_seed)
+        demos = None
+        if args.demos is not None:
+            one_env = dataclasses.replace(args, num_workers=0)
+            demos = load_demonstrations(args.demos, args.model, lambda seed: env_fn(one_env, 1, seed), args.gamma,
+                                        args.n_step, args.bootstrap_on_truncation)
+            print(f"demonstrations: {demos.size:,} transitions of {args.demos}, {args.demo_ratio:.0%} of every batch")
+        train_loop(args, agent, buffer, rng, state, envs, eval_envs, train_seed, demos)
     return {**run_summary(args, agent, state), "buffer_size": buffer.size}
 
 

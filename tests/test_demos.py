@@ -24,6 +24,7 @@ def datasets(group: h5py.Group, prefix: str = "") -> dict[str, np.ndarray]:
 
 def test_record_then_replay_into_segmentation_keeps_the_outcomes(tmp_path):
     out = record(Args(policy="expert", episodes=2, seed=7, out=tmp_path))
+    check_td3_replays_them(tmp_path / "expert.h5")
     assert out["kept"] == 2 and out["successes"] >= 2  # only successful episodes are kept
     meta = json.loads((tmp_path / "expert.json").read_text())
     assert meta["env_info"]["env_id"] == "Gen3ReachAvoid-v1" and meta["source_type"] == "motionplanning"
@@ -52,3 +53,19 @@ def test_record_then_replay_into_segmentation_keeps_the_outcomes(tmp_path):
                 np.testing.assert_allclose(states[key], value, atol=ATOL, rtol=0, err_msg=f"traj_{i} {key}")
             np.testing.assert_allclose(f[f"traj_{i}"]["rewards"][()], recorded[f"traj_{i}"]["rewards"][()],
                                        atol=ATOL, rtol=0)
+
+
+def check_td3_replays_them(path):
+    """baselines/td3.py --demos: the recorded actions, played again from each episode's seed in the visual training
+    environment, give the recorded rewards (checked inside) and one transition per step, the last one terminal."""
+    from ms_visavoid.baselines.demonstrations import load_demonstrations
+    from ms_visavoid.vector import make_vec_env
+
+    with h5py.File(path) as f:
+        lengths = [len(f[f"traj_{i}"]["actions"]) for i in range(2)]
+        actions = np.concatenate([f[f"traj_{i}"]["actions"][()] for i in range(2)])
+    demos = load_demonstrations(path, "visual", lambda seed: make_vec_env(1, "visual", seed=seed))
+    assert demos.size == sum(lengths)
+    np.testing.assert_array_equal(demos.data["action"], actions)
+    assert demos.data["done"].nonzero()[0].tolist() == [lengths[0] - 1, sum(lengths) - 1]  # successes terminate
+    assert demos.data["obs_image"].dtype == np.uint8 and demos.data["obs_image"].max() > 0

@@ -339,3 +339,67 @@ def test_fine_tuning_run_evaluates_the_initial_policy_first_and_warms_up_with_it
         td3.resolve_args(td3.Args(anchor_weight=1.0))
     with pytest.raises(FileNotFoundError, match="no such file"):
         td3.resolve_args(td3.Args(init_actor=tmp_path / "missing.pt"))
+
+
+def record_fake_demos(path: Path, seeds, model="scalar") -> list[int]:
+    """Episodes of FakeVecEnv(1) under fixed actions, written as ms_visavoid.tools.demos writes them; their lengths."""
+    import h5py
+
+    lengths, episodes = [], []
+    with h5py.File(path, "w") as f:
+        for k, seed in enumerate(seeds):
+            env = FakeVecEnv(1, model, seed)
+            env.reset(seed=seed)
+            actions, rewards, terminated = [], [], []
+            while True:
+                action = torch.full((1, 6), 0.3 * (-1) ** k)
+                _, reward, term, trunc, _ = env.step(action)
+                actions.append(action[0].numpy()), rewards.append(float(reward[0])), terminated.append(bool(term[0]))
+                if term[0] or trunc[0]:
+                    break
+            group = f.create_group(f"traj_{k}")
+            group["actions"], group["rewards"] = np.stack(actions), np.array(rewards, np.float32)
+            group["terminated"] = np.array(terminated)
+            lengths.append(len(actions))
+            episodes.append({"episode_id": k, "episode_seed": seed, "reset_kwargs": {"seed": seed}})
+    meta = {"env_info": {"env_id": "Gen3ReachAvoid-v1"}, "episodes": episodes}
+    path.with_suffix(".json").write_text(json.dumps(meta))
+    return lengths
+
+
+def test_demonstrations_replay_into_a_buffer_and_fill_half_of_every_batch(tmp_path):
+    from ms_visavoid.baselines.demonstrations import load_demonstrations
+
+    lengths = record_fake_demos(tmp_path / "expert.h5", [3, 4, 5])
+    demos = load_demonstrations(tmp_path / "expert.h5", "scalar", lambda seed: FakeVecEnv(1, "scalar", seed), n_step=3)
+    assert demos.size == sum(lengths)  # n-step windows flushed at each episode's end: every step once
+    assert set(demos.data["n_steps"].tolist()) <= {1, 2, 3} and demos.data["done"].sum() <= 3
+    np.testing.assert_allclose(np.abs(demos.data["action"]), 0.3)
+
+    summary = td3.main(loop_args(tmp_path / "run", model="scalar", total_timesteps=80, demos=tmp_path / "expert.h5",
+                                 demo_ratio=0.5), env_fn=env_fn())
+    assert summary["num_updates"] > 0
+    batch = td3.sample_batch(make_buffer_with_rows(), demos, loop_args(tmp_path, batch_size=16, demo_ratio=0.25),
+                             np.random.default_rng(0), torch.device("cpu"))
+    assert len(batch.reward) == 16 and (batch.action[:12] == 7.0).all() and (batch.action[12:].abs() == 0.3).all()
+
+    bad = tmp_path / "other.h5"
+    record_fake_demos(bad, [3])
+    import h5py
+
+    with h5py.File(bad, "a") as f:
+        f["traj_0"]["rewards"][1] += 1.0
+    with pytest.raises(ValueError, match="episode 0 .*step 1 gives reward"):
+        load_demonstrations(bad, "scalar", lambda seed: FakeVecEnv(1, "scalar", seed))
+    with pytest.raises(FileNotFoundError, match="ms_visavoid.tools.demos"):
+        load_demonstrations(tmp_path / "none.h5", "scalar", lambda seed: FakeVecEnv(1, "scalar", seed))
+    with pytest.raises(ValueError, match="demo-ratio"):
+        td3.resolve_args(td3.Args(demo_ratio=1.0))
+
+
+def make_buffer_with_rows():
+    buffer = make_buffer(64, "scalar")
+    batch = make_batch("scalar", n=64)
+    buffer.add(batch.obs, torch.full((64, 6), 7.0), batch.reward, batch.next_obs, batch.done, batch.obstacle_pos,
+               batch.next_obstacle_pos)
+    return buffer
