@@ -180,6 +180,9 @@ class Args:
     rows from them (RLPD's symmetric sampling, Ball et al. 2023)"""
     demo_ratio: float = 0.5
     """with --demos: the share of every batch drawn from the demonstrations (the rest from the replay buffer)"""
+    overlap: bool = False
+    """the learner updates while the workers step the next transitions (VisAvoidVecEnv.step_async / step_wait):
+    each step's actions come from the actor before the previous step's updates, one step staler than without"""
 
 
 def resolve_args(args: Args) -> Args:
@@ -392,15 +395,25 @@ class TD3:
 
 
 # ------------------------------------------------------------------------------------------------ training loop
+def choose_action(envs, obs: Obs, agent: TD3, args: Args, global_step: int) -> torch.Tensor:
+    """Uniform random actions during the warm-up (unless fine-tuning), else the actor's with exploration noise."""
+    if global_step < args.learning_starts and args.init_actor is None:
+        return torch.rand((envs.num_envs, *envs.single_action_space.shape)) * 2.0 - 1.0
+    return agent.act(obs).cpu()
+
+
 def collect_step(envs, obs: Obs, label: torch.Tensor, agent: TD3, buffer: ReplayBuffer, nstep: NStepReturns,
                  args: Args, global_step: int, stats: Means) -> tuple[Obs, torch.Tensor]:
     """One step of every environment, stored in the buffer (through ``nstep``); returns the next observation and its
     label."""
-    if global_step < args.learning_starts and args.init_actor is None:
-        action = torch.rand((envs.num_envs, *envs.single_action_space.shape)) * 2.0 - 1.0
-    else:
-        action = agent.act(obs).cpu()
-    next_obs, reward, terminated, truncated, info = envs.step(action)
+    action = choose_action(envs, obs, agent, args, global_step)
+    return store_step(obs, label, action, envs.step(action), buffer, nstep, args, stats)
+
+
+def store_step(obs: Obs, label: torch.Tensor, action: torch.Tensor, result: tuple, buffer: ReplayBuffer,
+               nstep: NStepReturns, args: Args, stats: Means) -> tuple[Obs, torch.Tensor]:
+    """Store the transitions of one step (``result``: the vector env's step) and the ended episodes' statistics."""
+    next_obs, reward, terminated, truncated, info = result
     ended = terminated | truncated
     final = info["final_info"]
     real_next_obs = replace_rows(next_obs, info["final_observation"], ended)
@@ -446,14 +459,31 @@ def train_loop(args: Args, agent: TD3, buffer: ReplayBuffer, rng: np.random.Gene
     label = info["obstacle_pos"]
     if args.init_actor is not None and state.global_step == 0:
         evaluate()  # the initial policy's own score, the curve's first point
-    while state.global_step < args.total_timesteps:
-        obs, label = collect_step(envs, obs, label, agent, buffer, nstep, args, state.global_step, stats)
-        state.global_step += n
+
+    def learn() -> None:
+        """The updates owed for the transitions collected so far (replay_ratio per transition, fractions carried)."""
         if state.global_step >= args.learning_starts and buffer.size >= args.batch_size:
             state.update_fraction += args.replay_ratio * n
             while state.update_fraction >= 1.0:
                 stats.add(agent.update(sample_batch(buffer, demos, args, rng, agent.device)))
                 state.update_fraction -= 1.0
+
+    learned = True  # the updates of the steps so far are done (with --overlap they run during the next step)
+    while state.global_step < args.total_timesteps:
+        action = choose_action(envs, obs, agent, args, state.global_step)
+        if args.overlap:
+            envs.step_async(action)
+            if not learned:
+                learn()
+            result = envs.step_wait()
+        else:
+            result = envs.step(action)
+        obs, label = store_step(obs, label, action, result, buffer, nstep, args, stats)
+        state.global_step += n
+        boundary = state.global_step >= min(next_eval, next_ckpt, args.total_timesteps)
+        learned = not args.overlap or boundary  # before an evaluation, a checkpoint or the end, nothing is owed
+        if learned:
+            learn()
         state.wall_time = wall0 + time.time() - start
         sps = (state.global_step - step0) / max(time.time() - start, 1e-9)
         if state.global_step >= next_log:

@@ -8,7 +8,9 @@ processes, as `baselines/td3.py` defaults), per model; (2) gradient updates/s of
 model; (3) from those, the share of a training second spent in the learner at replay ratio 0.04; (4) updates/s
 at each of ``--batch-sizes`` (what a larger batch costs per update: the input to "what it buys per hour"); (5) beside
 them, the supervised step of ``baselines/dagger.py`` (the same actor; action MSE + auxiliary MSE) at its batch of 256;
-(6) the update rate at batch 128 of every learner variant of ``LEARNERS`` (td3.py's levers beside the dissertation's).
+(6) the update rate at batch 128 of every learner variant of ``LEARNERS`` (td3.py's levers beside the dissertation's);
+(7) training steps/s of the loop itself (collect, then the updates owed) for the settings of ``LOOPS``, with and without
+``--overlap`` (the learner updating while the workers step): what an hour of training collects.
 Collection and updates run one after the other in the training loop, so
 time per 25 transitions = 25 / collection rate + 1 / update rate.
 """
@@ -49,6 +51,18 @@ LEARNERS = {
     },
 }
 """model -> learner variant -> ``td3.TD3`` keyword arguments (``baselines/td3.py``'s flags of the same names)."""
+LOOPS = {
+    "visual": {
+        "dissertation, replay ratio 0.04": (0.04, {}),
+        "privileged critics, replay ratio 0.04": (0.04, dict(critic_input="privileged")),
+        "privileged critics, replay ratio 0.25": (0.25, dict(critic_input="privileged")),
+    },
+    "scalar": {
+        "replay ratio 0.25": (0.25, {}),
+        "replay ratio 1.0, LayerNorm critics": (1.0, dict(critic_layer_norm=True)),
+    },
+}
+"""model -> loop setting -> (replay ratio, ``td3.TD3`` keyword arguments) timed by ``training_rate``."""
 
 
 @dataclass
@@ -84,16 +98,57 @@ def collection_rate(model: str, num_envs: int, num_workers: int, steps: int) -> 
     return rate
 
 
-def update_rate(model: str, batch_size: int, updates: int, **learner) -> float:
-    rng = np.random.default_rng(0)
-    buffer = ReplayBuffer(4096, single_observation_space(model), ACTION_SPACE)
-    n = 4096
+def filled_buffer(model: str, n: int = 4096) -> ReplayBuffer:
+    """A replay buffer of ``n`` random transitions of ``model``."""
+    buffer = ReplayBuffer(n, single_observation_space(model), ACTION_SPACE)
     if model == "visual":
         obs = {"image": torch.randint(0, 256, (n, 1, 64, 64), dtype=torch.uint8), "state": torch.randn(n, 23)}
         next_obs = {"image": torch.randint(0, 256, (n, 1, 64, 64), dtype=torch.uint8), "state": torch.randn(n, 23)}
     else:
         obs, next_obs = torch.randn(n, 26), torch.randn(n, 26)
     buffer.add(obs, torch.rand(n, 6) * 2 - 1, torch.randn(n), next_obs, torch.zeros(n), torch.randn(n, 3), torch.randn(n, 3))
+    return buffer
+
+
+def training_rate(model: str, num_envs: int, num_workers: int, steps: int, replay_ratio: float, overlap: bool,
+                  **learner) -> float:
+    """Environment steps/s of td3.py's loop: the actor acts, the workers step, the updates owed are made (during the
+    step with ``overlap``), from a buffer of random transitions."""
+    rng = np.random.default_rng(0)
+    envs = make_vec_env(num_envs, model, seed=0, num_workers=num_workers)
+    agent = td3.TD3(envs.single_observation_space, envs.single_action_space, **learner)
+    buffer = filled_buffer(model)
+    obs, _ = envs.reset()
+    owed = 0.0
+
+    def learn() -> None:
+        nonlocal owed
+        owed += replay_ratio * num_envs
+        while owed >= 1.0:
+            agent.update(buffer.sample(128, rng))
+            owed -= 1.0
+
+    for _ in range(3):
+        obs, *_ = envs.step(agent.act(obs))
+    iters = max(1, steps // num_envs)
+    start = time.perf_counter()
+    for _ in range(iters):
+        action = agent.act(obs)
+        if overlap:
+            envs.step_async(action)
+            learn()
+            obs, *_ = envs.step_wait()
+        else:
+            obs, *_ = envs.step(action)
+            learn()
+    rate = iters * num_envs / (time.perf_counter() - start)
+    envs.close()
+    return rate
+
+
+def update_rate(model: str, batch_size: int, updates: int, **learner) -> float:
+    rng = np.random.default_rng(0)
+    buffer = filled_buffer(model)
     agent = td3.TD3(single_observation_space(model), ACTION_SPACE, **learner)
     if learner.get("anchor_weight"):
         agent.start_from(agent.actor)
@@ -142,6 +197,10 @@ def main(args: Args) -> None:
         row["dagger_updates_per_s_batch256"] = round(dagger_update_rate(model, 256, max(args.updates // 2, 10)), 1)
         row["updates_per_s_batch128_by_learner"] = {
             name: round(update_rate(model, 128, args.updates, **learner), 1) for name, learner in LEARNERS[model].items()}
+        row["training_steps_per_s_by_loop"] = {
+            f"{name}{', --overlap' if overlap else ''}": round(training_rate(
+                model, args.num_envs, args.num_workers, args.steps, ratio, overlap, **learner), 1)
+            for name, (ratio, learner) in LOOPS[model].items() for overlap in (False, True)}
         out["models"][model] = row
         print(model, row, flush=True)
     args.json_path.parent.mkdir(parents=True, exist_ok=True)

@@ -84,6 +84,13 @@ class FakeVecEnv:
                 "obstacle_label": self.obstacle.clone()}
         return self._obs(), reward, terminated, truncated, info
 
+    def step_async(self, action):
+        self.pending = action
+
+    def step_wait(self):
+        action, self.pending = self.pending, None
+        return self.step(action)
+
     def close(self):
         self.closed = True
 

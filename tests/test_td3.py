@@ -403,3 +403,13 @@ def make_buffer_with_rows():
     buffer.add(batch.obs, torch.full((64, 6), 7.0), batch.reward, batch.next_obs, batch.done, batch.obstacle_pos,
                batch.next_obstacle_pos)
     return buffer
+
+
+def test_overlap_steps_the_workers_during_the_updates_and_owes_nothing_at_a_checkpoint(tmp_path):
+    plain = td3.main(loop_args(tmp_path / "plain", model="scalar"), env_fn=env_fn())
+    overlapped = td3.main(loop_args(tmp_path / "overlap", model="scalar", overlap=True), env_fn=env_fn())
+    assert overlapped["num_updates"] == plain["num_updates"] == 41  # every update owed is made before each save
+    assert overlapped["global_step"] == plain["global_step"] == 200
+    ckpt = load_checkpoint(tmp_path / "overlap" / "latest.pt")
+    assert ckpt["num_updates"] == 41
+

@@ -21,8 +21,12 @@ def rollout(envs, steps=60, seed=7):
     obs, info = envs.reset(seed=seed)
     policy = NaivePolicy(envs.model)
     trace, ends = [], []
-    for _ in range(steps):
-        obs, reward, terminated, truncated, info = envs.step(policy(obs))
+    for t in range(steps):
+        if t % 2:  # step_async / step_wait (what td3.py --overlap uses) on every other step: the same step
+            envs.step_async(policy(obs))
+            obs, reward, terminated, truncated, info = envs.step_wait()
+        else:
+            obs, reward, terminated, truncated, info = envs.step(policy(obs))
         trace.append(reward.clone())
         done = terminated | truncated
         for i in done.nonzero().flatten().tolist():
@@ -63,6 +67,8 @@ def test_workers_match_in_process(model):
         as_numpy = {k: v.numpy() for k, v in obs.items()} if isinstance(obs, dict) else obs.numpy()
         assert envs.observation_space.contains(as_numpy)
     assert workers.closed
+    with pytest.raises(RuntimeError, match="step_async"):
+        local.step_wait()
 
 
 def test_the_batch_carries_the_task_info_schema():

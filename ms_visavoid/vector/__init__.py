@@ -22,6 +22,9 @@ The info of every row is the task's step info, the keys of ``ms_visavoid.task.IN
 environments take a render hook (``set_render_hook``), called after each physics step before the
 auto-reset: Rerun review's render camera.
 
+Stepping without waiting: ``step_async(action)`` sends the step to the workers and returns; ``step_wait()`` returns
+its result (``step`` is the two in a row), so a learner can update while the workers step (td3.py ``--overlap``).
+
 Seeds: the k-th episode of row i is reset with seed ``seed + i + k * num_envs`` (CPU), so a run is
 reproducible and the episodes with seeds ``seed .. seed + E - 1`` are each played exactly once
 (ManiSkill-style fair evaluation; see ``eval/evaluate.py``).
@@ -253,6 +256,8 @@ class VisAvoidVecEnv(gym.vector.VectorEnv):
         self.workers: list[tuple[Any, Any, int]] = []
         self.shared: dict[str, SharedBatch] = {}
         """Where the workers put their replies, by command (``_gather``)."""
+        self._pending: Any = None
+        """The step sent by ``step_async`` and not yet collected by ``step_wait``."""
         self.local: EnvGroup | None = None
         if self.gpu or num_workers == 0:
             self.local = EnvGroup(model, num_envs, task_kwargs, sim_backend, env_id)
@@ -314,6 +319,8 @@ class VisAvoidVecEnv(gym.vector.VectorEnv):
         ) from None
 
     def reset(self, seed: int | None = None, options: dict | None = None):
+        if self._pending is not None:
+            raise RuntimeError("reset while a step_async is in flight: call step_wait first")
         if options:
             raise ValueError(f"VisAvoidVecEnv.reset takes no options (got {sorted(options)}): scenes come from the seeds")
         if seed is not None:
@@ -344,8 +351,18 @@ class VisAvoidVecEnv(gym.vector.VectorEnv):
         return batch.read()
 
     def step(self, action):
+        self.step_async(action)
+        return self.step_wait()
+
+    def step_async(self, action) -> None:
+        """Send ``action`` to the workers and return at once: they step while this process works (e.g. a learner's
+        updates); ``step_wait`` returns what ``step`` would have. In this process (``num_workers=0``) the step runs in
+        ``step_wait``."""
+        if self._pending is not None:
+            raise RuntimeError("step_async was called twice without step_wait: collect the first step's result first")
         if self.local:
-            return self.local.step(action)
+            self._pending = action
+            return
         action = np.asarray(torch.as_tensor(action, dtype=torch.float32).cpu().numpy())
         if action.shape != (self.num_envs, 6):
             raise ValueError(f"action must have shape ({self.num_envs}, 6), got {action.shape}")
@@ -355,6 +372,15 @@ class VisAvoidVecEnv(gym.vector.VectorEnv):
         for conn, _, count in self.workers:
             self._send(conn, "step", action[start : start + count])
             start += count
+        self._pending = True
+
+    def step_wait(self):
+        """The result of the step ``step_async`` sent: (obs, reward, terminated, truncated, info)."""
+        if self._pending is None:
+            raise RuntimeError("step_wait without step_async: send an action first")
+        pending, self._pending = self._pending, None
+        if self.local:
+            return self.local.step(pending)
         return self._gather("step")
 
     def close_extras(self, **kwargs):
