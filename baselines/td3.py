@@ -28,6 +28,8 @@ Levers beyond the dissertation, off by default (the defaults are its Table 2; ev
   ``--actor-delay N`` holds the actor for the first N critic updates, so the critics first learn its values; and
   ``--anchor-weight w`` makes the actor's loss -Q / mean|Q| + w * MSE(pi(s), pi_init(s)) (TD3+BC's form, Fujimoto
   and Gu 2021, anchored to the frozen initial policy instead of dataset actions).
+- ``--overlap``: the learner's updates run while the workers step the next transitions (``step_async`` /
+  ``step_wait`` of ``ms_visavoid.vector``); the actions come from the actor one step's updates earlier.
 - Demonstrations: ``--demos FILE.h5`` (``python -m ms_visavoid.tools.demos``'s ManiSkill-format file) is replayed
   into a buffer of its own at the start (``ms_visavoid.baselines.demonstrations``), and every batch draws
   ``--demo-ratio`` (0.5) of its rows from it: RLPD's symmetric sampling (Ball et al., 2023).
