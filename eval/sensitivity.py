@@ -225,12 +225,22 @@ def write(out: dict[str, Any], args: Args, t0: float) -> None:
         args.md.write_text(markdown(out))
 
 
+def policy_label(policy: str, seeds: list[int]) -> str:
+    """A column or legend name and the seeds: a file's stem, with the kind before it for a policy built on a file
+    (``expert:X.pt``, the modular baseline on X's estimate); a rule or the expert by its spec."""
+    if not policy.endswith(".pt"):  # a rule or the expert, named by its spec
+        name = policy
+    else:
+        kind, _, path = policy.rpartition(":")
+        name = f"{kind}:{Path(path).stem}" if kind else Path(path).stem
+    return f"{name} (seed{'s' * (len(seeds) > 1)} {','.join(map(str, seeds))})"
+
+
 def markdown(out: dict[str, Any]) -> str:
     """One row per factor and level, one column per policy: success rate (%, mean ± std over its seeds), collisions
     with the obstacle (%), and the evaluation's wall time; "-" where a level was not measured."""
     policies = list(out["policies"])
-    names = [f"{Path(p).stem} (seed{'s' * (len(out['policies'][p]['seeds']) > 1)} "
-             f"{','.join(map(str, out['policies'][p]['seeds']))})" for p in policies]
+    names = [policy_label(p, out["policies"][p]["seeds"]) for p in policies]
     lines = ["| factor | level | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(policies)]
     for factor, values in out["levels"].items():
         for level in values:
@@ -261,7 +271,7 @@ def plot(out: dict[str, Any], path: Path) -> None:
             xs = sorted(measured, key=float)
             means = [100 * measured[x]["success_rate"]["mean"] for x in xs]
             stds = [100 * measured[x]["success_rate"]["std"] for x in xs]
-            label = f"{Path(policy).stem} (seed{'s' * (len(entry['seeds']) > 1)} {','.join(map(str, entry['seeds']))})"
+            label = policy_label(policy, entry["seeds"])
             ax.errorbar([float(x) for x in xs], means, yerr=stds, marker="o", capsize=3, label=label)
         ax.set_title(factor)
         ax.set_xlabel(f"level ({out['units'][factor]})")

@@ -57,3 +57,11 @@ def test_bad_input_is_one_clear_error(argv, needle, tmp_path):
     with pytest.raises(ValueError, match="^" + re.escape(needle)) as e:
         sensitivity.main([*argv, "--json", str(tmp_path / "s.json")])
     assert "\n" not in str(e.value) and not (tmp_path / "s.json").exists()
+
+
+def test_a_modular_baseline_and_a_rule_keep_their_kind_in_the_table():
+    from ms_visavoid.eval.sensitivity import policy_label
+
+    assert policy_label("expert:baselines/policies/dagger_visual_s1.pt", [1]) == "expert:dagger_visual_s1 (seed 1)"
+    assert policy_label("baselines/policies/dagger_visual_s{seed}.pt", [0, 1]) == "dagger_visual_s{seed} (seeds 0,1)"
+    assert policy_label("detour:clearance=0.35", [0]) == "detour:clearance=0.35 (seed 0)"
