@@ -56,10 +56,11 @@ def args_from_dict(cls: type, saved: dict[str, Any], upgrade: Any = None) -> Any
     """``cls`` from ``args_to_dict``'s output, through ``upgrade`` (old names to today's) where given; unknown keys (from
     another version) are ignored."""
     saved = upgrade(saved) if upgrade is not None else saved
-    names = {f.name for f in dataclasses.fields(cls)}
-    kwargs = {k: v for k, v in saved.items() if k in names}
-    if kwargs.get("run_dir") is not None:
-        kwargs["run_dir"] = Path(kwargs["run_dir"])
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs = {k: v for k, v in saved.items() if k in fields}
+    for name, value in kwargs.items():  # paths were saved as strings (run_dir, td3.py's init_actor and demos)
+        if value is not None and "Path" in str(fields[name].type):
+            kwargs[name] = Path(value)
     return cls(**kwargs)
 
 
