@@ -102,6 +102,9 @@ class Args:
     """seed of torch, numpy, python random and the training environments (the dissertation used 0-4)"""
     total_timesteps: int = 5_000_000
     """environment transitions to collect, all environments together"""
+    time_budget: float | None = None
+    """wall-clock seconds of training (the loop, environments included, summed over resumed segments) after which the
+    run stops early: it evaluates at the step it reached and saves, as at total_timesteps; None: no limit"""
     num_envs: int = 25
     """parallel training environments, one shared policy"""
     num_workers: int = 2
@@ -198,6 +201,8 @@ def resolve_args(args: Args) -> Args:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.n_step > 255:
         raise ValueError(f"--n-step must be <= 255 (the replay buffer stores it as uint8), got {args.n_step}")
+    if args.time_budget is not None and not args.time_budget > 0:
+        raise ValueError(f"--time-budget must be > 0 seconds (or left out), got {args.time_budget}")
     if args.replay_ratio <= 0 or args.num_envs > args.buffer_size or args.model not in MODELS:
         raise ValueError(f"need replay_ratio > 0, num_envs <= buffer_size and model in {list(MODELS)}: {args}")
     if args.critic_input == "privileged" and args.model != "visual":
@@ -470,8 +475,11 @@ def train_loop(args: Args, agent: TD3, buffer: ReplayBuffer, rng: np.random.Gene
                 stats.add(agent.update(sample_batch(buffer, demos, args, rng, agent.device)))
                 state.update_fraction -= 1.0
 
+    def out_of_time() -> bool:
+        return args.time_budget is not None and state.wall_time >= args.time_budget
+
     learned = True  # the updates of the steps so far are done (with --overlap they run during the next step)
-    while state.global_step < args.total_timesteps:
+    while state.global_step < args.total_timesteps and not out_of_time():
         action = choose_action(envs, obs, agent, args, state.global_step)
         if args.overlap:
             envs.step_async(action)
@@ -482,7 +490,8 @@ def train_loop(args: Args, agent: TD3, buffer: ReplayBuffer, rng: np.random.Gene
             result = envs.step(action)
         obs, label = store_step(obs, label, action, result, buffer, nstep, args, stats)
         state.global_step += n
-        boundary = state.global_step >= min(next_eval, next_ckpt, args.total_timesteps)
+        state.wall_time = wall0 + time.time() - start
+        boundary = state.global_step >= min(next_eval, next_ckpt, args.total_timesteps) or out_of_time()
         learned = not args.overlap or boundary  # before an evaluation, a checkpoint or the end, nothing is owed
         if learned:
             learn()
@@ -501,6 +510,8 @@ def train_loop(args: Args, agent: TD3, buffer: ReplayBuffer, rng: np.random.Gene
         last = state.eval_history[-1]["success_rate"] if state.eval_history else float("nan")
         pbar.set_postfix(sps=f"{sps:.0f}", success=f"{last:.0%}", refresh=False)
         pbar.update(n)
+    if out_of_time() and state.global_step < args.total_timesteps:
+        pbar.write(f"time budget {args.time_budget:,.0f} s reached at step {state.global_step:,}")
     if state.last_eval_step != state.global_step:
         evaluate()
     save_latest(run_dir, args, agent, state, buffer, rng)

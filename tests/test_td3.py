@@ -221,6 +221,26 @@ def test_resume_after_a_kill_continues_from_the_last_checkpoint(tmp_path):
     assert [r["step"] for r in log if r["kind"] == "train"] == [40, 80, 120, 160, 200, 240, 280, 320]  # 120 written once
 
 
+def test_time_budget_stops_the_run_evaluates_and_saves_and_a_resume_may_extend_it(tmp_path, monkeypatch):
+    clock = iter(range(0, 10**6, 1))  # a fake wall clock: one second per reading
+    monkeypatch.setattr(td3.time, "time", lambda: float(next(clock)))
+    run_dir = tmp_path / "budget"
+    summary = td3.main(loop_args(run_dir, model="scalar", total_timesteps=10_000, time_budget=30.0), env_fn=env_fn())
+    stopped = summary["global_step"]
+    assert 0 < stopped < 10_000
+    ckpt = load_checkpoint(run_dir / "latest.pt")
+    assert ckpt["global_step"] == stopped and 30.0 <= ckpt["wall_time"] < 40.0
+    log = read_log(run_dir / "log.jsonl")
+    assert [r["step"] for r in log if r["kind"] == "eval"][-1] == stopped  # the step it reached is evaluated
+
+    summary = td3.main(loop_args(run_dir, model="scalar", total_timesteps=10_000, time_budget=60.0, resume=True),
+                       env_fn=env_fn())
+    assert stopped < summary["global_step"] < 10_000
+    assert 60.0 <= load_checkpoint(run_dir / "latest.pt")["wall_time"] < 70.0  # the budget sums the segments
+    with pytest.raises(ValueError, match="--time-budget"):
+        td3.resolve_args(td3.Args(time_budget=0.0))
+
+
 def test_n_step_run_stores_each_transition_once_but_the_last_n_minus_1_steps(tmp_path):
     run_dir = tmp_path / "n3"
     args = loop_args(run_dir, model="scalar", n_step=3, total_timesteps=80, eval_freq=80, eval_episodes=4)
