@@ -1,11 +1,21 @@
-"""The expert's cost per step, planning included: the time of its calls against the environment's step.
+"""The expert's cost per step, planning included: the time of its calls against the environment's step; and, with
+``--driver``, its cost per label as a DAgger teacher on another policy's states.
 
     python eval/bench_expert.py [--episodes 100] [--num-envs 10] [--json results/bench_expert.json]
+    python eval/bench_expert.py --driver baselines/policies/dagger_clutter_s0.pt --env-id Gen3ReachAvoidClutter-v1 \
+        --steps 4000 --json results/bench_teacher_clutter.json
 
-Plays ``--episodes`` evaluation-style episodes (seeds 10^9 + 0 ..) on in-process environments (one process, so the
-two clocks do not overlap) and times every call of the policy and every batched environment step. Prints and saves
-the mean time per environment step of each (a call's time divided by the rows it acted for), the median and the
-slowest call.
+Without ``--driver``: plays ``--episodes`` evaluation-style episodes (seeds 10^9 + 0 ..) on in-process environments
+(one process, so the two clocks do not overlap) and times every call of the policy and every batched environment step.
+Prints and saves the mean time per environment step of each (a call's time divided by the rows it acted for), the
+median and the slowest call.
+
+With ``--driver POLICY``: POLICY acts (deterministic, plus N(0, ``--noise``) on its actions, as a DAgger round's
+student) for ``--steps`` transitions of ``--env-id``, and every state it visits is labelled by each teacher of
+``TEACHERS`` (the expert as ``baselines/dagger.py --teacher expert`` builds it: tracking within 5 cm, each with its own
+plan cache), all on the same states. Per teacher: ms per label, plans and rows planned, and the way-around switches
+(``way_around``): consecutive plans of one episode whose waypoints go around the obstacle nearest to them on opposite
+sides (more than 90 degrees apart as seen from its centre), per episode.
 """
 
 from __future__ import annotations
@@ -20,8 +30,13 @@ import torch
 import tyro
 
 from ms_visavoid.policies import load_policy
+from ms_visavoid.policies.expert import ExpertPolicy
+from ms_visavoid.spec import TASK_ID, LabelLayout
 from ms_visavoid.tools.evaluation import evaluate
 from ms_visavoid.vector import make_vec_env
+
+TEACHERS = {"expert (replans from scratch)": {}, "expert, same way around (--same-way)": dict(same_way=True)}
+"""The labelling benchmark's teachers: ``ExpertPolicy`` keyword arguments beside DAgger's track_tolerance 0.05."""
 
 
 @dataclass
@@ -31,6 +46,15 @@ class Args:
     episodes: int = 100
     num_envs: int = 10
     json: Path = Path("results/bench_expert.json")
+    driver: str | None = None
+    """the labelling benchmark: the policy whose states the teachers label (a .pt, or a policy name)"""
+    env_id: str = TASK_ID
+    """the labelling benchmark's task"""
+    steps: int = 4000
+    """the labelling benchmark's transitions, all environments together"""
+    noise: float = 0.1
+    """std of the Gaussian noise on the driver's actions (baselines/dagger.py's --noise)"""
+    seed: int = 0
 
 
 class Timed:
@@ -47,8 +71,74 @@ class Timed:
         return action
 
 
+def way_around(plan, obstacles) -> np.ndarray | None:
+    """The unit direction from the obstacle nearest to ``plan``'s last waypoint to that waypoint (None: a straight
+    plan)."""
+    if len(plan.vertices) < 2:
+        return None
+    waypoint = plan.vertices[-2]
+    centre = obstacles[np.argmin(np.linalg.norm(obstacles - waypoint, axis=1))]
+    d = waypoint - centre
+    return d / max(np.linalg.norm(d), 1e-9)
+
+
+def label_benchmark(args: Args) -> dict:
+    """Teachers labelling the states of ``args.driver`` (see the module docstring)."""
+    torch.manual_seed(args.seed)
+    layout = LabelLayout.of(args.env_id)
+    driver = load_policy(args.driver, env_id=args.env_id)
+    envs = make_vec_env(args.num_envs, driver.model, seed=args.seed, num_workers=0, env_id=args.env_id)
+    teachers = {name: ExpertPolicy(track_tolerance=0.05, layout=layout, **kw) for name, kw in TEACHERS.items()}
+    times = {name: 0.0 for name in teachers}
+    switches = {name: 0 for name in teachers}
+    last_way: dict[str, dict[int, np.ndarray | None]] = {name: {} for name in teachers}
+    obs, info = envs.reset(seed=args.seed)
+    steps, episodes = 0, 0
+    while steps < args.steps:
+        scalar = torch.cat([info["obstacle_label"], obs["state"]], 1) if isinstance(obs, dict) else obs
+        centres = layout.parse(layout.split(scalar.double().numpy())[0]).centre  # (N, K, 3)
+        for name, teacher in teachers.items():
+            start = time.perf_counter()
+            teacher(scalar)
+            times[name] += time.perf_counter() - start
+            for i in range(args.num_envs):
+                way = way_around(teacher.plans[i], centres[i])
+                before = last_way[name].get(i)
+                if way is not None and before is not None and float(way @ before) < 0.0:
+                    switches[name] += 1
+                if way is not None:
+                    last_way[name][i] = way
+        action = driver(obs)
+        action = (action + args.noise * torch.randn_like(action)).clamp(-1.0, 1.0)
+        obs, _, terminated, truncated, info = envs.step(action)
+        ended = (terminated | truncated).nonzero().flatten().tolist()
+        for name in teachers:
+            for i in ended:
+                last_way[name].pop(i, None)
+        episodes += len(ended)
+        steps += args.num_envs
+    envs.close()
+    out = {"command": f"python eval/bench_expert.py --driver {args.driver} --env-id {args.env_id} --steps {args.steps} "
+                      f"--num-envs {args.num_envs} --noise {args.noise} --seed {args.seed}",
+           "driver": args.driver, "env_id": args.env_id, "labels": steps, "episodes_ended": episodes,
+           "teachers": {name: {"ms_per_label": 1000 * times[name] / steps,
+                               "plans": teacher.stats["replans"], "rows_planned": teacher.stats["plan_rows"],
+                               "rows_planned_same_way": teacher.stats["same_way_rows"],
+                               "rows_tracked": teacher.stats["tracked_rows"],
+                               "way_around_switches": switches[name],
+                               "way_around_switches_per_episode": switches[name] / max(episodes, 1)}
+                        for name, teacher in teachers.items()}}
+    return out
+
+
 def main(args: Args) -> dict:
     torch.set_num_threads(1)
+    if args.driver is not None:
+        out = label_benchmark(args)
+        print(json.dumps(out, indent=1))
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(out, indent=1) + "\n")
+        return out
     policy = Timed(load_policy(args.policy, model="scalar"))
     envs = make_vec_env(args.num_envs, "scalar", seed=1_000_000_000, num_workers=0)
     step, env_time = envs.step, []

@@ -87,6 +87,29 @@ def test_expert_labels_an_arbitrary_state(env):
     assert torch.isfinite(action).all() and action.abs().max() <= 1.0
 
 
+def test_same_way_replans_keep_the_way_around_after_a_push_and_still_succeed(env):
+    """A push off the plan (6 steps straight up mid-detour): with ``same_way`` the replans go on around the obstacle
+    the way the first plan went (the later plans' vertices a suffix of its vertices) and reach the target."""
+    target, obstacle = DETOUR_SCENES["forearm-side"]
+    obs, info = env.reset(options=dict(target_pos=target, obstacle_pos=obstacle))
+    expert = ExpertPolicy(same_way=True)
+    first, waypoints = None, []
+    for t in range(250):
+        action = expert(obs)
+        first = expert.plans[0].vertices.copy() if first is None else first
+        waypoints.append(expert.plans[0].vertices)
+        if 8 <= t < 14:
+            action[0] = torch.tensor([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+        obs, _, terminated, truncated, info = env.step(action)
+        if terminated.any() or truncated.any():
+            break
+    assert len(first) == 2  # one waypoint around the obstacle, then the target
+    assert info["success"][0] and not info["collision_obstacle"][0]
+    assert expert.stats["same_way_rows"] >= 1 and expert.stats["plan_rows"] > 1
+    for vertices in waypoints:  # every plan went the first plan's way: a suffix of its vertices
+        assert np.allclose(vertices, first[len(first) - len(vertices):])
+
+
 def test_kinematic_model_matches_the_simulated_arm(env):
     """Joint 3 (not observed) is recovered from the tool pose; FK then gives the task's capsules."""
     base = env.unwrapped

@@ -146,10 +146,12 @@ class Planner:
     block_distance: float
 
     def plan(self, key, obstacles: Obstacles, target, agent_pos, agent_quat, q, tool_pos, tool_quat,
-             kinematics) -> list[Plan]:
+             kinematics, paths: list[list[np.ndarray]] | None = None) -> list[Plan]:
         """One plan per row (R) of the given scenes (keys, obstacles, targets) and observed states (agent pose, full
-        joint configuration, tool pose, its kinematic state)."""
-        paths = self.candidate_paths(obstacles, target, agent_pos, tool_pos)
+        joint configuration, tool pose, its kinematic state); ``paths``: each row's candidate agent paths (vertices
+        after the agent, the last the target) instead of ``candidate_paths``'."""
+        if paths is None:
+            paths = self.candidate_paths(obstacles, target, agent_pos, tool_pos)
         decoupled = np.linalg.norm(agent_pos - tool_pos, axis=1) > 0.02
         owner, verts, mode = [], [], []
         for r, row_paths in enumerate(paths):
@@ -206,6 +208,15 @@ class Planner:
                             paths.append(np.array(pre + [centre + (radius + grow) * d, goal]))
             out.append(paths)
         return out
+
+    @staticmethod
+    def same_way_paths(plan: Plan, agent_pos, tool_pos) -> list[np.ndarray]:
+        """The paths that go around the obstacles the way ``plan`` went, from the agent's position (and, decoupled, from
+        the tool point first): every suffix of its vertices (the waypoints not passed yet, then the target)."""
+        pre = [[tool_pos]] if np.linalg.norm(agent_pos - tool_pos) > 0.02 else []
+        suffixes = [plan.vertices[i:] for i in range(len(plan.vertices))]
+        return [np.asarray(suffix) for suffix in suffixes] + [np.concatenate([p, suffix]) for p in pre
+                                                               for suffix in suffixes]
 
     def blocking(self, obstacles: Obstacles, start, goal) -> list[tuple]:
         """(centre, shape, half extents) of a scene's obstacles (K) to go around from ``start`` to ``goal``: the

@@ -32,7 +32,11 @@ class ExpertPolicy:
     ``max_decoupling`` is the task's; ``alpha`` the joints' tracking per step (None: ``TRACKING``); ``jump`` (rad, > 0)
     the IK joint change that counts as a branch switch; ``tool_tolerance`` / ``link_tolerance`` (m) how far the observed
     tool point and link origins may be from the plan's; ``track_tolerance`` (m) and ``track_angle`` (rad), where
-    given, how far an agent may be off the plan and still be steered back instead of replanned.
+    given, how far an agent may be off the plan and still be steered back instead of replanned. With ``same_way``, a
+    row of the same scene that left its plan is first replanned along the way around its plan took (its waypoints not
+    passed yet: ``Planner.same_way_paths``, a few candidates instead of every direction and radius), and only where none
+    of those is safe and reaches the target, from scratch: labels that keep one way around per scene unless it becomes
+    unsafe, at a fraction of a full replan's cost.
     """
 
     def __init__(self, model: str = "scalar", radii=(0.2, 0.27, 0.35), directions: int = 8,
@@ -41,7 +45,7 @@ class ExpertPolicy:
                  max_decoupling: float = TaskConfig.max_decoupling, obstacle_radius: float = TaskConfig.obstacle_radius,
                  jump: float = 0.35, tool_tolerance: float = 0.02, link_tolerance: float = 0.03, alpha=None,
                  modes=(0, 1, 2, 3), track_tolerance: float | None = None, track_angle: float = 0.35,
-                 block_distance: float = 0.15, layout: LabelLayout | str | None = None):
+                 block_distance: float = 0.15, layout: LabelLayout | str | None = None, same_way: bool = False):
         if model != "scalar":
             raise ValueError(f"ExpertPolicy reads the obstacle position: model must be 'scalar', got {model!r}")
         self.model = model
@@ -56,9 +60,10 @@ class ExpertPolicy:
         self.tool_tolerance, self.link_tolerance = tool_tolerance, link_tolerance
         self.track_tolerance, self.track_cos = track_tolerance, math.cos(track_angle)
         self.layout = LabelLayout.of(layout) if isinstance(layout, str) else layout
+        self.same_way = same_way
         self.plans: dict[int, Plan] = {}
         """The cached plan of each environment row."""
-        self.stats = dict(calls=0, rows=0, replans=0, plan_rows=0, tracked_rows=0)
+        self.stats = dict(calls=0, rows=0, replans=0, plan_rows=0, tracked_rows=0, same_way_rows=0)
 
     @torch.no_grad()
     def __call__(self, obs) -> torch.Tensor:
@@ -94,15 +99,15 @@ class ExpertPolicy:
             else:
                 replan.append(i)
         self.stats["tracked_rows"] += len(tracked)
+        if replan and self.same_way:
+            same = [i for i in replan if i in self.plans and self.plans[i].is_for(key[i])]
+            if same:
+                paths = [Planner.same_way_paths(self.plans[i], agent.agent_pos[i], agent.tcp_pos[i]) for i in same]
+                found = self._plan(same, key, obstacles, agent, q, kinematics, paths)
+                self.stats["same_way_rows"] += len(found)
+                replan = [i for i in replan if i not in found]
         if replan:
-            rows = np.array(replan)
-            self.stats["replans"] += 1
-            self.stats["plan_rows"] += len(rows)
-            plans = self.planner.plan(key[rows], obstacles.take(rows), agent.target_pos[rows], agent.agent_pos[rows],
-                                      agent.agent_quat[rows], q[rows], agent.tcp_pos[rows], agent.tcp_quat[rows],
-                                      tuple(x[rows] for x in kinematics))
-            self.plans.update(zip(rows.tolist(), plans, strict=True))
-            index[rows] = 0
+            self._plan(replan, key, obstacles, agent, q, kinematics)
         for i in range(n):
             if i in tracked:
                 actions[i] = tracked[i]
@@ -117,6 +122,20 @@ class ExpertPolicy:
     def reset(self):
         """Forget every cached plan."""
         self.plans.clear()
+
+    def _plan(self, replan: list[int], key, obstacles, agent: AgentState, q, kinematics, paths=None) -> set[int]:
+        """Plan the rows ``replan`` (with ``paths``: only those candidates, and keep only the plans that are safe and
+        reach the target); cache and return the rows that got a plan (their plan index reset to 0)."""
+        rows = np.array(replan)
+        self.stats["replans"] += 1
+        self.stats["plan_rows"] += len(rows)
+        plans = self.planner.plan(key[rows], obstacles.take(rows), agent.target_pos[rows], agent.agent_pos[rows],
+                                  agent.agent_quat[rows], q[rows], agent.tcp_pos[rows], agent.tcp_quat[rows],
+                                  tuple(x[rows] for x in kinematics), paths=paths)
+        got = {i: plan for i, plan in zip(replan, plans, strict=True)
+               if paths is None or (math.isfinite(plan.cost) and plan.done_at > 0)}
+        self.plans.update(got)
+        return set(got)
 
     # ------------------------------------------------------------------ following a plan
     def _match(self, i: int, key: np.ndarray, agent_pos: np.ndarray, links: np.ndarray, tool_pos: np.ndarray,
