@@ -16,15 +16,18 @@ and shape): DAgger (Ross, Gordon and Bagnell, AISTATS 2011). Two teachers (``--t
   and near states near ones (the switching version's bang-bang labels left its students under it: docs/results.md).
 - ``expert``: ``ms_visavoid.policies.expert.ExpertPolicy``, the whole-arm planner, in tracking mode (``track_tolerance``): an
   agent that left the plan cached for its episode by at most that much is steered back onto it, a larger departure is
-  replanned. Its labels depend on that plan, not only on the state.
+  replanned. Its labels depend on that plan, not only on the state; with ``same_way`` a replan keeps the way around
+  of the scene's plan while that stays safe (one way around per scene, and cheaper labels).
 
 The rounds:
 
 - Before round 0 (``reset_scenes`` > 0): the first observation of that many scenes (environment resets, no steps),
   labelled by the teacher: many obstacle placements for the auxiliary head at the cost of a reset each.
-- Round 0: the teacher drives for ``expert_steps`` transitions (all environments together).
+- Round 0: the teacher drives for ``expert_steps`` transitions (all environments together); with ``teacher_noise``
+  its executed actions carry N(0, ``teacher_noise``) noise while the stored label stays its clean action (DART).
 - Round r >= 1: at every step each environment executes the teacher's action with probability ``beta ** r``, else the
-  student's (deterministic, plus N(0, ``noise``)), for ``round_steps`` transitions. Every visited observation is
+  student's (deterministic, plus N(0, ``noise``); the teacher's with its ``teacher_noise``), for ``round_steps``
+  transitions. Every visited observation is
   stored with the teacher's action for it and the obstacle label, in one aggregate dataset (``LabelledStates``).
 - After each round: ``updates`` Adam steps on batches of ``batch_size`` drawn uniformly from everything gathered;
   loss = MSE(actor(obs), expert action) + ``aux_weight`` * MSE(Fc2(Fc1(image)), obstacle label) (visual model:
@@ -99,6 +102,12 @@ class Args:
     """std of the Gaussian noise on the student's actions while collecting (not on the teacher's)"""
     track_tolerance: float = 0.05
     """teacher expert: it steers an agent back onto its plan within this distance (m), else replans"""
+    same_way: bool = False
+    """teacher expert: a replan of a scene it has planned goes on around the obstacles the way its plan went while that
+    stays safe (``ExpertPolicy(same_way=True)``): one way around per scene, and a few candidates instead of all"""
+    teacher_noise: float = 0.0
+    """std of Gaussian noise on the teacher's executed actions (its label stays the clean action): the teacher's own
+    paths widened into a tube of states it has to recover from (DART, Laskey et al. 2017); 0: none"""
     updates: int = 2_000
     """Adam steps after each round, on the whole aggregate dataset"""
     batch_size: int = 256
@@ -177,12 +186,15 @@ def resolve_args(args: Args) -> Args:
         if getattr(args, name) % args.num_envs:
             raise ValueError(f"--{name.replace('_', '-')} ({getattr(args, name)}) must be a multiple of --num-envs "
                              f"({args.num_envs}): rounds end on whole steps of every environment")
-    if not 0.0 <= args.beta <= 1.0 or args.noise < 0 or args.track_tolerance < 0 or args.aux_weight < 0:
-        raise ValueError(f"need 0 <= beta <= 1 and noise, track_tolerance, aux_weight >= 0: {args}")
+    if (not 0.0 <= args.beta <= 1.0 or args.noise < 0 or args.teacher_noise < 0 or args.track_tolerance < 0
+            or args.aux_weight < 0):
+        raise ValueError(f"need 0 <= beta <= 1 and noise, teacher_noise, track_tolerance, aux_weight >= 0: {args}")
     teacher = PolicySpec.parse(args.teacher)  # a clear error for a bad name or setting
     if not teacher.privileged:
         raise ValueError(f"--teacher {args.teacher}: the teacher reads the true obstacles; use detour, "
                          "detour:NAME=VALUE,... or expert")
+    if args.same_way and teacher.kind != "expert":
+        raise ValueError(f"--same-way is the expert's way of replanning: it needs --teacher expert, got {args.teacher}")
     if args.detour_focus < 0 or (args.detour_focus > 0 and teacher.kind != "detour"):
         raise ValueError(f"--detour-focus must be >= 0 and needs --teacher detour (it weighs states by that rule's "
                          f"detour weight), got {args.detour_focus} with --teacher {args.teacher}")
@@ -282,7 +294,7 @@ def make_teacher(args: Args):
     spec = PolicySpec.parse(args.teacher)
     if spec.kind == "detour":
         return DetourPolicy(layout=label_layout(args), **dict(spec.settings))
-    return ExpertPolicy(track_tolerance=args.track_tolerance, layout=label_layout(args))
+    return ExpertPolicy(track_tolerance=args.track_tolerance, layout=label_layout(args), same_way=args.same_way)
 
 
 def focus_weights(teacher: DetourPolicy, obs: Obs, obstacle_label: torch.Tensor, focus: float) -> torch.Tensor:
@@ -301,17 +313,20 @@ def label_reset_scenes(envs, teacher, dataset: LabelledStates, scenes: int, seed
 
 def collect_round(envs, obs: Obs, obstacle_label: torch.Tensor, student: DAgger, teacher,
                   dataset: LabelledStates, steps: int, beta: float, noise: float, generator: torch.Generator,
-                  stats: Means) -> tuple[Obs, torch.Tensor]:
-    """``steps`` transitions under the mixture (teacher with probability ``beta``), every observation stored with the
-    teacher's action; returns the observation (and obstacle label) to continue from."""
+                  stats: Means, teacher_noise: float = 0.0) -> tuple[Obs, torch.Tensor]:
+    """``steps`` transitions under the mixture (teacher with probability ``beta``, its action plus N(0,
+    ``teacher_noise``)), every observation stored with the teacher's clean action; returns the observation (and
+    obstacle label) to continue from."""
     n = envs.num_envs
     for _ in range(steps // n):
         label = teacher(expert_input(obs, obstacle_label))
         action = label
+        if teacher_noise > 0:
+            action = (label + teacher_noise * torch.randn(label.shape, generator=generator)).clamp(-1.0, 1.0)
         if beta < 1.0:
             student_action = student.act(obs, noise).cpu()
             use_expert = torch.rand(n, 1, generator=generator) < beta
-            action = torch.where(use_expert, label, student_action)
+            action = torch.where(use_expert, action, student_action)
             stats.add({"label_gap": (student_action - label).abs().mean().item()})
         dataset.add(obs, label, obstacle_label)
         obs, _, terminated, truncated, info = envs.step(action)
@@ -345,7 +360,7 @@ def train_loop(args: Args, student: DAgger, dataset: LabelledStates, rng: np.ran
         stats, round_start = Means(), time.time()
         torch.set_num_threads(1)
         obs, obstacle_label = collect_round(envs, obs, obstacle_label, student, teacher, dataset, steps, beta, args.noise,
-                                          generator, stats)
+                                          generator, stats, args.teacher_noise)
         collect_time = time.time() - round_start
         state.global_step += steps
         torch.set_num_threads(args.torch_threads)

@@ -13,7 +13,7 @@ from ms_visavoid.baselines.run_dir import args_from_dict
 from ms_visavoid.policies import load_policy
 from ms_visavoid.policies.checkpoint import load_checkpoint
 from ms_visavoid.policies.expert import ExpertPolicy
-from tests.fakes import spaces
+from tests.fakes import FakeVecEnv, spaces
 
 
 def test_tracking_labels_equal_the_experts_on_its_plan_and_steer_an_agent_back_onto_it(scalar_envs):
@@ -137,6 +137,26 @@ def test_a_dagger_run_checkpoints_resumes_and_ships(model, tmp_path):
     assert policy.model == model and policy(obs).shape == (3, 6) and policy.predict_obstacle(obs).shape == (3, 3)
 
 
+def test_teacher_noise_perturbs_the_executed_actions_but_not_the_stored_labels():
+    """--teacher-noise (DART): the environments execute the teacher's action plus noise, the dataset keeps the clean
+    label; with beta 1 the student never acts."""
+    envs = FakeVecEnv(4, "scalar", seed=0)
+    executed = []
+    step = envs.step
+    envs.step = lambda action: (executed.append(action.clone()), step(action))[1]
+    obs, info = envs.reset(seed=0)
+    teacher = lambda x: torch.full((len(x), 6), 0.25)  # noqa: E731
+    obs_space, act_space = spaces("scalar")
+    dataset = LabelledStates(100, obs_space, act_space)
+    student = dagger.DAgger(obs_space, act_space)
+    generator = torch.Generator().manual_seed(0)
+    dagger.collect_round(envs, obs, info["obstacle_label"], student, teacher, dataset, 40, 1.0, 0.1, generator,
+                         dagger.Means(), teacher_noise=0.2)
+    actions = torch.cat(executed)
+    assert dataset.size == 40 and np.allclose(dataset.data["action"][:40], 0.25)  # the clean labels
+    assert 0.1 < float((actions - 0.25).std()) < 0.3 and actions.abs().max() <= 1.0  # the noisy executed actions
+
+
 def test_bad_arguments_are_refused_with_what_to_change():
     with pytest.raises(ValueError, match="multiple of --num-envs"):
         dagger.resolve_args(dagger.Args(round_steps=1001, num_envs=8))
@@ -162,6 +182,10 @@ def test_bad_arguments_are_refused_with_what_to_change():
         dagger.resolve_args(dagger.Args(final_updates=100, final_lr=0.01))
     with pytest.raises(ValueError, match="--final-updates >= 0"):
         dagger.resolve_args(dagger.Args(final_updates=-1))
+    with pytest.raises(ValueError, match="--same-way .* needs --teacher expert"):
+        dagger.resolve_args(dagger.Args(same_way=True))
+    with pytest.raises(ValueError, match="teacher_noise"):
+        dagger.resolve_args(dagger.Args(teacher_noise=-0.1))
 
 
 def test_the_final_fit_runs_once_after_the_last_round_and_is_evaluated_like_one(tmp_path, monkeypatch):
