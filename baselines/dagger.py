@@ -124,6 +124,10 @@ class Args:
     """the learning rate at the end of the final fit (--final-updates)"""
     aux_weight: float = 10.0
     """weight of the auxiliary obstacle-position MSE beside the action MSE (visual model)"""
+    aux_loss: Literal["ordered", "set"] = "ordered"
+    """the auxiliary loss on a several-obstacle label: ordered (MSE against the label's order, nearest to the start
+    tool point first) or set (MSE under the best order of the predicted obstacles, ``LabelLayout.set_mse``: the loss
+    does not depend on an order the image may not show)"""
     detour_focus: float = 0.0
     """teacher detour: the action MSE weighs each state 1 + detour_focus * the teacher's detour weight there (0: going
     straight, 1: to its detour point; DetourPolicy.detour_weight), the weights scaled to mean 1 in each batch (0: every
@@ -228,7 +232,7 @@ class DAgger:
 
     def __init__(self, observation_space: gym.Space, action_space: gym.Space, *, lr: float = 1e-3,
                  aux_weight: float = 10.0, device: torch.device | str = "cpu", lr_final: float | None = None,
-                 total_updates: int = 1, obstacle_dim: int = 3):
+                 total_updates: int = 1, obstacle_dim: int = 3, label_layout: LabelLayout | None = None):
         self.device = torch.device(device)
         self.lr, self.lr_final, self.total_updates = lr, lr_final, max(1, total_updates)
         self.net_kwargs = net_kwargs(observation_space, action_space, obstacle_dim=obstacle_dim)
@@ -236,6 +240,8 @@ class DAgger:
         self.model = self.actor.model
         self.optimizer = torch.optim.Adam(self.actor.parameters(), lr=lr)
         self.aux_weight = aux_weight
+        self.label_layout = label_layout
+        """with a layout: the auxiliary loss is its order-free ``set_mse`` (--aux-loss set), else the plain MSE"""
         self.num_updates = 0
 
     @torch.no_grad()
@@ -264,7 +270,8 @@ class DAgger:
             action_loss = (weight.to(action) * (action - expert_action).square()).mean()
         loss, out = action_loss, {"action_loss": action_loss.item()}
         if self.model == "visual":
-            obstacle_loss = F.mse_loss(obstacle, obstacle_label)
+            obstacle_loss = (F.mse_loss(obstacle, obstacle_label) if self.label_layout is None
+                             else self.label_layout.set_mse(obstacle, obstacle_label))
             loss = loss + self.aux_weight * obstacle_loss
             out["obstacle_loss"] = obstacle_loss.item()
         self.optimizer.zero_grad()
@@ -429,7 +436,8 @@ def main(args: Args | None = None, env_fn=make_envs) -> dict[str, Any]:
         obs_space, act_space = envs.single_observation_space, envs.single_action_space
         rounds = round_of(args.total_timesteps - 1, args) + 1
         student = DAgger(obs_space, act_space, lr=args.lr, aux_weight=args.aux_weight, device=device,
-                         lr_final=args.lr_final, total_updates=args.updates * rounds, obstacle_dim=label_layout(args).dim)
+                         lr_final=args.lr_final, total_updates=args.updates * rounds, obstacle_dim=label_layout(args).dim,
+                         label_layout=label_layout(args) if args.aux_loss == "set" else None)
         dataset = LabelledStates(args.buffer_size, obs_space, act_space, label_dim=label_layout(args).dim)
         gb = sum(v.nbytes for v in dataset.data.values()) / 1e9
         print(f"dagger {args.model}: actor {count_parameters(student.actor):,} params, dataset up to "

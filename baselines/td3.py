@@ -443,6 +443,11 @@ def sample_batch(buffer: ReplayBuffer, demos: ReplayBuffer | None, args: Args, r
     return concat_batches(buffer.sample(args.batch_size - k, rng, device), demos.sample(k, rng, device))
 
 
+def over_budget(args: Args, state: TrainState) -> bool:
+    """Whether the run has used its ``time_budget`` of wall-clock seconds."""
+    return args.time_budget is not None and state.wall_time >= args.time_budget
+
+
 def next_after(step: int, freq: int) -> int:
     """The first multiple of ``freq`` after ``step``."""
     return (step // freq + 1) * freq
@@ -475,11 +480,8 @@ def train_loop(args: Args, agent: TD3, buffer: ReplayBuffer, rng: np.random.Gene
                 stats.add(agent.update(sample_batch(buffer, demos, args, rng, agent.device)))
                 state.update_fraction -= 1.0
 
-    def out_of_time() -> bool:
-        return args.time_budget is not None and state.wall_time >= args.time_budget
-
     learned = True  # the updates of the steps so far are done (with --overlap they run during the next step)
-    while state.global_step < args.total_timesteps and not out_of_time():
+    while state.global_step < args.total_timesteps and not over_budget(args, state):
         action = choose_action(envs, obs, agent, args, state.global_step)
         if args.overlap:
             envs.step_async(action)
@@ -491,7 +493,7 @@ def train_loop(args: Args, agent: TD3, buffer: ReplayBuffer, rng: np.random.Gene
         obs, label = store_step(obs, label, action, result, buffer, nstep, args, stats)
         state.global_step += n
         state.wall_time = wall0 + time.time() - start
-        boundary = state.global_step >= min(next_eval, next_ckpt, args.total_timesteps) or out_of_time()
+        boundary = state.global_step >= min(next_eval, next_ckpt, args.total_timesteps) or over_budget(args, state)
         learned = not args.overlap or boundary  # before an evaluation, a checkpoint or the end, nothing is owed
         if learned:
             learn()
@@ -510,7 +512,7 @@ def train_loop(args: Args, agent: TD3, buffer: ReplayBuffer, rng: np.random.Gene
         last = state.eval_history[-1]["success_rate"] if state.eval_history else float("nan")
         pbar.set_postfix(sps=f"{sps:.0f}", success=f"{last:.0%}", refresh=False)
         pbar.update(n)
-    if out_of_time() and state.global_step < args.total_timesteps:
+    if state.global_step < args.total_timesteps:
         pbar.write(f"time budget {args.time_budget:,.0f} s reached at step {state.global_step:,}")
     if state.last_eval_step != state.global_step:
         evaluate()

@@ -168,6 +168,24 @@ def test_the_label_lists_every_obstacle_nearest_to_the_start_first(clutter):
     assert clutter.unwrapped.label_layout == LabelLayout.of(CLUTTER_TASK_ID) == LabelLayout.for_width(D + 23)
 
 
+def test_the_set_loss_does_not_depend_on_the_order_of_the_obstacles():
+    """LabelLayout.match / set_mse: a prediction listing the obstacles in another order has no set error, each obstacle
+    is matched to its own, and where the order is the label's the set loss is the plain MSE."""
+    layout = LabelLayout.of("Gen3ReachAvoidClutter-v1")
+    k, f = layout.num_obstacles, len(layout.feature_names)
+    label = torch.randn(5, k * f)
+    shuffled = label.reshape(5, k, f)[:, [2, 0, 1]].reshape(5, -1)
+    perm, squared = layout.match(shuffled, label)
+    assert squared.shape == (5, k, f) and float(squared.max()) == 0.0
+    assert torch.equal(perm, torch.tensor([[1, 2, 0]] * 5))  # label obstacle j is predicted by slot perm[j]
+    assert float(layout.set_mse(shuffled, label)) == 0.0 < float(torch.nn.functional.mse_loss(shuffled, label))
+    near = label + 0.01 * torch.randn_like(label)
+    assert torch.isclose(layout.set_mse(near, label), torch.nn.functional.mse_loss(near, label))
+    pred = torch.randn(5, k * f, requires_grad=True)
+    layout.set_mse(pred, label).backward()
+    assert torch.isfinite(pred.grad).all() and pred.grad.abs().sum() > 0
+
+
 def test_reset_sampling_never_touches_the_arm_or_the_agent_nor_holds_the_target(clutter):
     """Over thousands of scenes of random shapes and sizes: clear of the start arm and the agent, target outside,
     and the dissertation's placement rules for every obstacle."""

@@ -6,7 +6,7 @@ parsing, the obstacle record). Imports numpy, torch, gymnasium and ``ms_visavoid
 else in the package reads states, labels and task arguments through it.
 """
 
-from ms_visavoid.spec.label import OBSTACLE_SHAPES, SPHERE_RADIUS, LabelLayout, Obstacles
+from ms_visavoid.spec.label import OBSTACLE_SHAPES, SPHERE_RADIUS, LabelLayout, Obstacles, match_obstacles
 from ms_visavoid.spec.state import (
     GREY,
     MODELS,
@@ -37,7 +37,8 @@ from ms_visavoid.spec.variants import (
 )
 
 __all__ = [
-    "OBSTACLE_SHAPES", "SPHERE_RADIUS", "LabelLayout", "Obstacles", "GREY", "MODELS", "REQUIRED_OBS_MODE", "STATE_DIM",
+    "OBSTACLE_SHAPES", "SPHERE_RADIUS", "LabelLayout", "Obstacles", "match_obstacles", "GREY", "MODELS",
+    "REQUIRED_OBS_MODE", "STATE_DIM",
     "STATE_FIELDS", "STATE_JOINTS", "STATE_SLICES", "AgentState", "canonical_quaternion", "state_from_poses", "state_of",
     "CAMERA_POSES", "CAMERAS", "CLUTTER_TASK_ID", "CLUTTER_TWO_CAMERA_TASK_ID", "MAX_EPISODE_STEPS",
     "RANDOMIZED_TASK_ID", "SUPPORTED_ROBOTS", "TASK_ID", "TWO_CAMERA_TASK_ID", "VARIANTS", "TaskConfig",

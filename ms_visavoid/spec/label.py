@@ -6,6 +6,7 @@ privileged policies read it at the head of the scalar observation. Encoded (``La
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -18,6 +19,18 @@ OBSTACLE_SHAPES = ("sphere", "box", "capsule")
 """Obstacle shapes; a shape's id (``info["obstacle_shape"]``) is its index here, in every task."""
 SPHERE_RADIUS = 0.075
 """The dissertation's sphere radius (m; its 15 cm sphere): the task's default ``obstacle_radius``."""
+
+
+def match_obstacles(pred: torch.Tensor, true: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The order of ``pred``'s obstacles (N, K, F) that fits ``true``'s (N, K, F) best, and the squared error of each
+    matched obstacle: (permutations (N, K): row i's obstacle j is predicted by slot perm[i, j]; squared errors (N, K, F)).
+    The fit is the least squared error summed over the F values, over all K! orders (6 for three obstacles; DETR's
+    matching, exhaustive); a loss or an error on it does not depend on which obstacle either lists first."""
+    n, k = true.shape[:2]
+    perms = torch.tensor(list(itertools.permutations(range(k))), device=pred.device)  # (P, K)
+    squared = (pred[:, perms] - true[:, None]).square()  # (N, P, K, F)
+    best = squared.sum((2, 3)).argmin(1)
+    return perms[best], squared[torch.arange(n, device=pred.device), best]
 
 
 class Obstacles(NamedTuple):
@@ -134,6 +147,16 @@ class LabelLayout:
             else:
                 features = np.take_along_axis(features, order, axis=1)
         return features.reshape(n, -1)
+
+    def match(self, pred: torch.Tensor, label: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``match_obstacles`` of two batches of labels (N, D), all F values of each obstacle compared."""
+        k = max(self.num_obstacles, 1)
+        return match_obstacles(pred.reshape(len(pred), k, -1), label.reshape(len(label), k, -1))
+
+    def set_mse(self, pred: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
+        """The mean squared error of ``pred`` against ``label`` under the best order of its obstacles (``match``): the
+        order-free auxiliary loss (equal to the plain MSE where the predicted order is the label's)."""
+        return self.match(pred, label)[1].mean()
 
     def parse(self, label) -> Obstacles:
         """The ``Obstacles`` (N, K) a batch of labels (N, D) describes (numpy; sizes from ``radius`` where the label has

@@ -34,6 +34,8 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
+from ms_visavoid.spec import match_obstacles
+
 
 class Recorder(Protocol):
     def begin(self, envs: Any, policy: Any, seed: int | None) -> None: ...
@@ -108,8 +110,9 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
 
 def obstacle_position_error(prediction: torch.Tensor | None, info: dict) -> torch.Tensor | None:
     """(N, K, 3): an auxiliary head's estimate minus each obstacle's true centre, where ``prediction`` is the task's
-    obstacle label (``info["obstacle_label"]``: K obstacles of F values each, the centre first); None where it is not
-    (no prediction, or another width)."""
+    obstacle label (``info["obstacle_label"]``: K obstacles of F values each, the centre first), its obstacles matched
+    to the true ones by the order of least summed squared distance (``spec.match_obstacles``: an estimate in another
+    order than the label's counts as right); None where it is not (no prediction, or another width)."""
     label = info.get("obstacle_label", info.get("obstacle_pos"))
     if prediction is None or label is None or prediction.shape != label.shape or "obstacle_pos" not in info:
         return None
@@ -117,6 +120,9 @@ def obstacle_position_error(prediction: torch.Tensor | None, info: dict) -> torc
     true = true[:, None] if true.ndim == 2 else true  # (N, K, 3)
     k = true.shape[1]
     estimate = prediction.cpu().double().reshape(len(true), k, -1)[..., :3]
+    if k > 1:
+        perm, _ = match_obstacles(estimate, true)
+        estimate = torch.take_along_dim(estimate, perm[..., None], dim=1)
     return estimate - true
 
 
