@@ -49,7 +49,9 @@ Method
    against the rollout; the action is the step from the observed agent pose to the rollout's next agent pose.
    When the state departs from the rollout (the arm branches or lags otherwise than modelled, the agent is
    decoupled unexpectedly, another scene, or the plan ran out) the row is replanned from the
-   observation. The whole computation is deterministic (no randomness; numpy float64).
+   observation; with ``same_way`` (a DAgger teacher's setting) a row of the same scene is first replanned only along
+   its plan's way around (the waypoints not passed yet), from scratch where none of those is safe. The whole
+   computation is deterministic (no randomness; numpy float64).
 
 All rows needing a plan in one call are planned in one batched rollout (rows x candidates).
 """
