@@ -111,6 +111,9 @@ def perception(r: dict[str, Any], model: str = "visual") -> str:
     elif "obstacle_error" in r:
         x, y, z = (100 * e for e in r["obstacle_error_xyz"])
         text = f", obstacle estimate off by {100 * r['obstacle_error']:.1f} cm (x {x:.1f}, y {y:.1f}, z {z:.1f})"
+        each = r.get("obstacle_error_each", [])
+        if len(each) > 1:  # several obstacles, in the label's order
+            text += "; per obstacle, nearest to the start first: " + ", ".join(f"{100 * e:.1f}" for e in each) + " cm"
     return text + (f", obstacle hidden {r['obstacle_hidden']:.0%} of steps" if "obstacle_hidden" in r else "")
 
 

@@ -12,7 +12,7 @@ import torch
 
 from ms_visavoid.policies import NaivePolicy, load_policy
 from ms_visavoid.spec import GREY
-from ms_visavoid.tools.evaluation import episode_quotas, evaluate
+from ms_visavoid.tools.evaluation import episode_quotas, evaluate, obstacle_position_error
 from ms_visavoid.vector import make_vec_env
 
 REPO = Path(__file__).resolve().parents[1]
@@ -136,9 +136,24 @@ def test_obstacle_estimate_error_is_recorded_per_episode(scalar_envs):
     # along each axis: all of it in y
     assert all(r["obstacle_error_xyz"] == pytest.approx([0.0, 0.03, 0.0], abs=1e-5) for r in estimated["records"])
     assert estimated["obstacle_error_xyz"] == pytest.approx([0.0, 0.03, 0.0], abs=1e-5)
+    assert estimated["obstacle_error_each"] == pytest.approx([0.03], abs=1e-5)  # one obstacle
     # the estimate changes nothing else
-    errors = ("obstacle_error", "obstacle_error_xyz")
+    errors = ("obstacle_error", "obstacle_error_xyz", "obstacle_error_each")
     assert [{k: v for k, v in r.items() if k not in errors} for r in estimated["records"]] == plain["records"]
+
+
+def test_the_estimate_of_several_obstacles_is_matched_to_them_whatever_its_order():
+    """obstacle_position_error: an estimate listing three obstacles in another order than the label's is exact; one
+    obstacle 5 cm off counts as that obstacle's error alone."""
+    centres = torch.tensor([[[0.1, 0.2, 0.3], [0.4, -0.1, 0.5], [-0.2, 0.3, 0.6]]])
+    label = torch.cat([centres, torch.ones(1, 3, 6)], -1).reshape(1, 27)  # centre, then 6 more values each
+    info = {"obstacle_label": label, "obstacle_pos": centres}
+    shuffled = label.reshape(1, 3, 9)[:, [1, 2, 0]].reshape(1, 27)
+    assert torch.linalg.norm(obstacle_position_error(shuffled, info), dim=-1).max() < 1e-9
+    off = shuffled.reshape(1, 3, 9).clone()
+    off[0, 0, 2] += 0.05  # slot 0 holds the label's obstacle 1
+    distance = torch.linalg.norm(obstacle_position_error(off.reshape(1, 27), info), dim=-1)[0]
+    assert distance.tolist() == pytest.approx([0.0, 0.05, 0.0])
 
 
 class SeededImageEnv(SeededFakeEnv):

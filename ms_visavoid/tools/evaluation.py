@@ -84,7 +84,7 @@ def record_outcome(record: dict[str, Any]) -> str:
 
 SCENE_KEYS = ("target_pos", "obstacle_pos")
 """The scene of an episode, fixed within it (m, sub-scene frame; the first obstacle's centre), kept in its record."""
-PERCEPTION_KEYS = ("obstacle_error", "obstacle_error_xyz", "obstacle_pixels", "obstacle_hidden")
+PERCEPTION_KEYS = ("obstacle_error", "obstacle_error_xyz", "obstacle_error_each", "obstacle_pixels", "obstacle_hidden")
 """Per-episode records of what the policy saw and estimated (see ``evaluate``), where the policy or observation has it."""
 
 
@@ -92,8 +92,8 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
     """Rates (fractions in [0, 1]) and means of a list of episode records, with the std where useful.
 
     ``collision_{kind}_rate``: episodes that ended in that kind of collision (an obstacle contact first);
-    ``obstacle_error``, ``obstacle_error_xyz`` (per axis), ``obstacle_pixels``, ``obstacle_hidden``: the means of
-    the records' own, where every record has one.
+    ``obstacle_error``, ``obstacle_error_xyz`` (per axis), ``obstacle_error_each`` (per obstacle), ``obstacle_pixels``,
+    ``obstacle_hidden``: the means of the records' own, where every record has one.
     """
     success, fail, timeout, ret, length = (np.array([r[k] for r in records], dtype=np.float64)
                                            for k in ("success", "fail", "timeout", "return", "length"))
@@ -135,7 +135,9 @@ def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed
     ``collision``, ``return``, ``length`` and, where the task reports them, the scene's ``target_pos`` and
     ``obstacle_pos`` (lists of 3, m); for a policy with ``predict_obstacle``, also ``obstacle_error``: the
     mean over the episode's steps of the distance (m) between its estimate and the obstacle's centre (with several
-    obstacles, averaged over them), and ``obstacle_error_xyz``: the mean absolute error (m) along x, y and z (z is the
+    obstacles, averaged over them; the estimates matched to the obstacles, ``obstacle_position_error``),
+    ``obstacle_error_each``: that distance per obstacle (K values, in the label's order: nearest to the start tool point
+    first), and ``obstacle_error_xyz``: the mean absolute error (m) along x, y and z (z is the
     camera's depth axis); for image
     observations, also ``obstacle_pixels``: the obstacle's pixels in the image the policy acted on, averaged over
     the episode's steps, and ``obstacle_hidden``: the fraction of those steps where none showed (the sphere
@@ -151,6 +153,7 @@ def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed
     counted = np.zeros(n, dtype=np.int64)
     returns, lengths = torch.zeros(n, dtype=torch.float64), torch.zeros(n, dtype=torch.int64)
     obstacle_errors, axis_errors = torch.zeros(n, dtype=torch.float64), torch.zeros(n, 3, dtype=torch.float64)
+    each_errors = None  # (n, K), from the first scored step
     obstacle_pixels, hidden_steps = torch.zeros(n, dtype=torch.float64), torch.zeros(n, dtype=torch.int64)
     records: list[dict[str, Any] | None] = [None] * episodes
     predict = getattr(policy, "predict_obstacle", None)
@@ -179,7 +182,10 @@ def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed
             error = obstacle_position_error(prediction, final)
             scored = error is not None
             if scored:  # the obstacles do not move within an episode: the step's own are the ones seen
-                obstacle_errors += torch.linalg.norm(error, dim=-1).mean(-1)
+                distance = torch.linalg.norm(error, dim=-1)  # (n, K)
+                each_errors = torch.zeros_like(distance) if each_errors is None else each_errors
+                each_errors += distance
+                obstacle_errors += distance.mean(-1)
                 axis_errors += error.abs().mean(-2)
             if recorded is not None and recorded.any():
                 recorder.record_step(recorded, episode, info["final_observation"], action, reward, final, prediction,
@@ -196,12 +202,15 @@ def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed
                 if scored:
                     records[j]["obstacle_error"] = float(obstacle_errors[i] / lengths[i])
                     records[j]["obstacle_error_xyz"] = (axis_errors[i] / lengths[i]).tolist()
+                    records[j]["obstacle_error_each"] = (each_errors[i] / lengths[i]).tolist()
                 if seen:
                     records[j]["obstacle_pixels"] = float(obstacle_pixels[i] / lengths[i])
                     records[j]["obstacle_hidden"] = float(hidden_steps[i] / lengths[i])
                 counted[i] += 1
             done = torch.from_numpy(ended)
             returns[done], lengths[done], obstacle_errors[done], axis_errors[done] = 0.0, 0, 0.0, 0.0
+            if each_errors is not None:
+                each_errors[done] = 0.0
             obstacle_pixels[done], hidden_steps[done] = 0.0, 0
     finally:
         if recorder is not None:
