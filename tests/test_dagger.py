@@ -157,6 +157,25 @@ def test_teacher_noise_perturbs_the_executed_actions_but_not_the_stored_labels()
     assert 0.1 < float((actions - 0.25).std()) < 0.3 and actions.abs().max() <= 1.0  # the noisy executed actions
 
 
+def test_the_set_aux_loss_scores_the_head_whatever_order_it_lists_the_obstacles_in():
+    """--aux-loss set: a clutter student's auxiliary loss is the matched one, so a label given in another order of its
+    obstacles costs the same; the plain loss does not."""
+    from ms_visavoid.spec import LabelLayout
+
+    layout = LabelLayout.of("Gen3ReachAvoidClutter-v1")
+    obs_space, act_space = spaces("visual")
+    torch.manual_seed(0)
+    obs = {"image": torch.randint(0, 255, (8, 1, 64, 64), dtype=torch.uint8), "state": torch.randn(8, 23)}
+    label, action = torch.randn(8, 27), torch.zeros(8, 6)
+    shuffled = label.reshape(8, 3, 9)[:, [2, 0, 1]].reshape(8, 27)
+    losses = {}
+    for name, kw in (("set", dict(label_layout=layout)), ("ordered", {})):
+        student = dagger.DAgger(obs_space, act_space, obstacle_dim=27, lr=0.0, **kw)
+        losses[name] = [student.update(obs, action, y)["obstacle_loss"] for y in (label, shuffled)]
+    assert losses["set"][0] == pytest.approx(losses["set"][1], rel=1e-6)
+    assert losses["ordered"][0] != pytest.approx(losses["ordered"][1], rel=1e-3)
+
+
 def test_bad_arguments_are_refused_with_what_to_change():
     with pytest.raises(ValueError, match="multiple of --num-envs"):
         dagger.resolve_args(dagger.Args(round_steps=1001, num_envs=8))
