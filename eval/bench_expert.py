@@ -29,14 +29,15 @@ import numpy as np
 import torch
 import tyro
 
+from ms_visavoid.baselines import dagger
 from ms_visavoid.policies import load_policy
-from ms_visavoid.policies.expert import ExpertPolicy
 from ms_visavoid.spec import TASK_ID, LabelLayout
 from ms_visavoid.tools.evaluation import evaluate
 from ms_visavoid.vector import make_vec_env
 
 TEACHERS = {"expert (replans from scratch)": {}, "expert, same way around (--same-way)": dict(same_way=True)}
-"""The labelling benchmark's teachers: ``ExpertPolicy`` keyword arguments beside DAgger's track_tolerance 0.05."""
+"""The labelling benchmark's teachers: ``baselines/dagger.py`` arguments beside ``--teacher expert`` (its
+``make_teacher`` builds each, tracking within its default ``--track-tolerance``)."""
 
 
 @dataclass
@@ -88,14 +89,15 @@ def label_benchmark(args: Args) -> dict:
     layout = LabelLayout.of(args.env_id)
     driver = load_policy(args.driver, env_id=args.env_id)
     envs = make_vec_env(args.num_envs, driver.model, seed=args.seed, num_workers=0, env_id=args.env_id)
-    teachers = {name: ExpertPolicy(track_tolerance=0.05, layout=layout, **kw) for name, kw in TEACHERS.items()}
+    teachers = {name: dagger.make_teacher(dagger.Args(teacher="expert", env_id=args.env_id, **kw))
+                for name, kw in TEACHERS.items()}
     times = {name: 0.0 for name in teachers}
     switches = {name: 0 for name in teachers}
     last_way: dict[str, dict[int, np.ndarray | None]] = {name: {} for name in teachers}
     obs, info = envs.reset(seed=args.seed)
     steps, episodes = 0, 0
     while steps < args.steps:
-        scalar = torch.cat([info["obstacle_label"], obs["state"]], 1) if isinstance(obs, dict) else obs
+        scalar = dagger.expert_input(obs, info["obstacle_label"])
         centres = layout.parse(layout.split(scalar.double().numpy())[0]).centre  # (N, K, 3)
         for name, teacher in teachers.items():
             start = time.perf_counter()
@@ -133,12 +135,15 @@ def label_benchmark(args: Args) -> dict:
 
 def main(args: Args) -> dict:
     torch.set_num_threads(1)
-    if args.driver is not None:
-        out = label_benchmark(args)
-        print(json.dumps(out, indent=1))
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(out, indent=1) + "\n")
-        return out
+    out = label_benchmark(args) if args.driver is not None else cost_benchmark(args)
+    print(json.dumps(out, indent=1))
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(out, indent=1) + "\n")
+    return out
+
+
+def cost_benchmark(args: Args) -> dict:
+    """The expert (or ``args.policy``) acting, its calls and the environment steps timed (see the module docstring)."""
     policy = Timed(load_policy(args.policy, model="scalar"))
     envs = make_vec_env(args.num_envs, "scalar", seed=1_000_000_000, num_workers=0)
     step, env_time = envs.step, []
@@ -163,9 +168,6 @@ def main(args: Args) -> dict:
            "env_ms_per_step": 1000 * float(np.sum(env_time)) / policy.rows,
            "policy_ms_per_call_median": 1000 * float(np.median(calls)),
            "policy_ms_per_call_max": 1000 * float(calls.max()), "calls": len(calls)}
-    print(json.dumps(out, indent=1))
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(out, indent=1) + "\n")
     return out
 
 

@@ -152,8 +152,8 @@ def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed
     quota = episode_quotas(episodes, n)
     counted = np.zeros(n, dtype=np.int64)
     returns, lengths = torch.zeros(n, dtype=torch.float64), torch.zeros(n, dtype=torch.int64)
-    obstacle_errors, axis_errors = torch.zeros(n, dtype=torch.float64), torch.zeros(n, 3, dtype=torch.float64)
-    each_errors = None  # (n, K), from the first scored step
+    axis_errors = torch.zeros(n, 3, dtype=torch.float64)
+    each_errors = None  # (n, K): each obstacle's summed distance; from the first scored step
     obstacle_pixels, hidden_steps = torch.zeros(n, dtype=torch.float64), torch.zeros(n, dtype=torch.int64)
     records: list[dict[str, Any] | None] = [None] * episodes
     predict = getattr(policy, "predict_obstacle", None)
@@ -183,9 +183,7 @@ def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed
             scored = error is not None
             if scored:  # the obstacles do not move within an episode: the step's own are the ones seen
                 distance = torch.linalg.norm(error, dim=-1)  # (n, K)
-                each_errors = torch.zeros_like(distance) if each_errors is None else each_errors
-                each_errors += distance
-                obstacle_errors += distance.mean(-1)
+                each_errors = distance if each_errors is None else each_errors + distance
                 axis_errors += error.abs().mean(-2)
             if recorded is not None and recorded.any():
                 recorder.record_step(recorded, episode, info["final_observation"], action, reward, final, prediction,
@@ -200,15 +198,16 @@ def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed
                               "return": float(returns[i]), "length": int(lengths[i]),
                               **{key: final[key][i].tolist() for key in SCENE_KEYS if key in final}}
                 if scored:
-                    records[j]["obstacle_error"] = float(obstacle_errors[i] / lengths[i])
+                    each = each_errors[i] / lengths[i]
+                    records[j]["obstacle_error"] = float(each.mean())
                     records[j]["obstacle_error_xyz"] = (axis_errors[i] / lengths[i]).tolist()
-                    records[j]["obstacle_error_each"] = (each_errors[i] / lengths[i]).tolist()
+                    records[j]["obstacle_error_each"] = each.tolist()
                 if seen:
                     records[j]["obstacle_pixels"] = float(obstacle_pixels[i] / lengths[i])
                     records[j]["obstacle_hidden"] = float(hidden_steps[i] / lengths[i])
                 counted[i] += 1
             done = torch.from_numpy(ended)
-            returns[done], lengths[done], obstacle_errors[done], axis_errors[done] = 0.0, 0, 0.0, 0.0
+            returns[done], lengths[done], axis_errors[done] = 0.0, 0, 0.0
             if each_errors is not None:
                 each_errors[done] = 0.0
             obstacle_pixels[done], hidden_steps[done] = 0.0, 0
