@@ -10,7 +10,9 @@ target and the obstacle for each outcome (where the scene is recorded), the obst
 start-target path (horizontal distance and height above it, where the scene has one obstacle) and the success rate
 by that horizontal distance and, for a policy that
 estimates the obstacle, how far off its estimate was for each outcome, and for an image policy how often the obstacle
-was hidden from its camera, per outcome; then, for each pair,
+was hidden from its camera, per outcome, and (where the records hold each obstacle's visibility, ``evaluate``'s
+``obstacle_hidden_each``) the success rate by how long the episode's most hidden obstacle was hidden and, per obstacle
+shape, by how long the obstacle of that shape was hidden; then, for each pair,
 on the episodes both played: solved by both, by the first only, by the second only, and the exact McNemar test
 of the two success rates (two-sided binomial test on the episodes solved by one only: the chance of a split at
 least that uneven if the two policies were equally good), over all shared episodes and per evaluation seed.
@@ -31,6 +33,7 @@ from scipy.stats import binomtest
 
 from ms_visavoid.eval.evaluate import EVAL_SEED_BASE, SEED_STRIDE
 from ms_visavoid.robot.constants import START_TCP
+from ms_visavoid.spec import OBSTACLE_SHAPES
 from ms_visavoid.tools.cli import run_command_line
 from ms_visavoid.tools.evaluation import PERCEPTION_KEYS, SCENE_KEYS, record_outcome
 
@@ -97,7 +100,59 @@ def profile(records: dict[int, dict[str, Any]]) -> dict[str, Any]:
             inside = [r["success"] for seed, r in records.items() if low <= offsets[seed][0] < high]
             out["success_by_path_offset"].append({"from_m": low, "to_m": high, "episodes": len(inside),
                                                   "success_rate": float(np.mean(inside)) if inside else None})
+    if all("obstacle_hidden_each" in r and "obstacle_shape" in r for r in records.values()):
+        out["occlusion"] = occlusion(list(records.values()))
     return out
+
+
+HIDDEN_BINS = (0.0, 0.1, 0.25, 0.5, 1.0)
+"""Bins of the fraction of an episode's steps an obstacle was hidden from every camera of the policy (0 pixels):
+exactly 0 (always seen), then (0, 0.1], (0.1, 0.25], (0.25, 0.5], (0.5, 1]."""
+
+
+def success_by_hidden(records: list[dict[str, Any]], hidden: list[float]) -> list[dict[str, Any]]:
+    """Episodes and success rate in each of ``HIDDEN_BINS``, by one hidden fraction per record."""
+    bins = [(0.0, 0.0), *itertools.pairwise(HIDDEN_BINS)]
+    out = []
+    for low, high in bins:
+        inside = [r["success"] for r, h in zip(records, hidden, strict=True)
+                  if (h == 0.0 if high == 0.0 else low < h <= high)]
+        out.append({"from": low, "to": high, "episodes": len(inside),
+                    "success_rate": float(np.mean(inside)) if inside else None})
+    return out
+
+
+def occlusion(records: list[dict[str, Any]]) -> dict[str, Any]:
+    """Success by occlusion, from records with ``obstacle_hidden_each`` and ``obstacle_shape``: by the fraction of
+    steps the episode's most hidden obstacle was hidden (``most_hidden``), and per shape (``by_shape``: the obstacles of
+    that shape, their mean hidden fraction, and the success rate by the most hidden one of that shape in the episode,
+    over the episodes that have one)."""
+    most = [max(r["obstacle_hidden_each"]) for r in records]
+    by_shape = {}
+    for index, name in enumerate(OBSTACLE_SHAPES):
+        have = [(r, [h for h, s in zip(r["obstacle_hidden_each"], r["obstacle_shape"], strict=True) if s == index])
+                for r in records]
+        have = [(r, h) for r, h in have if h]
+        if have:
+            by_shape[name] = {"obstacles": sum(len(h) for _, h in have),
+                              "mean_hidden": float(np.mean([x for _, h in have for x in h])),
+                              "success_by_hidden": success_by_hidden([r for r, _ in have], [max(h) for _, h in have])}
+    return {"mean_hidden_each": float(np.mean([x for r in records for x in r["obstacle_hidden_each"]])),
+            "most_hidden": success_by_hidden(records, most), "by_shape": by_shape}
+
+
+def occlusion_text(occ: dict[str, Any]) -> str:
+    """``occlusion``'s figures as lines of text (hidden fractions and rates in %)."""
+    def bins(rows: list[dict[str, Any]]) -> str:
+        return ", ".join(("0" if b["to"] == 0 else f"{100 * b['from']:g}-{100 * b['to']:g}") + f": {b['episodes']} "
+                         + (f"({100 * b['success_rate']:.1f}%)" if b["success_rate"] is not None else "(-)") for b in rows)
+
+    lines = [f"  obstacles hidden on {100 * occ['mean_hidden_each']:.1f}% of steps on average; success by the most "
+             f"hidden obstacle's % of steps hidden: " + bins(occ["most_hidden"])]
+    for name, shape in occ["by_shape"].items():
+        lines.append(f"  {name} ({shape['obstacles']} obstacles, hidden {100 * shape['mean_hidden']:.1f}% of steps): "
+                     + bins(shape["success_by_hidden"]))
+    return "\n".join(lines)
 
 
 def mcnemar_p(first_only: int, second_only: int) -> float:
@@ -156,6 +211,8 @@ def main(args: Args) -> dict[str, Any]:
         if "mean_obstacle_hidden_by_outcome" in p:
             print("  obstacle hidden from the camera (% of steps): " + ", ".join(
                 f"{kind} {100 * h:.0f}" for kind, h in p["mean_obstacle_hidden_by_outcome"].items()))
+        if "occlusion" in p:
+            print(occlusion_text(p["occlusion"]))
     for pair in out["pairs"]:
         print(f"{pair['first']} vs {pair['second']}: {pair['shared_episodes']} shared episodes, solved by both "
               f"{pair['both']}, first only {pair['first_only']}, second only {pair['second_only']} "

@@ -110,7 +110,7 @@ def test_naive_evaluation_is_deterministic_and_independent_of_batch_and_model(vi
     assert [r["return"] for r in other["records"]] != [r["return"] for r in a["records"]]
     # the visual observation (rendered camera) gives the same episodes
     visual = evaluate(NaivePolicy("visual"), visual_envs, 3, seed=0)
-    perception = ("obstacle_pixels", "obstacle_hidden")
+    perception = ("obstacle_pixels", "obstacle_hidden", "obstacle_pixels_each", "obstacle_hidden_each", "obstacle_shape")
     assert [{k: v for k, v in r.items() if k not in perception} for r in visual["records"]] == a["records"]
     # one env instead of two: the same episodes, each once
     single = make_vec_env(1, "scalar", seed=0, num_workers=0)
@@ -182,7 +182,13 @@ def test_obstacle_visibility_is_recorded_per_episode_for_image_observations(visu
     # on the task: the sphere shows in the naive policy's images, and a scalar observation has no such field
     visual = evaluate(NaivePolicy("visual"), visual_envs, 2, seed=0)
     assert all(r["obstacle_pixels"] > 0 and 0 <= r["obstacle_hidden"] < 1 for r in visual["records"])
-    assert "obstacle_hidden" not in evaluate(NaivePolicy("scalar"), scalar_envs, 1, seed=0)
+    # one obstacle, no segmentation noise: its own pixels (the task's info, for the observation acted on) are the
+    # obstacle class's pixels of the image, step by step
+    for r in visual["records"]:
+        assert r["obstacle_pixels_each"] == pytest.approx([r["obstacle_pixels"]])
+        assert r["obstacle_hidden_each"] == pytest.approx([r["obstacle_hidden"]]) and r["obstacle_shape"] == [0]
+    scalar = evaluate(NaivePolicy("scalar"), scalar_envs, 1, seed=0)
+    assert not {"obstacle_hidden", "obstacle_hidden_each"} & set(scalar)
 
 
 def test_records_keep_the_scene(scalar_envs):

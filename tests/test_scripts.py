@@ -232,6 +232,26 @@ def test_compare_pairs_episodes_by_seed(tmp_path):
         compare.episodes(tmp_path / "c.json")
 
 
+def test_compare_reports_success_by_how_long_each_obstacle_was_hidden():
+    """compare.occlusion: success by the episode's most hidden obstacle, and per shape by the obstacle of that shape."""
+    def record(success, hidden, shape):
+        return {"success": success, "obstacle_hidden_each": hidden, "obstacle_shape": shape}
+
+    records = [record(True, [0.0, 0.0, 0.0], [0, 1, 2]), record(True, [0.05, 0.0, 0.0], [0, 1, 2]),
+               record(False, [0.0, 0.6, 0.2], [0, 1, 2]), record(False, [0.3, 0.0, 0.0], [1, 1, 1])]
+    occ = compare.occlusion(records)
+    assert occ["mean_hidden_each"] == pytest.approx(1.15 / 12)
+    bins = {(b["from"], b["to"]): (b["episodes"], b["success_rate"]) for b in occ["most_hidden"]}
+    assert bins == {(0.0, 0.0): (1, 1.0), (0.0, 0.1): (1, 1.0), (0.1, 0.25): (0, None), (0.25, 0.5): (1, 0.0),
+                    (0.5, 1.0): (1, 0.0)}
+    assert sorted(occ["by_shape"]) == ["box", "capsule", "sphere"]
+    box = {(b["from"], b["to"]): b["episodes"] for b in occ["by_shape"]["box"]["success_by_hidden"]}
+    assert occ["by_shape"]["box"]["obstacles"] == 6 and box[(0.0, 0.0)] == 2 and box[(0.5, 1.0)] == 1
+    assert box[(0.25, 0.5)] == 1  # the all-box scene: its most hidden box
+    assert occ["by_shape"]["capsule"]["success_by_hidden"][2]["episodes"] == 1  # hidden 20%: (0.1, 0.25]
+    assert "hidden on 9.6% of steps" in compare.occlusion_text(occ)
+
+
 def test_evaluate_refuses_seeds_outside_its_scheme_before_starting_anything(tmp_path):
     with pytest.raises(ValueError, match=r"--seeds 90001: evaluation seeds must be in 0 \.\. 4999"):
         cli.main(["--policy", "naive", "--episodes", "1", "--seeds", "0", "90001", "--num-workers", "0"])

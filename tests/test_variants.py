@@ -305,6 +305,23 @@ def test_the_side_camera_sees_height_and_every_shape_is_drawn(clutter_cameras):
     assert all((obs["image"][0, view] == GREY["obstacle"]).sum() > 3 for view in (0, 1))
 
 
+def test_each_obstacles_visible_pixels_are_reported_over_every_camera(clutter_cameras):
+    """info["obstacle_visible_px"]: each obstacle's own pixels over both cameras (what occlusion is measured by); they
+    add up to the obstacle class's pixels of the image; an obstacle under the floor shows none."""
+    env = VisAvoidObservation(clutter_cameras, "visual")
+    base = env.unwrapped
+    centres = [[0.3, 0.35, 0.55], [0.35, -0.4, 0.5], [-0.3, 0.4, -0.5]]
+    obs, info = env.reset(seed=0, options=dict(OPEN_VIEW, obstacle_pos=centres, obstacle_shapes=OBSTACLE_SHAPES))
+    raw = base.get_obs(unflattened=True)["sensor_data"]
+    own = [sum(int((raw[camera]["segmentation"][0, ..., 0] == int(slot[OBSTACLE_SHAPES[k]].per_scene_id[0])).sum())
+               for camera in base.camera_names) for k, slot in enumerate(base.obstacle_actors)]
+    assert info["obstacle_visible_px"].tolist() == [own] and own[0] > 3 and own[1] > 3 and own[2] == 0
+    assert int(info["obstacle_visible_px"].sum()) == int((obs["image"] == GREY["obstacle"]).sum())
+    for _ in range(3):  # each step's info describes the observation it returns
+        obs, _, _, _, info = env.step(torch.zeros(1, 6))
+        assert int(info["obstacle_visible_px"].sum()) == int((obs["image"] == GREY["obstacle"]).sum())
+
+
 def test_the_batch_carries_a_variant():
     """make_vec_env(env_id=...): the task's own spaces; each row's sizes come from its own first seed."""
     from ms_visavoid.vector import make_vec_env

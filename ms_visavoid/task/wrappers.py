@@ -15,6 +15,11 @@ followed by the same 23 values: (N, 26) by default.
 
 The label stays in ``info["obstacle_label"]`` (the auxiliary head's label; ``info["obstacle_pos"]`` by default); the
 visual observation never contains it.
+
+The visual wrapper adds ``info["obstacle_visible_px"]``, int64 (N, K): each obstacle's pixels in the returned
+observation's image, summed over its cameras, before the reality gap's segmentation noise (what the cameras could see
+of it: 0 where it is out of the picture or behind the arm or another obstacle), obstacles in the order of
+``info["obstacle_pos"]``. Evaluation's per-obstacle occlusion reads it (``tools.evaluation.evaluate``).
 """
 
 from __future__ import annotations
@@ -66,6 +71,10 @@ class VisAvoidObservation(gym.ObservationWrapper):
         if model == "visual":
             self.grey = self._grey_lookup(base)
             self.grey_numpy = self.grey.cpu().numpy()
+            self.slot = self._slot_lookup(base)
+            self.slot_numpy = self.slot.cpu().numpy()
+            self.visible_px: torch.Tensor | None = None
+            """(N, K): each obstacle's pixels in the last observation (``info["obstacle_visible_px"]``)."""
             base.sensor_params_in_obs = False  # not read here (see Gen3ReachAvoidEnv.sensor_params_in_obs)
         # The base env's spaces become this observation's (ManiSkill's update_obs_space), so that wrappers that read
         # them (CPUGymWrapper, ManiSkillVectorEnv, gymnasium's check_env) see what is observed.
@@ -87,6 +96,43 @@ class VisAvoidObservation(gym.ObservationWrapper):
             lut[obstacle.per_scene_id.long()] = GREY["obstacle"]
         return lut
 
+    @staticmethod
+    def _slot_lookup(base) -> torch.Tensor:
+        """(ids, K) int64, segmentation id -> one-hot of the obstacle it belongs to (any shape's actor of its slot); a
+        zero row for anything else."""
+        lut = torch.zeros(max(base.segmentation_id_map) + 1, len(base.obstacle_actors), dtype=torch.int64,
+                          device=base.device)
+        for k, slot in enumerate(base.obstacle_actors):
+            for actor in slot.values():
+                lut[actor.per_scene_id.long(), k] = 1
+        return lut
+
+    def _visible(self, views) -> torch.Tensor:
+        """(N, K) int64: each obstacle's pixels over the cameras' segmentation ``views`` (N, H, W each): a histogram
+        of the ids per row, summed per obstacle."""
+        ids = len(self.slot)
+        if views[0].device.type == "cpu":
+            rows = np.stack([v.numpy() for v in views], axis=1).reshape(len(views[0]), -1)
+            counts = np.stack([np.bincount(row, minlength=ids) for row in rows])
+            return torch.from_numpy(counts @ self.slot_numpy)
+        rows = torch.stack(views, dim=1).flatten(1).long()
+        offset = torch.arange(len(rows), device=rows.device)[:, None] * ids
+        counts = torch.bincount((rows + offset).flatten(), minlength=len(rows) * ids).reshape(len(rows), ids)
+        return counts @ self.slot
+
+    def reset(self, **kwargs):
+        obs, info = super().reset(**kwargs)
+        return obs, self._with_visibility(info)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        return obs, reward, terminated, truncated, self._with_visibility(info)
+
+    def _with_visibility(self, info: dict) -> dict:
+        if self.model == "visual" and self.visible_px is not None:
+            info["obstacle_visible_px"] = self.visible_px
+        return info
+
     def observation(self, obs: dict):
         state = agent_state(obs)
         if self.noise is not None and self.model == "scalar":
@@ -99,6 +145,7 @@ class VisAvoidObservation(gym.ObservationWrapper):
             return torch.cat([obstacle[:, : self.obstacle_dim].float(), state], dim=1)
         data = obs["sensor_data"]
         views = [data[name]["segmentation"][..., 0] for name in self.cameras]  # (N, H, W) each
+        self.visible_px = self._visible(views)
         if views[0].device.type == "cpu":  # numpy's lookup: a fraction of torch's on one 64x64 frame
             image = self.grey_numpy[np.stack([v.numpy() for v in views], axis=1)]
         else:

@@ -84,7 +84,8 @@ def record_outcome(record: dict[str, Any]) -> str:
 
 SCENE_KEYS = ("target_pos", "obstacle_pos")
 """The scene of an episode, fixed within it (m, sub-scene frame; the first obstacle's centre), kept in its record."""
-PERCEPTION_KEYS = ("obstacle_error", "obstacle_error_xyz", "obstacle_error_each", "obstacle_pixels", "obstacle_hidden")
+PERCEPTION_KEYS = ("obstacle_error", "obstacle_error_xyz", "obstacle_error_each", "obstacle_pixels", "obstacle_hidden",
+                   "obstacle_pixels_each", "obstacle_hidden_each")
 """Per-episode records of what the policy saw and estimated (see ``evaluate``), where the policy or observation has it."""
 
 
@@ -93,7 +94,8 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
 
     ``collision_{kind}_rate``: episodes that ended in that kind of collision (an obstacle contact first);
     ``obstacle_error``, ``obstacle_error_xyz`` (per axis), ``obstacle_error_each`` (per obstacle), ``obstacle_pixels``,
-    ``obstacle_hidden``: the means of the records' own, where every record has one.
+    ``obstacle_hidden``, ``obstacle_pixels_each``, ``obstacle_hidden_each`` (per obstacle): the means of the records'
+    own, where every record has one.
     """
     success, fail, timeout, ret, length = (np.array([r[k] for r in records], dtype=np.float64)
                                            for k in ("success", "fail", "timeout", "return", "length"))
@@ -126,6 +128,52 @@ def obstacle_position_error(prediction: torch.Tensor | None, info: dict) -> torc
     return estimate - true
 
 
+class _Sight:
+    """Per row, sums over the episode's steps of what the policy's cameras showed: the obstacle class's pixels in the
+    image it acted on (after any segmentation noise) and, where the environments give ``info["obstacle_visible_px"]``
+    (the reset's and every step's, for the observation returned), each obstacle's own pixels (``evaluate``)."""
+
+    def __init__(self, n: int, reset_info: dict):
+        self.image = False  # whether the observations have an image (set by the first)
+        self.pixels, self.hidden = torch.zeros(n, dtype=torch.float64), torch.zeros(n, dtype=torch.int64)
+        self.visible = reset_info.get("obstacle_visible_px")  # (n, K), of the observation the policy acts on next
+        shape = self.visible.shape if self.visible is not None else (n, 0)
+        self.pixels_each, self.hidden_each = torch.zeros(shape, dtype=torch.float64), torch.zeros(shape, dtype=torch.int64)
+
+    def add(self, obs) -> None:
+        """The observation the policy acts on this step."""
+        from ms_visavoid.spec import GREY
+
+        self.image = isinstance(obs, dict) and "image" in obs
+        if self.image:
+            pixels = (obs["image"] == GREY["obstacle"]).flatten(1).sum(1).cpu()
+            self.pixels += pixels.double()
+            self.hidden += pixels == 0
+        if self.visible is not None:
+            visible = self.visible.cpu()
+            self.pixels_each += visible.double()
+            self.hidden_each += visible == 0
+
+    def next(self, info: dict) -> None:
+        """The step's info: the visibility of the observation it returned (after any auto-reset)."""
+        if self.visible is not None:
+            self.visible = info["obstacle_visible_px"]
+
+    def record(self, i: int, length: int, final: dict) -> dict[str, Any]:
+        """Row ``i``'s episode (``length`` steps): its means, and the scene's obstacle shapes with its visibility."""
+        out = {}
+        if self.image:
+            out.update(obstacle_pixels=float(self.pixels[i] / length), obstacle_hidden=float(self.hidden[i] / length))
+        if self.visible is not None:
+            out.update(obstacle_pixels_each=(self.pixels_each[i] / length).tolist(),
+                       obstacle_hidden_each=(self.hidden_each[i].double() / length).tolist(),
+                       obstacle_shape=final["obstacle_shape"][i].tolist())
+        return out
+
+    def clear(self, done: torch.Tensor) -> None:
+        self.pixels[done], self.hidden[done], self.pixels_each[done], self.hidden_each[done] = 0.0, 0, 0.0, 0
+
+
 @torch.no_grad()
 def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed: int | None = None) -> dict[str, Any]:
     """Play ``episodes`` episodes of ``policy`` on ``envs`` (reset with ``seed``; None: the env's own), each counted once.
@@ -141,24 +189,25 @@ def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed
     camera's depth axis); for image
     observations, also ``obstacle_pixels``: the obstacle's pixels in the image the policy acted on, averaged over
     the episode's steps, and ``obstacle_hidden``: the fraction of those steps where none showed (the sphere
-    out of the picture or behind the arm). The policy should be deterministic (no exploration noise).
+    out of the picture or behind the arm); where the environments give ``info["obstacle_visible_px"]`` (the visual
+    observation: each obstacle's pixels in the image, before any segmentation noise), also ``obstacle_pixels_each`` and
+    ``obstacle_hidden_each`` (K values, obstacles in ``info["obstacle_pos"]``'s order): the same per obstacle, over
+    all of the policy's cameras, and the scene's ``obstacle_shape`` (K indices of ``spec.OBSTACLE_SHAPES``). The
+    policy should be deterministic (no exploration noise).
     """
-    from ms_visavoid.spec import GREY
-
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
-    obstacle_grey = GREY["obstacle"]
     n = envs.num_envs
     quota = episode_quotas(episodes, n)
     counted = np.zeros(n, dtype=np.int64)
     returns, lengths = torch.zeros(n, dtype=torch.float64), torch.zeros(n, dtype=torch.int64)
     axis_errors = torch.zeros(n, 3, dtype=torch.float64)
     each_errors = None  # (n, K): each obstacle's summed distance; from the first scored step
-    obstacle_pixels, hidden_steps = torch.zeros(n, dtype=torch.float64), torch.zeros(n, dtype=torch.int64)
     records: list[dict[str, Any] | None] = [None] * episodes
     predict = getattr(policy, "predict_obstacle", None)
     rows = np.arange(n)
-    obs, _ = envs.reset(seed=seed)
+    obs, info = envs.reset(seed=seed)
+    sight = _Sight(n, info)
     base_seed = int(envs.seed)
     if recorder is not None:
         recorder.begin(envs, policy, base_seed)
@@ -168,12 +217,9 @@ def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed
             recorded = recorder.select(episode) if recorder is not None else None
             action = policy(obs)
             prediction = predict(obs) if predict is not None else None
-            seen = isinstance(obs, dict) and "image" in obs
-            if seen:
-                pixels = (obs["image"] == obstacle_grey).flatten(1).sum(1).cpu()
-                obstacle_pixels += pixels.double()
-                hidden_steps += pixels == 0
+            sight.add(obs)
             obs, reward, terminated, truncated, info = envs.step(action)
+            sight.next(info)
             returns += reward.cpu().double()
             lengths += 1
             terminated, truncated = terminated.cpu().bool(), truncated.cpu().bool()
@@ -202,15 +248,13 @@ def evaluate(policy, envs, episodes: int, recorder: Recorder | None = None, seed
                     records[j]["obstacle_error"] = float(each.mean())
                     records[j]["obstacle_error_xyz"] = (axis_errors[i] / lengths[i]).tolist()
                     records[j]["obstacle_error_each"] = each.tolist()
-                if seen:
-                    records[j]["obstacle_pixels"] = float(obstacle_pixels[i] / lengths[i])
-                    records[j]["obstacle_hidden"] = float(hidden_steps[i] / lengths[i])
+                records[j].update(sight.record(i, int(lengths[i]), final))
                 counted[i] += 1
             done = torch.from_numpy(ended)
             returns[done], lengths[done], axis_errors[done] = 0.0, 0, 0.0
             if each_errors is not None:
                 each_errors[done] = 0.0
-            obstacle_pixels[done], hidden_steps[done] = 0.0, 0
+            sight.clear(done)
     finally:
         if recorder is not None:
             recorder.end()

@@ -10,7 +10,8 @@ Auto-reset: when row i ends, the returned observation is the first of its next e
 ``info["final_observation"]`` / ``info["final_info"]`` hold that step's observation and task info
 for every row (meaningful where ``terminated | truncated``). ``info["obstacle_pos"]`` and
 ``info["obstacle_label"]`` are always those of the returned observation (the label: the auxiliary head's target;
-the obstacle's position for the dissertation's task).
+the obstacle's position for the dissertation's task), and so is the visual observation's ``info["obstacle_visible_px"]``
+(each obstacle's pixels in the returned image, ``VisAvoidObservation``).
 
 Any registered variant (``env_id``, ``ms_visavoid.spec.VARIANTS``) batches the same way; the observation space is
 the task's own (``VisAvoidObservation.single_observation_space``: more camera views, a longer scalar label). For a
@@ -136,10 +137,10 @@ class EnvGroup:
 
     @staticmethod
     def _info(info: dict) -> dict:
-        return {k: info[k] for k in INFO_KEYS}
+        return {k: info[k] for k in (*INFO_KEYS, *VIEW_KEYS) if k in info}
 
     def _info_cat(self, infos: list[dict]) -> dict:
-        return {k: _cat([i[k] for i in infos]) for k in INFO_KEYS}
+        return {k: _cat([i[k] for i in infos]) for k in self._info(infos[0])}
 
     def step(self, action: torch.Tensor):
         action = torch.as_tensor(action, dtype=torch.float32, device=self.device)
@@ -165,20 +166,20 @@ class EnvGroup:
         final_info = dict(info, episode_return=self.returns.clone(), episode_length=self.lengths.clone(),
                           episode_seed=torch.as_tensor(self.seeds.copy()), timeout=truncated & ~terminated)
         final_obs = _clone(obs)
-        labels = {k: info[k].clone() for k in LABEL_KEYS}
+        labels = {k: info[k].clone() for k in (*LABEL_KEYS, *VIEW_KEYS) if k in info}
         if done.any():
             idx = done.nonzero().flatten()
             self.seeds[idx.cpu().numpy()] += self.stride
             if self.gpu:
                 new_obs, new_info = self.envs[0].reset(options=dict(env_idx=idx))
                 _set_rows(obs, idx, _rows(new_obs, idx))
-                for k in LABEL_KEYS:
+                for k in labels:
                     labels[k][idx] = new_info[k][idx]
             else:
                 for i in idx.tolist():
                     new_obs, new_info = self.envs[i].reset(seed=int(self.seeds[i]))
                     _set_rows(obs, i, _rows(new_obs, 0))
-                    for k in LABEL_KEYS:
+                    for k in labels:
                         labels[k][i] = new_info[k][0]
             self.returns[idx] = 0
             self.lengths[idx] = 0
@@ -192,6 +193,9 @@ class EnvGroup:
 
 LABEL_KEYS = ("obstacle_pos", "obstacle_label")
 """The info keys that the batch's top-level info gives for the returned observation (after any auto-reset)."""
+VIEW_KEYS = ("obstacle_visible_px",)
+"""Info keys of the observation wrapper (the visual one's), batched where the environments give them: in the reset's
+info, in ``final_info`` and, for the returned observation, at the top level like ``LABEL_KEYS``."""
 
 
 def _worker(conn, model: str, n: int, task_kwargs: dict | None, threads: int, env_id: str = TASK_ID):
