@@ -7,6 +7,7 @@ The run directory itself (checkpoints, resume, provenance, the log file): ``ms_v
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -17,7 +18,7 @@ import numpy as np
 from ms_visavoid.baselines.run_dir import TrainState, log_line, read_log, save_best
 from ms_visavoid.policies import TrainedPolicy
 from ms_visavoid.policies.networks import Obs
-from ms_visavoid.spec import TASK_ID
+from ms_visavoid.spec import TASK_ID, LabelLayout
 from ms_visavoid.tools.evaluation import PERCEPTION_KEYS, evaluate
 
 EVAL_KEYS = ("success_rate", "episodic_reward", "episodic_reward_std", "episode_length", "fail_rate", "timeout_rate",
@@ -28,12 +29,21 @@ EVAL_KEYS = ("success_rate", "episodic_reward", "episodic_reward_std", "episode_
 def make_envs(args: Any, num_envs: int, seed: int):
     """The training (or in-training evaluation) environments of a td3.py or dagger.py run: a ``VisAvoidVecEnv`` of
     ``args.model`` stepped by ``args.num_workers`` processes, with ``args.num_obstacles`` (None: the task's own) on
-    ``args.env_id`` (td3.py, which has no such argument: Gen3ReachAvoid-v1)."""
+    ``args.env_id``."""
     from ms_visavoid.vector import make_vec_env  # the simulator loads only when environments are made
 
     return make_vec_env(num_envs, args.model, seed=seed, num_workers=args.num_workers,
                         task_kwargs=None if args.num_obstacles is None else dict(num_obstacles=args.num_obstacles),
                         env_id=getattr(args, "env_id", TASK_ID))
+
+
+def label_layout(args: Any) -> LabelLayout:
+    """How a run's task lays out its obstacle label (``args.env_id``, ``args.num_obstacles``; None: the task's own):
+    the privileged input of a teacher or critic, and the auxiliary head's output. A ValueError for an unknown task."""
+    layout = LabelLayout.of(getattr(args, "env_id", TASK_ID))
+    if args.num_obstacles is None or args.num_obstacles == layout.num_obstacles:
+        return layout
+    return dataclasses.replace(layout, num_obstacles=args.num_obstacles)
 
 
 EnvFn = Callable[[Any, int, int], Any]

@@ -65,7 +65,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ms_visavoid.baselines.common import evaluate_and_log, make_envs, run_summary, training_envs
+from ms_visavoid.baselines.common import evaluate_and_log, label_layout, make_envs, run_summary, training_envs
 from ms_visavoid.baselines.replay import LabelledStates
 from ms_visavoid.baselines.run_dir import Means, TrainState, begin_run, log_line, parse_resumable, save_latest, start_state
 from ms_visavoid.policies import DetourPolicy, PolicySpec
@@ -208,12 +208,6 @@ def resolve_args(args: Args) -> Args:
         raise ValueError(f"--num-obstacles must be >= 1 (the teacher goes around an obstacle), got {args.num_obstacles}")
     label_layout(args)  # refuses an unknown --env-id
     return args
-
-
-def label_layout(args: Args) -> LabelLayout:
-    """How the task's obstacle label is laid out: the teacher's input and the auxiliary head's output."""
-    layout = LabelLayout.of(args.env_id)
-    return layout if args.num_obstacles is None else dataclasses.replace(layout, num_obstacles=args.num_obstacles)
 
 
 def round_of(step: int, args: Args) -> int:

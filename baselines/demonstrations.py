@@ -24,15 +24,15 @@ import numpy as np
 import torch
 
 from ms_visavoid.baselines.replay import NStepReturns, ReplayBuffer, replace_rows
-from ms_visavoid.spec import TASK_ID
+from ms_visavoid.spec import TASK_ID, LabelLayout
 
 REWARD_TOLERANCE = 1e-4
 """How far a replayed reward may be from the recorded one (float32 physics; the task's rewards are O(1) to O(10))."""
 
 
-def read_episodes(path: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+def read_episodes(path: Path, env_id: str = TASK_ID) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """The file's ``env_info`` and, per episode, its seed, actions (T, 6) and rewards (T,); clear errors for a missing
-    or foreign file."""
+    file or one recorded on another task than ``env_id``."""
     path = Path(path)
     meta_path = path.with_suffix(".json")
     if not path.is_file() or not meta_path.is_file():
@@ -41,8 +41,10 @@ def read_episodes(path: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
                                 "ms_visavoid.tools.demos --out DIR")
     meta = json.loads(meta_path.read_text())
     env_info = meta.get("env_info", {})
-    if env_info.get("env_id") != TASK_ID:
-        raise ValueError(f"--demos {path}: recorded on {env_info.get('env_id')!r}; baselines/td3.py trains on {TASK_ID}")
+    if env_info.get("env_id") != env_id:
+        raise ValueError(f"--demos {path}: recorded on {env_info.get('env_id')!r}, but this run trains on {env_id}: "
+                         f"record them there (python -m ms_visavoid.tools.demos --env-id {env_id}) or pass --env-id "
+                         f"{env_info.get('env_id')}")
     episodes = []
     with h5py.File(path, "r") as f:
         for episode in meta["episodes"]:
@@ -57,15 +59,16 @@ def read_episodes(path: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
 
 
 def load_demonstrations(path: Path, model: str, env_fn: Callable[[int], Any], gamma: float = 0.99, n_step: int = 1,
-                        bootstrap_on_truncation: bool = True) -> ReplayBuffer:
+                        bootstrap_on_truncation: bool = True, env_id: str = TASK_ID) -> ReplayBuffer:
     """Every episode of ``path`` as transitions of ``model`` in a ``ReplayBuffer`` of exactly their number (minus
     nothing: n-step windows are flushed at each episode's end). ``env_fn(seed)`` makes one environment of ``model``
-    (a vector env of 1, ``ms_visavoid.vector.make_vec_env``'s contract)."""
-    _, episodes = read_episodes(path)
+    (a vector env of 1 of ``env_id``, ``ms_visavoid.vector.make_vec_env``'s contract: a reset with an episode's seed
+    draws its scene, sizes included); the labels are the task's ``obstacle_label``."""
+    _, episodes = read_episodes(path, env_id)
     env = env_fn(0)
     try:
         buffer = ReplayBuffer(sum(len(e["actions"]) for e in episodes), env.single_observation_space,
-                              env.single_action_space)
+                              env.single_action_space, label_dim=LabelLayout.of(env_id).dim)
         for k, episode in enumerate(episodes):
             replay_episode(env, episode, buffer, NStepReturns(n_step, gamma), bootstrap_on_truncation,
                            where=f"{path} episode {k} (seed {episode['seed']})")
@@ -77,7 +80,7 @@ def load_demonstrations(path: Path, model: str, env_fn: Callable[[int], Any], ga
 def replay_episode(env: Any, episode: dict[str, Any], buffer: ReplayBuffer, nstep: NStepReturns,
                    bootstrap_on_truncation: bool, where: str) -> None:
     obs, info = env.reset(seed=episode["seed"])
-    label = info["obstacle_pos"]
+    label = info["obstacle_label"]
     steps = len(episode["actions"])
     for t, action in enumerate(torch.as_tensor(episode["actions"])):
         next_obs, reward, terminated, truncated, info = env.step(action[None])
@@ -90,7 +93,7 @@ def replay_episode(env: Any, episode: dict[str, Any], buffer: ReplayBuffer, nste
             raise ValueError(f"{where}: the episode ends at step {t} in the replay and at step {steps - 1} in the file; "
                              "it was recorded on another version of the task: record it again")
         real_next_obs = replace_rows(next_obs, info["final_observation"], ended) if ended[0] else next_obs
-        next_label = info["final_info"]["obstacle_pos"] if ended[0] else info["obstacle_pos"]
+        next_label = info["final_info"]["obstacle_label"] if ended[0] else info["obstacle_label"]
         done = terminated if bootstrap_on_truncation else ended
         transitions = nstep.push(obs, action[None], reward, real_next_obs, done, ended, label, next_label)
         if ended[0]:
@@ -100,4 +103,4 @@ def replay_episode(env: Any, episode: dict[str, Any], buffer: ReplayBuffer, nste
                 transitions = nstep.push(obs, action[None], reward, real_next_obs, done, ended, label, next_label)
         if transitions is not None:
             buffer.add(*transitions)
-        obs, label = next_obs, info["obstacle_pos"]
+        obs, label = next_obs, info["obstacle_label"]

@@ -56,9 +56,10 @@ def replay_fields(observation_space: gym.Space, action_space: gym.Space,
     return fields
 
 
-def replay_memory_bytes(buffer_size: int, observation_space: gym.Space, action_space: gym.Space) -> int:
-    """Bytes of a full replay buffer."""
-    fields = replay_fields(observation_space, action_space).values()
+def replay_memory_bytes(buffer_size: int, observation_space: gym.Space, action_space: gym.Space,
+                        label_dim: int = OBSTACLE_DIM) -> int:
+    """Bytes of a full replay buffer (labels of ``label_dim`` values)."""
+    fields = replay_fields(observation_space, action_space, label_dim).values()
     return buffer_size * sum(math.prod(shape) * np.dtype(dtype).itemsize for shape, dtype in fields)
 
 
@@ -130,10 +131,14 @@ class _Ring:
 
 
 class ReplayBuffer(_Ring):
-    """Preallocated ring of transitions; the oldest are overwritten once ``capacity`` is reached."""
+    """Preallocated ring of transitions; the oldest are overwritten once ``capacity`` is reached. Each keeps the
+    obstacle label of its state and of the next (``label_dim`` values: the obstacle position by default; the task's
+    ``obstacle_label``), stored as ``obstacle_pos`` / ``next_obstacle_pos``."""
 
-    def __init__(self, capacity: int, observation_space: gym.Space, action_space: gym.Space):
-        super().__init__(capacity, space_model(observation_space), replay_fields(observation_space, action_space))
+    def __init__(self, capacity: int, observation_space: gym.Space, action_space: gym.Space,
+                 label_dim: int = OBSTACLE_DIM):
+        super().__init__(capacity, space_model(observation_space),
+                         replay_fields(observation_space, action_space, label_dim))
 
     def add(self, obs: Obs, action, reward, next_obs: Obs, done, obstacle_pos, next_obstacle_pos, n_steps=None) -> None:
         n = len(reward)

@@ -72,6 +72,7 @@ from tqdm import tqdm
 from ms_visavoid.baselines.common import (
     EnvFn,
     evaluate_and_log,
+    label_layout,
     make_envs,
     run_summary,
     training_envs,
@@ -87,8 +88,8 @@ from ms_visavoid.baselines.replay import (
 )
 from ms_visavoid.baselines.run_dir import Means, TrainState, begin_run, log_line, parse_resumable, save_latest, start_state
 from ms_visavoid.policies.checkpoint import load_actor
-from ms_visavoid.policies.networks import Actor, Critic, Obs, count_parameters, net_kwargs, obs_to
-from ms_visavoid.spec import MODELS
+from ms_visavoid.policies.networks import OBSTACLE_DIM, Actor, Critic, Obs, count_parameters, net_kwargs, obs_to
+from ms_visavoid.spec import MODELS, TASK_ID
 from ms_visavoid.tools.cli import run_command_line
 
 
@@ -122,8 +123,11 @@ class Args:
     eval_seed_offset: int = 1_500_000_000
     """every evaluation resets its environments with seed + eval_seed_offset: the same episodes each time, far from
     the training seeds and from eval/evaluate.py's (10^9 + ...), so best.pt is not chosen on the reported episodes"""
-    num_obstacles: int = 1
-    """obstacles per scene (0: the easy variant used by the learning test)"""
+    env_id: str = TASK_ID
+    """the task: Gen3ReachAvoid-v1 or a registered variant (ms_visavoid.spec.VARIANTS), e.g. Gen3ReachAvoidClutter-v1:
+    the auxiliary label, the privileged critics' input and --demos are that task's (its obstacle label)"""
+    num_obstacles: int | None = None
+    """obstacles per scene (None: the task's own; 0: the easy variant used by the learning test)"""
     log_freq: int = 10_000
     """steps between loss lines in log.jsonl"""
     buffer_size: int = 200_000
@@ -205,6 +209,7 @@ def resolve_args(args: Args) -> Args:
         raise ValueError(f"--time-budget must be > 0 seconds (or left out), got {args.time_budget}")
     if args.replay_ratio <= 0 or args.num_envs > args.buffer_size or args.model not in MODELS:
         raise ValueError(f"need replay_ratio > 0, num_envs <= buffer_size and model in {list(MODELS)}: {args}")
+    label_layout(args)  # refuses an unknown --env-id
     if args.critic_input == "privileged" and args.model != "visual":
         raise ValueError("--critic-input privileged gives a visual actor's critics the obstacle label and the state; "
                          "the scalar model's critics see them already: leave it out with --model scalar")
@@ -251,12 +256,12 @@ class TD3:
                  exploration_noise: float = 0.2, actor_lr: float = 1e-4, critic_lr: float = 1e-4,
                  aux_lr: float | None = None, hidden_dim: int = 256, feature_dim: int = 128,
                  critic_input: str = "observation", critic_layer_norm: bool = False, anchor_weight: float = 0.0,
-                 actor_delay: int = 0, device: torch.device | str = "cpu"):
+                 actor_delay: int = 0, obstacle_dim: int = OBSTACLE_DIM, device: torch.device | str = "cpu"):
         self.device = torch.device(device)
         self.gamma, self.tau, self.policy_noise, self.noise_clip = gamma, tau, policy_noise, noise_clip
         self.policy_frequency, self.exploration_noise = policy_frequency, exploration_noise
         self.critic_input, self.anchor_weight, self.actor_delay = critic_input, anchor_weight, actor_delay
-        self.net_kwargs = net_kwargs(observation_space, action_space, hidden_dim, feature_dim)
+        self.net_kwargs = net_kwargs(observation_space, action_space, hidden_dim, feature_dim, obstacle_dim)
         self.critic_kwargs = critic_kwargs(self.net_kwargs, critic_input, critic_layer_norm)
         self.actor = Actor(**self.net_kwargs).to(self.device)
         self.model = self.actor.model
@@ -281,7 +286,8 @@ class TD3:
                    noise_clip=args.noise_clip, policy_frequency=args.policy_frequency,
                    exploration_noise=args.exploration_noise, actor_lr=args.actor_lr, critic_lr=args.critic_lr,
                    aux_lr=args.aux_lr, critic_input=args.critic_input, critic_layer_norm=args.critic_layer_norm,
-                   anchor_weight=args.anchor_weight, actor_delay=args.actor_delay, device=device)
+                   anchor_weight=args.anchor_weight, actor_delay=args.actor_delay,
+                   obstacle_dim=label_layout(args).dim, device=device)
 
     def start_from(self, actor: Actor) -> None:
         """RL fine-tuning: the actor and its target become a copy of ``actor`` (same sizes), and the anchor too where
@@ -424,14 +430,14 @@ def store_step(obs: Obs, label: torch.Tensor, action: torch.Tensor, result: tupl
     ended = terminated | truncated
     final = info["final_info"]
     real_next_obs = replace_rows(next_obs, info["final_observation"], ended)
-    next_label = torch.where(ended[:, None], final["obstacle_pos"], info["obstacle_pos"])
+    next_label = torch.where(ended[:, None], final["obstacle_label"], info["obstacle_label"])
     done = terminated if args.bootstrap_on_truncation else ended
     transitions = nstep.push(obs, action, reward, real_next_obs, done, ended, label, next_label)
     if transitions is not None:
         buffer.add(*transitions)
     for i in ended.nonzero().flatten().tolist():
         stats.add({"train_return": final["episode_return"][i], "train_success": final["success"][i]})
-    return next_obs, info["obstacle_pos"]
+    return next_obs, info["obstacle_label"]
 
 
 def sample_batch(buffer: ReplayBuffer, demos: ReplayBuffer | None, args: Args, rng: np.random.Generator,
@@ -468,7 +474,7 @@ def train_loop(args: Args, agent: TD3, buffer: ReplayBuffer, rng: np.random.Gene
 
     pbar = tqdm(total=args.total_timesteps, initial=state.global_step, unit="step", dynamic_ncols=True)
     obs, info = envs.reset(seed=train_seed)
-    label = info["obstacle_pos"]
+    label = info["obstacle_label"]
     if args.init_actor is not None and state.global_step == 0:
         evaluate()  # the initial policy's own score, the curve's first point
 
@@ -542,8 +548,9 @@ def main(args: Args | None = None, env_fn: EnvFn = make_envs) -> dict[str, Any]:
         agent = TD3.from_args(args, obs_space, act_space, device)
         if args.init_actor is not None:
             agent.start_from(initial_actor(args.init_actor, agent))
-        buffer = ReplayBuffer(args.buffer_size, obs_space, act_space)
-        replay_gb = replay_memory_bytes(args.buffer_size, obs_space, act_space) / 1e9
+        label_dim = label_layout(args).dim
+        buffer = ReplayBuffer(args.buffer_size, obs_space, act_space, label_dim=label_dim)
+        replay_gb = replay_memory_bytes(args.buffer_size, obs_space, act_space, label_dim) / 1e9
         print(f"td3 {args.model}: actor {count_parameters(agent.actor):,} params, critics ({args.critic_input}) 2 x "
               f"{count_parameters(agent.qf1):,}, replay buffer {args.buffer_size:,} transitions = {replay_gb:.2f} GB; "
               f"device {device}; run dir {args.run_dir}")
@@ -552,7 +559,7 @@ def main(args: Args | None = None, env_fn: EnvFn = make_envs) -> dict[str, Any]:
         if args.demos is not None:
             one_env = dataclasses.replace(args, num_workers=0)
             demos = load_demonstrations(args.demos, args.model, lambda seed: env_fn(one_env, 1, seed), args.gamma,
-                                        args.n_step, args.bootstrap_on_truncation)
+                                        args.n_step, args.bootstrap_on_truncation, env_id=args.env_id)
             print(f"demonstrations: {demos.size:,} transitions of {args.demos}, {args.demo_ratio:.0%} of every batch")
         train_loop(args, agent, buffer, rng, state, envs, eval_envs, train_seed, demos)
     return {**run_summary(args, agent, state), "buffer_size": buffer.size}

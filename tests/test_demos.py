@@ -69,3 +69,27 @@ def check_td3_replays_them(path):
     np.testing.assert_array_equal(demos.data["action"], actions)
     assert demos.data["done"].nonzero()[0].tolist() == [lengths[0] - 1, sum(lengths) - 1]  # successes terminate
     assert demos.data["obs_image"].dtype == np.uint8 and demos.data["obs_image"].max() > 0
+
+
+def test_demonstrations_of_a_variant_replay_into_its_own_training_environment(tmp_path):
+    """--env-id: the expert's clutter episodes (full resets: the sizes come from each seed) replay with the recorded
+    rewards into td3.py's buffer of that task, its 27-value label per transition; another task's run refuses them."""
+    import pytest
+
+    from ms_visavoid.baselines.demonstrations import load_demonstrations
+    from ms_visavoid.spec import CLUTTER_TASK_ID
+    from ms_visavoid.vector import make_vec_env
+
+    out = record(Args(policy="expert", episodes=2, seed=3, out=tmp_path, env_id=CLUTTER_TASK_ID))
+    assert out["kept"] == 2
+    meta = json.loads((tmp_path / "expert.json").read_text())
+    assert meta["env_info"]["env_id"] == CLUTTER_TASK_ID
+    demos = load_demonstrations(tmp_path / "expert.h5", "scalar",
+                                lambda seed: make_vec_env(1, "scalar", seed=seed, env_id=CLUTTER_TASK_ID),
+                                env_id=CLUTTER_TASK_ID)
+    assert demos.size == sum(e["elapsed_steps"] for e in meta["episodes"])
+    assert demos.data["obstacle_pos"].shape == (demos.size, 27)
+    np.testing.assert_array_equal(demos.data["obstacle_pos"], demos.data["obs_state"][:, :27])  # the label it saw
+    with pytest.raises(ValueError, match="recorded on 'Gen3ReachAvoidClutter-v1', but this run trains on "
+                                         "Gen3ReachAvoid-v1"):
+        load_demonstrations(tmp_path / "expert.h5", "scalar", lambda seed: make_vec_env(1, "scalar", seed=seed))

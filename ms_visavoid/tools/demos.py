@@ -8,7 +8,9 @@
 The first writes ``OUT/expert.h5`` and ``OUT/expert.json`` with ManiSkill's ``RecordEpisode`` (state-based:
 ``obs_mode="state_dict"``, environment states recorded), keeping the successful episodes only unless
 ``--keep-failures``. Attempt k is reset with seed ``seed + k``, so the scenes are the task's own and a replay
-resets them again from the seed. The second is ManiSkill's own ``replay_trajectory`` with this package's task
+resets them again from the seed (on a variant whose obstacle sizes are drawn, every attempt is a full reset, a
+reconfiguration, as ``ms_visavoid.vector``'s first reset of a row: the sizes come from the seed too). The second is
+ManiSkill's own ``replay_trajectory`` with this package's task
 registered: it converts the file into any observation mode, the segmentation camera included.
 
 The files, as ManiSkill writes them (its documentation: "Demonstrations"):
@@ -17,7 +19,8 @@ The files, as ManiSkill writes them (its documentation: "Demonstrations"):
   ``pd_ee_target_delta_pose`` actions in [-1, 1]), ``env_states`` (T + 1 states: the arm's joint positions and
   velocities, the obstacle's and the target's poses), ``obs`` (T + 1 observations of ``state_dict``),
   ``rewards`` (T,), ``terminated``, ``truncated``, ``success``, ``fail`` (T,) bool;
-- ``expert.json``: ``env_info`` (``env_id`` "Gen3ReachAvoid-v1", ``env_kwargs``, ``max_episode_steps`` 250),
+- ``expert.json``: ``env_info`` (``env_id``: "Gen3ReachAvoid-v1" or ``--env-id``'s variant, ``env_kwargs``,
+  ``max_episode_steps`` 250),
   ``source_type``, ``source_desc``, and ``episodes``: per episode ``episode_id``, ``episode_seed``, ``reset_kwargs``,
   ``control_mode``, ``elapsed_steps``, ``success``.
 """
@@ -35,7 +38,7 @@ from mani_skill.utils.wrappers.record import RecordEpisode
 from tqdm import tqdm
 
 from ms_visavoid.policies import load_policy
-from ms_visavoid.spec import TASK_ID
+from ms_visavoid.spec import TASK_ID, VARIANTS
 from ms_visavoid.task.wrappers import VisAvoidObservation
 from ms_visavoid.tools.cli import run_command_line
 
@@ -55,20 +58,26 @@ class Args:
     """keep every episode, failed ones included"""
     max_attempts: int | None = None
     """stop after this many episodes even if fewer were kept (default: 2 * episodes + 10)"""
+    env_id: str = TASK_ID
+    """the task: Gen3ReachAvoid-v1 or a registered variant (ms_visavoid.spec.VARIANTS); the policy reads its scalar
+    observation (the expert: every obstacle of the variant's label)"""
 
 
 def record(args: Args) -> dict:
     """Play and record until ``args.episodes`` are kept; returns counts, the files and the wall time."""
     if args.episodes < 1 or args.seed < 0:
         raise ValueError(f"--episodes must be >= 1 and --seed >= 0, got {args.episodes} and {args.seed}")
-    policy = load_policy(args.policy, model="scalar", seed=args.seed)
+    if args.env_id not in VARIANTS:
+        raise ValueError(f"--env-id {args.env_id!r} is not a task of this package: use one of {', '.join(VARIANTS)}")
+    policy = load_policy(args.policy, model="scalar", seed=args.seed, env_id=args.env_id)
     if policy.model != "scalar":
         raise ValueError(f"{args.policy} reads the {policy.model} observation; demonstrations are recorded from the "
                          "scalar one (the expert, naive, random or a scalar model)")
     name = "expert" if args.policy == "expert" else Path(args.policy).stem
     max_attempts = args.max_attempts or 2 * args.episodes + 10
     # no render_backend given: the file's env_kwargs must let replay_trajectory render the camera modes
-    env = gym.make(TASK_ID, obs_mode="state_dict", num_envs=1, sim_backend="physx_cpu")
+    env = gym.make(args.env_id, obs_mode="state_dict", num_envs=1, sim_backend="physx_cpu")
+    reset_options = dict(reconfigure=True) if env.unwrapped.obstacle_size_range is not None else None
     env = RecordEpisode(env, str(args.out), trajectory_name=name, save_video=False, save_on_reset=False,
                         source_type="motionplanning" if args.policy == "expert" else "rl",
                         source_desc=f"ms_visavoid.tools.demos --policy {args.policy} --seed {args.seed}: "
@@ -79,7 +88,7 @@ def record(args: Args) -> dict:
     try:
         with tqdm(total=args.episodes, unit="episode", desc=f"recording {name}") as bar:
             while kept < args.episodes and attempts < max_attempts:
-                obs, _ = scalar.reset(seed=args.seed + attempts)
+                obs, _ = scalar.reset(seed=args.seed + attempts, options=reset_options)
                 attempts += 1
                 done = False
                 while not done:
