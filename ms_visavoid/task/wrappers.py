@@ -118,7 +118,7 @@ class VisAvoidObservation(gym.ObservationWrapper):
         rows = torch.stack(views, dim=1).flatten(1).long()
         offset = torch.arange(len(rows), device=rows.device)[:, None] * ids
         counts = torch.bincount((rows + offset).flatten(), minlength=len(rows) * ids).reshape(len(rows), ids)
-        return counts @ self.slot
+        return (counts[:, :, None] * self.slot).sum(1)  # not a matmul: CUDA has none for int64
 
     def reset(self, **kwargs):
         obs, info = super().reset(**kwargs)
