@@ -30,6 +30,8 @@ Levers beyond the dissertation, off by default (the defaults are its Table 2; ev
   and Gu 2021, anchored to the frozen initial policy instead of dataset actions).
 - ``--overlap``: the learner's updates run while the workers step the next transitions (``step_async`` /
   ``step_wait`` of ``ms_visavoid.vector``); the actions come from the actor one step's updates earlier.
+- ``--reward-weights T O D S``: the learner's reward weighs the task's four terms (target, obstacle, decoupling,
+  outcome: success or collision); 1 1 1 1 is the task's reward. What the run reports is always the task's reward.
 - Demonstrations: ``--demos FILE.h5`` (``python -m ms_visavoid.tools.demos``'s ManiSkill-format file) is replayed
   into a buffer of its own at the start (``ms_visavoid.baselines.demonstrations``), and every batch draws
   ``--demo-ratio`` (0.5) of its rows from it: RLPD's symmetric sampling (Ball et al., 2023).
@@ -91,6 +93,12 @@ from ms_visavoid.policies.checkpoint import load_actor
 from ms_visavoid.policies.networks import OBSTACLE_DIM, Actor, Critic, Obs, count_parameters, net_kwargs, obs_to
 from ms_visavoid.spec import MODELS, TASK_ID
 from ms_visavoid.tools.cli import run_command_line
+
+
+TASK_REWARD = (1.0, 1.0, 1.0, 1.0)
+"""``--reward-weights`` of the task's own reward."""
+REWARD_TERMS = ("reward_target", "reward_obstacle", "reward_decoupling", "reward_outcome")
+"""The task's reward terms (step info), in ``--reward-weights``' order; they sum to the reward."""
 
 
 @dataclass
@@ -161,6 +169,10 @@ class Args:
     """critic updates per actor (and target) update"""
     bootstrap_on_truncation: bool = True
     """bootstrap at time limits (done = terminated); False: done = terminated | truncated, as the original code"""
+    reward_weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+    """T O D S: the learner's reward is T reward_target + O reward_obstacle + D reward_decoupling + S reward_outcome
+    (the task's four terms, its docstring's Rewards); 1 1 1 1, the default, is the task's reward. Evaluations, logs and
+    best.pt always score the task's reward"""
     device: str = "auto"
     """torch device of the networks: auto (cuda if available), cpu, cuda, cuda:1, ..."""
     torch_threads: int = 0
@@ -217,6 +229,12 @@ def resolve_args(args: Args) -> Args:
         raise ValueError(f"--anchor-weight and --actor-delay must be >= 0, got {args.anchor_weight}, {args.actor_delay}")
     if args.anchor_weight > 0 and args.init_actor is None:
         raise ValueError("--anchor-weight anchors the actor to its initial policy: give that policy with --init-actor")
+    if not all(np.isfinite(args.reward_weights)):
+        raise ValueError(f"--reward-weights must be 4 finite numbers (target, obstacle, decoupling, outcome), got "
+                         f"{args.reward_weights}")
+    if args.demos is not None and tuple(args.reward_weights) != TASK_REWARD:
+        raise ValueError("--demos replays the recorded rewards of the task; --reward-weights would train on others: "
+                         "use one of the two")
     if not 0.0 < args.demo_ratio < 1.0:
         raise ValueError(f"--demo-ratio must be in (0, 1), got {args.demo_ratio}")
     if args.init_actor is not None and not Path(args.init_actor).is_file():
@@ -429,6 +447,7 @@ def store_step(obs: Obs, label: torch.Tensor, action: torch.Tensor, result: tupl
     next_obs, reward, terminated, truncated, info = result
     ended = terminated | truncated
     final = info["final_info"]
+    reward = learner_reward(reward, final, args.reward_weights)
     real_next_obs = replace_rows(next_obs, info["final_observation"], ended)
     next_label = torch.where(ended[:, None], final["obstacle_label"], info["obstacle_label"])
     done = terminated if args.bootstrap_on_truncation else ended
@@ -438,6 +457,13 @@ def store_step(obs: Obs, label: torch.Tensor, action: torch.Tensor, result: tupl
     for i in ended.nonzero().flatten().tolist():
         stats.add({"train_return": final["episode_return"][i], "train_success": final["success"][i]})
     return next_obs, info["obstacle_label"]
+
+
+def learner_reward(reward: torch.Tensor, final: dict, weights) -> torch.Tensor:
+    """The reward the learner stores: the task's (``weights`` 1 1 1 1), else the weighted sum of its terms."""
+    if tuple(weights) == TASK_REWARD:
+        return reward
+    return sum(w * final[term].to(reward.dtype) for w, term in zip(weights, REWARD_TERMS, strict=True))
 
 
 def sample_batch(buffer: ReplayBuffer, demos: ReplayBuffer | None, args: Args, rng: np.random.Generator,

@@ -433,3 +433,20 @@ def test_overlap_steps_the_workers_during_the_updates_and_owes_nothing_at_a_chec
     ckpt = load_checkpoint(tmp_path / "overlap" / "latest.pt")
     assert ckpt["num_updates"] == 41
 
+
+
+def test_reward_weights_train_on_a_weighted_sum_of_the_tasks_terms(scalar_envs):
+    """--reward-weights: 1 1 1 1 stores the task's reward itself; other weights the weighted sum of its four terms
+    (which add up to the reward); a weight that is not finite, or demonstrations with their recorded rewards, refused."""
+    scalar_envs.reset(seed=4)
+    for _ in range(3):
+        _, reward, _, _, info = scalar_envs.step(torch.zeros(scalar_envs.num_envs, 6))
+    final = info["final_info"]
+    assert td3.learner_reward(reward, final, td3.TASK_REWARD) is reward
+    torch.testing.assert_close(td3.learner_reward(reward, final, (0.5, 0.5, 0.5, 0.5)), reward / 2)
+    torch.testing.assert_close(td3.learner_reward(reward, final, (0.0, 2.0, 0.0, 0.0)), 2 * final["reward_obstacle"])
+    assert (final["reward_obstacle"] != 0).any()
+    with pytest.raises(ValueError, match="--reward-weights must be 4 finite numbers"):
+        td3.resolve_args(td3.Args(reward_weights=(1.0, float("nan"), 1.0, 1.0)))
+    with pytest.raises(ValueError, match="--demos replays the recorded rewards"):
+        td3.resolve_args(td3.Args(reward_weights=(0.0, 0.0, 0.0, 1.0), demos=Path("demos/expert.h5")))
