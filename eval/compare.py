@@ -193,8 +193,8 @@ def main(args: Args) -> dict[str, Any]:
         print(f"{name}: {p['episodes']} episodes, {p['outcomes']}; median length of obstacle collisions "
               f"{p['median_length_collision_obstacle']}, of successes {p['median_length_success']}")
         if "mean_target_pos_by_outcome" in p:
-            print("  mean height (m) of the target, the obstacle: " + ", ".join(
-                f"{kind} {target[2]:.2f}, {p['mean_obstacle_pos_by_outcome'][kind][2]:.2f}"
+            print("  mean height (m) of the target, the obstacle(s): " + ", ".join(  # several: their mean height
+                f"{kind} {target[2]:.2f}, {np.mean(np.asarray(p['mean_obstacle_pos_by_outcome'][kind])[..., 2]):.2f}"
                 for kind, target in p["mean_target_pos_by_outcome"].items()))
         if "mean_path_offset_by_outcome" in p:
             print("  obstacle from the start-target path (cm; horizontal, height above): " + ", ".join(

@@ -252,6 +252,21 @@ def test_compare_reports_success_by_how_long_each_obstacle_was_hidden():
     assert "hidden on 9.6% of steps" in compare.occlusion_text(occ)
 
 
+def test_compare_reads_an_evaluation_of_several_obstacles(tmp_path, capsys):
+    """A clutter evaluation's records (K obstacle centres each) print and carry the occlusion profile."""
+    base = 1_000_000_000
+    records = [{"episode": k, "seed": base + k, "success": k % 2 == 0, "fail": k % 2 == 1, "timeout": False,
+                "collision": None if k % 2 == 0 else "obstacle", "return": 1.0, "length": 40,
+                "target_pos": [0.3, 0.0, 0.6], "obstacle_pos": [[0.2, 0.0, 0.5], [0.2, 0.1, 0.4], [0.1, 0.0, 0.7]],
+                "obstacle_hidden_each": [0.0, 0.5 * (k % 2), 0.0], "obstacle_shape": [0, 1, 2]} for k in range(4)]
+    (tmp_path / "clutter.json").write_text(json.dumps({"per_seed": [{"records": records}]}))
+    profile = compare.main(compare.Args(results=[tmp_path / "clutter.json"]))["profiles"][str(tmp_path / "clutter.json")]
+    assert "mean_path_offset_by_outcome" not in profile  # one obstacle's offset from the path only
+    assert profile["occlusion"]["by_shape"]["box"]["success_by_hidden"][0] == {"from": 0.0, "to": 0.0, "episodes": 2,
+                                                                              "success_rate": 1.0}
+    assert "the obstacle(s): collision_obstacle 0.60, 0.53, success 0.60, 0.53" in capsys.readouterr().out  # their mean
+
+
 def test_evaluate_refuses_seeds_outside_its_scheme_before_starting_anything(tmp_path):
     with pytest.raises(ValueError, match=r"--seeds 90001: evaluation seeds must be in 0 \.\. 4999"):
         cli.main(["--policy", "naive", "--episodes", "1", "--seeds", "0", "90001", "--num-workers", "0"])
