@@ -34,7 +34,7 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from ms_visavoid.spec import match_obstacles
+from ms_visavoid.spec import GREY, match_obstacles
 
 
 class Recorder(Protocol):
@@ -142,8 +142,6 @@ class _Sight:
 
     def add(self, obs) -> None:
         """The observation the policy acts on this step."""
-        from ms_visavoid.spec import GREY
-
         self.image = isinstance(obs, dict) and "image" in obs
         if self.image:
             pixels = (obs["image"] == GREY["obstacle"]).flatten(1).sum(1).cpu()
