@@ -84,7 +84,8 @@ class _Ring:
     def _join(self, prefix: str, t: dict[str, torch.Tensor]) -> Obs:
         if self.model == "scalar":
             return t[f"{prefix}_state"]
-        return {"image": t[f"{prefix}_image"], "state": t[f"{prefix}_state"]}
+        start = f"{prefix}_"
+        return {k[len(start):]: v for k, v in t.items() if k.startswith(start)}  # image (, depth), state
 
     def _put(self, rows: dict[str, Any]) -> None:
         n = len(next(iter(rows.values())))

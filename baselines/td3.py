@@ -94,7 +94,6 @@ from ms_visavoid.policies.networks import OBSTACLE_DIM, Actor, Critic, Obs, coun
 from ms_visavoid.spec import MODELS, TASK_ID
 from ms_visavoid.tools.cli import run_command_line
 
-
 TASK_REWARD = (1.0, 1.0, 1.0, 1.0)
 """``--reward-weights`` of the task's own reward."""
 REWARD_TERMS = ("reward_target", "reward_obstacle", "reward_decoupling", "reward_outcome")

@@ -11,7 +11,6 @@ pass), the share of the control period, and the machine's load average (other pr
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from dataclasses import dataclass, field
@@ -23,6 +22,7 @@ import torch
 import tyro
 
 from ms_visavoid.deploy import DeployedPolicy, pixel_centres
+from ms_visavoid.eval.figures import command_line, save_figures
 from ms_visavoid.policies import load_policy
 from ms_visavoid.robot.constants import CONTROL_DT
 from ms_visavoid.task.wrappers import VisAvoidObservation
@@ -102,16 +102,12 @@ def main(args: Args) -> dict:
         act = stats_ms(totals)
         results[f"{size}x{size}"] = dict(act_ms=act, image_ms=stats_ms(images), policy_forward_ms=stats_ms(forwards),
                                          share_of_control_period_p95=act["p95"] / (1000 * CONTROL_DT))
-    out = {"command": f"python eval/bench_deploy.py --policy {args.policy} --calls {args.calls} --mask-sizes "
-                      f"{' '.join(map(str, args.mask_sizes))}",
+    out = {"command": command_line("eval/bench_deploy.py"),
            "policy": args.policy, "calls": args.calls, "episode_frames": len(frames), "torch_threads": 1,
            "control_period_ms": 1000 * CONTROL_DT, "torch": torch.__version__, "cpu": os.cpu_count(),
            "load_average_1min_before_after": [load_before[0], os.getloadavg()[0]],
            "mask_sizes": results}
-    print(json.dumps(out, indent=1))
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(out, indent=1) + "\n")
-    return out
+    return save_figures(args.json, out)
 
 
 if __name__ == "__main__":

@@ -48,6 +48,7 @@ import tyro
 
 import ms_visavoid  # noqa: F401
 from ms_visavoid import vector
+from ms_visavoid.eval.figures import command_line, save_figures
 from ms_visavoid.spec import SPHERE_RADIUS
 from ms_visavoid.task.wrappers import VisAvoidObservation
 from ms_visavoid.tools.evaluation import git_commit
@@ -357,8 +358,7 @@ def main(args: Args) -> None:
                              step_over_floor=round(parts["total"] * floor / 1000, 2))
     step_ms = {k: round(v, 3) for k, v in parts.items()}
     if args.parts_only:
-        args.json_path.parent.mkdir(parents=True, exist_ok=True)
-        args.json_path.write_text(json.dumps(dict(step_ms=step_ms, render_floor=render_floor_json), indent=2) + "\n")
+        save_figures(args.json_path, dict(step_ms=step_ms, render_floor=render_floor_json), echo=False)
         return
 
     specs = configs()
@@ -396,11 +396,9 @@ def main(args: Args) -> None:
                      python=platform.python_version(), torch=torch.__version__,
                      lp_num_threads=os.environ.get("LP_NUM_THREADS"), rasterizer_threads=RASTERIZER_THREADS),
         git_commit=commit,
-        command=" ".join(["python", "eval/bench_env.py", *sys.argv[1:]]),
+        command=command_line("eval/bench_env.py"),
     )
-    args.json_path.parent.mkdir(parents=True, exist_ok=True)
-    args.json_path.write_text(json.dumps(out, indent=2) + "\n")
-    print(f"\nwrote {args.json_path}")
+    save_figures(args.json_path, out, echo=False)
 
 
 if __name__ == "__main__":

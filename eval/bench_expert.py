@@ -20,7 +20,6 @@ sides (more than 90 degrees apart as seen from its centre), per episode.
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +29,7 @@ import torch
 import tyro
 
 from ms_visavoid.baselines import dagger
+from ms_visavoid.eval.figures import command_line, save_figures
 from ms_visavoid.policies import load_policy
 from ms_visavoid.spec import TASK_ID, LabelLayout
 from ms_visavoid.tools.evaluation import evaluate
@@ -120,8 +120,7 @@ def label_benchmark(args: Args) -> dict:
         episodes += len(ended)
         steps += args.num_envs
     envs.close()
-    out = {"command": f"python eval/bench_expert.py --driver {args.driver} --env-id {args.env_id} --steps {args.steps} "
-                      f"--num-envs {args.num_envs} --noise {args.noise} --seed {args.seed}",
+    out = {"command": command_line("eval/bench_expert.py"),
            "driver": args.driver, "env_id": args.env_id, "labels": steps, "episodes_ended": episodes,
            "teachers": {name: {"ms_per_label": 1000 * times[name] / steps,
                                "plans": teacher.stats["replans"], "rows_planned": teacher.stats["plan_rows"],
@@ -136,10 +135,7 @@ def label_benchmark(args: Args) -> dict:
 def main(args: Args) -> dict:
     torch.set_num_threads(1)
     out = label_benchmark(args) if args.driver is not None else cost_benchmark(args)
-    print(json.dumps(out, indent=1))
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(out, indent=1) + "\n")
-    return out
+    return save_figures(args.json, out)
 
 
 def cost_benchmark(args: Args) -> dict:
@@ -160,8 +156,7 @@ def cost_benchmark(args: Args) -> dict:
     wall = time.perf_counter() - start
     envs.close()
     calls = np.array(policy.calls)
-    out = {"command": f"python eval/bench_expert.py --policy {args.policy} --episodes {args.episodes} "
-                      f"--num-envs {args.num_envs}",
+    out = {"command": command_line("eval/bench_expert.py"),
            "episodes": args.episodes, "num_envs": args.num_envs, "success_rate": result["success_rate"],
            "env_steps": policy.rows, "wall_time_s": wall,
            "policy_ms_per_step": 1000 * calls.sum() / policy.rows,

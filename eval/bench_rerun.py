@@ -10,17 +10,17 @@ JPEG per step). Prints the figures and writes them as JSON.
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 import statistics
-import sys
 import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import tyro
+
+from ms_visavoid.eval.figures import command_line, save_figures
 
 
 @dataclass
@@ -93,7 +93,7 @@ def main(args: Args) -> dict:
         "rgb": rgb,
         "machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(),
                     "python": platform.python_version()},
-        "command": " ".join(["python", "eval/bench_rerun.py", *sys.argv[1:]]),
+        "command": command_line("eval/bench_rerun.py"),
     }
     print(f"naive, 1 env, {args.episodes} episodes ({steps} steps), median of {args.repeats}: plain {p:.2f} s, "
           f"recorded {r:.2f} s -> overhead {out['overhead']:+.1%} ({out['ms_per_step_logging']:.3f} ms per step); "
@@ -101,9 +101,7 @@ def main(args: Args) -> dict:
     if rgb:
         print(f"with the render camera, {rgb['episodes']} episodes: overhead {rgb['overhead']:+.1%} "
               f"({rgb['ms_per_step']:.1f} ms per step), file {rgb['file_bytes'] / 1e6:.2f} MB")
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(out, indent=1) + "\n")
-    return out
+    return save_figures(args.json, out, echo=False)
 
 
 if __name__ == "__main__":

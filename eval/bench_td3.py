@@ -17,9 +17,7 @@ time per 25 transitions = 25 / collection rate + 1 / update rate.
 
 from __future__ import annotations
 
-import json
 import multiprocessing as mp
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,6 +30,7 @@ import tyro
 
 from ms_visavoid.baselines import dagger, td3
 from ms_visavoid.baselines.replay import LabelledStates, ReplayBuffer
+from ms_visavoid.eval.figures import command_line, save_figures
 from ms_visavoid.spec import single_observation_space
 from ms_visavoid.vector import make_vec_env
 
@@ -180,7 +179,7 @@ def dagger_update_rate(model: str, batch_size: int, updates: int) -> float:
 
 
 def main(args: Args) -> None:
-    out = {"command": " ".join(sys.argv), "torch_threads": torch.get_num_threads(), "models": {}}
+    out = {"command": command_line("eval/bench_td3.py"), "torch_threads": torch.get_num_threads(), "models": {}}
     for model in ("scalar", "visual"):
         collect = collection_rate(model, args.num_envs, args.num_workers, args.steps)
         updates = update_rate(model, 128, args.updates)
@@ -203,9 +202,7 @@ def main(args: Args) -> None:
             for name, (ratio, learner) in LOOPS[model].items() for overlap in (False, True)}
         out["models"][model] = row
         print(model, row, flush=True)
-    args.json_path.parent.mkdir(parents=True, exist_ok=True)
-    args.json_path.write_text(json.dumps(out, indent=2) + "\n")
-    print(f"wrote {args.json_path}")
+    save_figures(args.json_path, out, echo=False)
 
 
 if __name__ == "__main__":

@@ -25,7 +25,7 @@ from typing import Annotated, Any, Literal
 import tyro
 
 from ms_visavoid.policies import PolicySpec
-from ms_visavoid.spec import TASK_ID, VARIANTS, task_config
+from ms_visavoid.spec import TASK_ID, check_task_id, task_config
 from ms_visavoid.tools.cli import run_command_line
 from ms_visavoid.tools.evaluation import PERCEPTION_KEYS, evaluate, git_commit, mean_std, record_outcome
 from ms_visavoid.vector import make_vec_env
@@ -162,8 +162,7 @@ def validate(args: Args) -> None:
         raise ValueError(f"--episodes must be in 1 .. {SEED_STRIDE}, got {args.episodes}")
     if not args.seeds:
         raise ValueError("--seeds needs at least one seed")
-    if args.env_id not in VARIANTS:
-        raise ValueError(f"--env-id {args.env_id!r} is not a task of this package: use one of {', '.join(VARIANTS)}")
+    check_task_id(args.env_id, "--env-id")
     bad = [s for s in args.seeds if not 0 <= s <= MAX_SEED]
     if bad:
         raise ValueError(f"--seeds {' '.join(map(str, bad))}: evaluation seeds must be in 0 .. {MAX_SEED} (seed s plays "

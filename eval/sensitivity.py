@@ -45,7 +45,7 @@ import tyro
 
 from ms_visavoid.eval.evaluate import EVAL_SEED_BASE, MAX_SEED, METRICS, SEED_STRIDE
 from ms_visavoid.policies import PolicySpec
-from ms_visavoid.spec import TASK_ID, VARIANTS
+from ms_visavoid.spec import TASK_ID, check_task_id
 from ms_visavoid.tools.cli import run_command_line
 from ms_visavoid.tools.evaluation import evaluate, git_commit, mean_std
 from ms_visavoid.vector import make_vec_env
@@ -102,8 +102,7 @@ def parse_policy(text: str, default_seeds: list[int]) -> tuple[str, list[int]]:
 
 def plan(args: Args) -> dict[str, list[float]]:
     """factor -> its levels, checked (one clear ValueError for an unknown factor, a bad level or bad seeds)."""
-    if args.env_id not in VARIANTS:
-        raise ValueError(f"--env-id {args.env_id!r} is not a task of this package: use one of {', '.join(VARIANTS)}")
+    check_task_id(args.env_id, "--env-id")
     if not 1 <= args.episodes <= SEED_STRIDE:
         raise ValueError(f"--episodes must be in 1 .. {SEED_STRIDE}, got {args.episodes}")
     unknown = [f for f in args.factors if f not in FACTORS]

@@ -14,6 +14,10 @@ Inputs, all in the robot's base frame (the task's sub-scene frame):
   array where there is one camera), any resolution, covering the task camera's field of view (``docs/deploy.md``). It is
   sampled to the policy's 64x64 by nearest neighbour on the pixel centres, as the simulator's camera samples the scene,
   then turned into ``spec.GREY``'s grey levels by ``class_map``;
+- ``depths`` (only for a policy trained with ``camera_depth``, e.g. on ``Gen3ReachAvoidDepth-v1``; refused otherwise):
+  one depth image (H, W) per camera, aligned with its mask, in metres along the camera's optical axis (a depth camera's
+  z-depth, not the range along the ray), 0 where the sensor has no reading; sampled as the masks are and encoded as the
+  task encodes its own (``spec.encode_depth``, 1 cm a level);
 - ``class_map``: ``{"arm": ids, "obstacle": ids}`` (``ClassMap``), every other id being the workspace (background);
   with ``"workspace": ids`` as well, an id in no class is refused instead;
 - ``joints``: the seven joint angles (rad); ``tool_pose``: the tool point (m) and its orientation (unit quaternion
@@ -46,7 +50,7 @@ from ms_visavoid.policies import load_policy
 from ms_visavoid.robot.agent_pose import limit_agent, move_agent, scale_action
 from ms_visavoid.robot.constants import AGENT_HIGH, AGENT_LOW, CONTROL_DT, POS_STEP, ROT_STEP
 from ms_visavoid.robot.kinematics import Gen3Model
-from ms_visavoid.spec import GREY, TASK_ID, state_from_poses, task_config
+from ms_visavoid.spec import GREY, TASK_ID, encode_depth, state_from_poses, task_config
 
 QUATERNION_TOLERANCE = 1e-3
 """How far from 1 a quaternion's norm may be (the tool pose's)."""
@@ -205,6 +209,10 @@ class DeployedPolicy:
         if image_shape is not None and list(image_shape) != [len(self.camera_views), *[self.camera_size] * 2]:
             raise DeployInputError(f"{name} sees images {tuple(image_shape)}, but {self.env_id}'s cameras give "
                                    f"{(len(self.camera_views), self.camera_size, self.camera_size)}: name its task")
+        self.reads_depth = config.camera_depth
+        if image_shape is not None and bool(getattr(self.policy.actor, "depth_channels", 0)) != self.reads_depth:
+            raise DeployInputError(f"{name} and {self.env_id} differ in camera_depth (the policy's depth channels: "
+                                   f"{self.policy.actor.depth_channels}): name the task it was trained on")
         self.max_decoupling = float(config.max_decoupling if max_decoupling is None else max_decoupling)
         if not self.max_decoupling > 0:
             raise DeployInputError(f"max_decoupling must be > 0 (m), got {max_decoupling}")
@@ -248,6 +256,27 @@ class DeployedPolicy:
             grey.append(self._grey[np.minimum(resize_mask(mask, self.camera_size), last)])
         return np.stack(grey)
 
+    def depth(self, depths: np.ndarray | Sequence[np.ndarray]) -> np.ndarray:
+        """The policy's depth image (V, 64, 64) uint8 from one depth image per camera (m, any resolution each)."""
+        views = len(self.camera_views)
+        if isinstance(depths, np.ndarray) and depths.ndim == 2:
+            depths = [depths]
+        if not isinstance(depths, (np.ndarray, Sequence)) or len(depths) != views:
+            count = len(depths) if isinstance(depths, (np.ndarray, Sequence)) else type(depths).__name__
+            raise DeployInputError(f"depths: the policy sees {views} camera(s) {self.camera_views}, got {count}")
+        out = []
+        for view, depth in zip(self.camera_views, depths, strict=True):
+            depth = np.asarray(depth)
+            if depth.ndim != 2 or min(depth.shape) < 1 or not np.issubdtype(depth.dtype, np.number):
+                raise DeployInputError(f"depths[{view}]: expected a numeric array (H, W) in metres, got {depth.dtype} "
+                                       f"{depth.shape}")
+            depth = resize_mask(depth, self.camera_size).astype(np.float64)
+            if not np.isfinite(depth).all() or depth.min() < 0:
+                raise DeployInputError(f"depths[{view}]: expected finite distances >= 0 (m; 0 where the sensor has no "
+                                       "reading); replace NaN / inf / negative pixels with 0")
+            out.append(encode_depth(np.round(depth * 1000.0)))
+        return np.stack(out)
+
     def state(self, joints: Any, tool_pose: Any, target_pos: Any) -> np.ndarray:
         """The 23 values (float32) the policy reads, with the current agent (``spec.state_from_poses``)."""
         if self.agent_pose is None:
@@ -259,11 +288,18 @@ class DeployedPolicy:
         target = _finite("target_pos (x, y, z)", target_pos, 3)
         return state_from_poses(target[None], self.agent_pose, tool[None], qpos[None])[0].astype(np.float32, copy=False)
 
-    def act(self, masks: np.ndarray | Sequence[np.ndarray], joints: Any, tool_pose: Any, target_pos: Any) -> AgentStep:
-        """One control step: the policy's action on this frame and the agent moved by it (``AgentStep``)."""
+    def act(self, masks: np.ndarray | Sequence[np.ndarray], joints: Any, tool_pose: Any, target_pos: Any,
+            depths: np.ndarray | Sequence[np.ndarray] | None = None) -> AgentStep:
+        """One control step: the policy's action on this frame and the agent moved by it (``AgentStep``); ``depths``
+        for a policy that reads depth, one image per camera (m), and only then."""
+        if (depths is None) == self.reads_depth:
+            raise DeployInputError(f"depths: {self.env_id}'s policy reads depth images: give one per camera (m)"
+                                   if self.reads_depth else f"depths: {self.env_id}'s policy reads no depth; leave it out")
         state = self.state(joints, tool_pose, target_pos)
         image = self.image(masks)
         obs = dict(image=torch.from_numpy(image[None]), state=torch.from_numpy(state[None]))
+        if depths is not None:
+            obs["depth"] = torch.from_numpy(self.depth(depths)[None])
         action = torch.as_tensor(self.policy(obs)).detach().cpu().numpy().astype(np.float32, copy=False).reshape(1, 6)
         if not np.isfinite(action).all():
             raise DeployInputError(f"the policy gave a non-finite action {action[0].tolist()}; the agent did not move")

@@ -14,7 +14,9 @@ more image channel, which widens Conv1 only (16 x 4 x 4 = 256 weights a view), s
 (``Gen3ReachAvoidTwoCam-v1``) has 316,217 parameters and its critic 316,468. ``obstacle_dim`` is the width of the
 auxiliary label (the task's ``obstacle_label_dim``; 3, the obstacle position, by default, 27 for the clutter variant),
 which is both Fc2's output and the scalar model's leading observation values; checkpoints written before it was stored
-load with 3.
+load with 3. A task with ``camera_depth`` adds its depth image's channels (one a camera) to Conv1's input, after the
+segmentation's (``depth_channels``, stored only where it is not 0): 256 weights more a camera again, 316,217 for the
+visual actor of ``Gen3ReachAvoidDepth-v1``.
 """
 
 from __future__ import annotations
@@ -41,13 +43,17 @@ def net_kwargs(observation_space: gym.Space, action_space: gym.Space, hidden_dim
     ``obstacle_dim`` values are the obstacle label (the task's ``obstacle_label_dim``, also the auxiliary head's output;
     3, the obstacle position, by default). Plain Python values, so that they go into a checkpoint.
     """
+    depth_channels = 0
     if isinstance(observation_space, gym.spaces.Dict):
         image_shape = [int(x) for x in observation_space["image"].shape]
         state_dim = int(observation_space["state"].shape[-1])
+        if "depth" in observation_space.spaces:
+            depth_channels = int(observation_space["depth"].shape[0])
     else:
         image_shape, state_dim = None, int(observation_space.shape[-1])
-    return dict(state_dim=state_dim, action_dim=int(action_space.shape[-1]), image_shape=image_shape,
-                hidden_dim=hidden_dim, feature_dim=feature_dim, obstacle_dim=int(obstacle_dim))
+    sizes = dict(state_dim=state_dim, action_dim=int(action_space.shape[-1]), image_shape=image_shape,
+                 hidden_dim=hidden_dim, feature_dim=feature_dim, obstacle_dim=int(obstacle_dim))
+    return {**sizes, "depth_channels": depth_channels} if depth_channels else sizes
 
 
 def legacy_net_kwargs(saved: dict[str, Any]) -> dict[str, Any]:
@@ -94,29 +100,42 @@ class ObstacleEncoder(nn.Module):
 class _ObsNet(nn.Module):
     """What actor and critic share in shape: the observation as Fc3's input, and the auxiliary head Fc2."""
 
-    def __init__(self, state_dim: int, image_shape: list[int] | None, feature_dim: int, obstacle_dim: int = OBSTACLE_DIM):
+    def __init__(self, state_dim: int, image_shape: list[int] | None, feature_dim: int, obstacle_dim: int = OBSTACLE_DIM,
+                 depth_channels: int = 0):
         super().__init__()
         self.model = "visual" if image_shape is not None else "scalar"
         self.obstacle_dim, self.state_dim = obstacle_dim, state_dim
         self.image_shape = list(image_shape) if image_shape is not None else None
+        self.depth_channels = depth_channels if image_shape is not None else 0
         if image_shape is not None:
-            self.encoder = ObstacleEncoder(image_shape, feature_dim)
+            channels, height, width = image_shape
+            self.encoder = ObstacleEncoder([channels + self.depth_channels, height, width], feature_dim)
             self.aux_head = nn.Linear(feature_dim, obstacle_dim)  # Fc2
             self.obs_dim = feature_dim + state_dim
         else:
             self.encoder = self.aux_head = None
             self.obs_dim = state_dim
 
+    def pixels(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The encoder's input (N, C, H, W) uint8: the segmentation image, and the depth image's channels after it
+        where the network reads depth (``depth_channels``)."""
+        if not self.depth_channels:
+            return obs["image"]
+        if "depth" not in obs:
+            raise ValueError("this network reads depth images (it was trained on a task with camera_depth): the "
+                             "observation has no 'depth'; use that task (e.g. Gen3ReachAvoidDepth-v1)")
+        return torch.cat([obs["image"], obs["depth"]], dim=1)
+
     def embed(self, obs: Obs) -> torch.Tensor:
         if self.encoder is None:
             return obs
-        return torch.cat([self.encoder(obs["image"]), obs["state"]], dim=1)
+        return torch.cat([self.encoder(self.pixels(obs)), obs["state"]], dim=1)
 
     def predict_obstacle(self, obs: Obs) -> torch.Tensor:
         """Fc2's estimate of the obstacle label (the position by default); the scalar model reads it from its input."""
         if self.encoder is None:
             return obs[:, : self.obstacle_dim]
-        return self.aux_head(self.encoder(obs["image"]))
+        return self.aux_head(self.encoder(self.pixels(obs)))
 
     def aux_parameters(self) -> list[nn.Parameter]:
         """Encoder and auxiliary head: what the auxiliary MSE step updates."""
@@ -134,8 +153,8 @@ class Actor(_ObsNet):
     """[Fc1(image), state] -> Fc3 -> Fc4 -> Fc5 (tanh); the scalar model starts at Fc3 on its state vector."""
 
     def __init__(self, state_dim: int, action_dim: int, image_shape: list[int] | None = None, hidden_dim: int = 256,
-                 feature_dim: int = 128, obstacle_dim: int = OBSTACLE_DIM):
-        super().__init__(state_dim, image_shape, feature_dim, obstacle_dim)
+                 feature_dim: int = 128, obstacle_dim: int = OBSTACLE_DIM, depth_channels: int = 0):
+        super().__init__(state_dim, image_shape, feature_dim, obstacle_dim, depth_channels)
         self.fc3 = nn.Linear(self.obs_dim, hidden_dim)
         self.fc4 = nn.Linear(hidden_dim, hidden_dim)
         self.fc5 = nn.Linear(hidden_dim, action_dim)
@@ -152,7 +171,7 @@ class Actor(_ObsNet):
         """``(self(obs), self.predict_obstacle(obs))`` with one pass of the encoder (what a supervised step needs)."""
         if self.encoder is None:
             return self(obs), obs[:, : self.obstacle_dim]
-        features = self.encoder(obs["image"])
+        features = self.encoder(self.pixels(obs))
         return self._head(torch.cat([features, obs["state"]], dim=1)), self.aux_head(features)
 
 
@@ -162,8 +181,9 @@ class Critic(_ObsNet):
     high replay ratios; the dissertation's critic has none."""
 
     def __init__(self, state_dim: int, action_dim: int, image_shape: list[int] | None = None, hidden_dim: int = 256,
-                 feature_dim: int = 128, obstacle_dim: int = OBSTACLE_DIM, layer_norm: bool = False):
-        super().__init__(state_dim, image_shape, feature_dim, obstacle_dim)
+                 feature_dim: int = 128, obstacle_dim: int = OBSTACLE_DIM, layer_norm: bool = False,
+                 depth_channels: int = 0):
+        super().__init__(state_dim, image_shape, feature_dim, obstacle_dim, depth_channels)
         self.fc3 = nn.Linear(self.obs_dim + action_dim, hidden_dim)
         self.fc4 = nn.Linear(hidden_dim, hidden_dim)
         self.fc5 = nn.Linear(hidden_dim, 1)

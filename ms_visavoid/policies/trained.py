@@ -48,6 +48,10 @@ class TrainedPolicy:
         if self.actor.image_shape is not None and self.actor.image_shape[0] != views:
             raise ValueError(f"{self.name} sees {self.actor.image_shape[0]} camera view(s), but {env_id} gives {views} "
                              f"({', '.join(config.camera_views)}): use the task it was trained on, {self.env_id}")
+        if self.actor.image_shape is not None and bool(self.actor.depth_channels) != config.camera_depth:
+            reads = "reads" if self.actor.depth_channels else "does not read"
+            raise ValueError(f"{self.name} {reads} depth images, but {env_id} has camera_depth={config.camera_depth}: "
+                             f"use the task it was trained on, {self.env_id}")
         width = config.label_layout.scalar_width
         if self.actor.image_shape is None and self.actor.state_dim != width:
             raise ValueError(f"{self.name} reads {self.actor.state_dim} scalar values, but {env_id} gives {width}: use "

@@ -8,6 +8,7 @@ else in the package reads states, labels and task arguments through it.
 
 from ms_visavoid.spec.label import OBSTACLE_SHAPES, SPHERE_RADIUS, LabelLayout, Obstacles, match_obstacles
 from ms_visavoid.spec.state import (
+    DEPTH_UNIT_MM,
     GREY,
     MODELS,
     REQUIRED_OBS_MODE,
@@ -17,14 +18,17 @@ from ms_visavoid.spec.state import (
     STATE_SLICES,
     AgentState,
     canonical_quaternion,
+    encode_depth,
     state_from_poses,
     state_of,
 )
 from ms_visavoid.spec.variants import (
     CAMERA_POSES,
     CAMERAS,
+    CLUTTER_DEPTH_TASK_ID,
     CLUTTER_TASK_ID,
     CLUTTER_TWO_CAMERA_TASK_ID,
+    DEPTH_TASK_ID,
     MAX_EPISODE_STEPS,
     RANDOMIZED_TASK_ID,
     SUPPORTED_ROBOTS,
@@ -32,15 +36,16 @@ from ms_visavoid.spec.variants import (
     TWO_CAMERA_TASK_ID,
     VARIANTS,
     TaskConfig,
+    check_task_id,
     single_observation_space,
     task_config,
 )
 
 __all__ = [
-    "OBSTACLE_SHAPES", "SPHERE_RADIUS", "LabelLayout", "Obstacles", "match_obstacles", "GREY", "MODELS",
-    "REQUIRED_OBS_MODE", "STATE_DIM",
-    "STATE_FIELDS", "STATE_JOINTS", "STATE_SLICES", "AgentState", "canonical_quaternion", "state_from_poses", "state_of",
-    "CAMERA_POSES", "CAMERAS", "CLUTTER_TASK_ID", "CLUTTER_TWO_CAMERA_TASK_ID", "MAX_EPISODE_STEPS",
+    "OBSTACLE_SHAPES", "SPHERE_RADIUS", "LabelLayout", "Obstacles", "match_obstacles", "DEPTH_UNIT_MM", "GREY",
+    "MODELS", "REQUIRED_OBS_MODE", "STATE_DIM", "STATE_FIELDS", "STATE_JOINTS", "STATE_SLICES", "AgentState",
+    "canonical_quaternion", "encode_depth", "state_from_poses", "state_of", "CAMERA_POSES", "CAMERAS",
+    "CLUTTER_DEPTH_TASK_ID", "CLUTTER_TASK_ID", "CLUTTER_TWO_CAMERA_TASK_ID", "DEPTH_TASK_ID", "MAX_EPISODE_STEPS",
     "RANDOMIZED_TASK_ID", "SUPPORTED_ROBOTS", "TASK_ID", "TWO_CAMERA_TASK_ID", "VARIANTS", "TaskConfig",
-    "single_observation_space", "task_config",
+    "check_task_id", "single_observation_space", "task_config",
 ]

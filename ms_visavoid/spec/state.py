@@ -34,9 +34,23 @@ STATE_JOINTS = [0, 1, 3, 4, 5, 6]
 
 GREY = {"workspace": 0, "obstacle": 85, "arm": 255}
 """The policy image's grey level per class (target and agent are never drawn)."""
+DEPTH_UNIT_MM = 10
+"""The policy's depth image (``camera_depth``): uint8, each pixel's distance along its camera's optical axis in units of
+10 mm (1 cm a level), 255 at 2.55 m and beyond (the cameras' far plane is 2.5 m), 0 where nothing was hit."""
 REQUIRED_OBS_MODE = {"visual": "segmentation", "scalar": "state_dict"}
-"""The ManiSkill observation mode each observation kind ("model") is made from."""
+"""The ManiSkill observation mode each observation kind ("model") is made from (with ``camera_depth``, the visual one
+is ``"depth+segmentation"``: ``TaskConfig.obs_mode``)."""
 MODELS = tuple(REQUIRED_OBS_MODE)
+
+
+def encode_depth(depth_mm):
+    """ManiSkill's depth (int16 mm, any shape; numpy or torch) as the policy's uint8 levels of ``DEPTH_UNIT_MM``,
+    rounded to the nearest level and clipped to 0 .. 255."""
+    if isinstance(depth_mm, torch.Tensor):
+        return torch.div(depth_mm.to(torch.int32) + DEPTH_UNIT_MM // 2, DEPTH_UNIT_MM, rounding_mode="floor").clamp(
+            0, 255).to(torch.uint8)
+    depth = (np.asarray(depth_mm, dtype=np.int32) + DEPTH_UNIT_MM // 2) // DEPTH_UNIT_MM
+    return np.clip(depth, 0, 255).astype(np.uint8)
 
 
 def canonical_quaternion(q):

@@ -12,13 +12,15 @@ import gymnasium as gym
 import numpy as np
 
 from ms_visavoid.spec.label import OBSTACLE_SHAPES, SPHERE_RADIUS, LabelLayout
-from ms_visavoid.spec.state import STATE_DIM
+from ms_visavoid.spec.state import REQUIRED_OBS_MODE, STATE_DIM
 
 TASK_ID = "Gen3ReachAvoid-v1"
 CLUTTER_TASK_ID = "Gen3ReachAvoidClutter-v1"
 TWO_CAMERA_TASK_ID = "Gen3ReachAvoidTwoCam-v1"
 RANDOMIZED_TASK_ID = "Gen3ReachAvoidRandomized-v1"
 CLUTTER_TWO_CAMERA_TASK_ID = "Gen3ReachAvoidClutterTwoCam-v1"
+DEPTH_TASK_ID = "Gen3ReachAvoidDepth-v1"
+CLUTTER_DEPTH_TASK_ID = "Gen3ReachAvoidClutterDepth-v1"
 MAX_EPISODE_STEPS = 250
 SUPPORTED_ROBOTS = ("kinova_gen3",)
 
@@ -44,6 +46,7 @@ class TaskConfig:
     obstacle_shapes: tuple[str, ...] = ("sphere",)
     obstacle_size_range: tuple[float, float] | None = None
     camera_views: tuple[str, ...] = ("top",)
+    camera_depth: bool = False
     success_distance: float = 0.10
     max_decoupling: float = 0.3
     decoupling_deadband: float = 0.02
@@ -96,6 +99,9 @@ class TaskConfig:
             raise ValueError(f"{TASK_ID}: camera_views must be distinct names of {tuple(CAMERAS)}, "
                              f"got {self.camera_views!r}.")
         put("camera_views", views)
+        if not isinstance(self.camera_depth, (bool, np.bool_)):
+            raise ValueError(f"{TASK_ID}: camera_depth must be True or False, got {self.camera_depth!r}.")
+        put("camera_depth", bool(self.camera_depth))
         check_reality_gap(self, put)
         put("num_obstacles", int(self.num_obstacles))
         put("camera_size", int(self.camera_size))
@@ -141,10 +147,23 @@ class TaskConfig:
         """The ManiSkill sensor names of ``camera_views``, in image channel order."""
         return [CAMERAS[view] for view in self.camera_views]
 
+    @property
+    def encoder_channels(self) -> int:
+        """What a visual policy's encoder reads per pixel: one segmentation channel per camera, and with
+        ``camera_depth`` one depth channel per camera as well."""
+        return len(self.camera_views) * (2 if self.camera_depth else 1)
+
+    def obs_mode(self, model: str) -> str:
+        """The ManiSkill ``obs_mode`` the ``model`` kind of observation is made from (``VisAvoidObservation``)."""
+        if model not in REQUIRED_OBS_MODE:
+            raise ValueError(f"model must be 'visual' or 'scalar', got {model!r}.")
+        return "depth+segmentation" if model == "visual" and self.camera_depth else REQUIRED_OBS_MODE[model]
+
     def observation_space(self, model: str) -> gym.Space:
-        """One environment's observation space of the ``model`` kind ("visual": image + 23 values; "scalar": label +
-        23 values)."""
-        return single_observation_space(model, self.camera_size, len(self.camera_views), self.label_layout.dim)
+        """One environment's observation space of the ``model`` kind ("visual": image (+ depth) + 23 values; "scalar":
+        label + 23 values)."""
+        return single_observation_space(model, self.camera_size, len(self.camera_views), self.label_layout.dim,
+                                        depth=self.camera_depth)
 
 
 GAP_RANGES = {"camera_offset_cm": (0.0, float), "camera_tilt_deg": (0.0, float), "camera_fov_deg": (-30.0, float),
@@ -175,12 +194,14 @@ def check_reality_gap(config: TaskConfig, put) -> None:
             raise ValueError(f"{TASK_ID}: {name} is a standard deviation, >= 0; got {getattr(config, name)!r}.")
 
 
-def single_observation_space(model: str, camera_size: int = 64, num_views: int = 1, obstacle_dim: int = 3) -> gym.Space:
-    """One environment's observation space for ``model`` ("visual": image of ``num_views`` channels + state; "scalar":
-    ``obstacle_dim`` label values + the 23 state values, 26 by default)."""
+def single_observation_space(model: str, camera_size: int = 64, num_views: int = 1, obstacle_dim: int = 3,
+                             depth: bool = False) -> gym.Space:
+    """One environment's observation space for ``model`` ("visual": image of ``num_views`` channels, with ``depth`` a
+    depth image of as many, + state; "scalar": ``obstacle_dim`` label values + the 23 state values, 26 by default)."""
     if model == "visual":
+        pixels = gym.spaces.Box(0, 255, (num_views, camera_size, camera_size), np.uint8)
         return gym.spaces.Dict(
-            image=gym.spaces.Box(0, 255, (num_views, camera_size, camera_size), np.uint8),
+            image=pixels, **({"depth": pixels} if depth else {}),
             state=gym.spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float32),
         )
     if model == "scalar":
@@ -196,6 +217,8 @@ VARIANTS: dict[str, dict[str, Any]] = {
 """Registered task id -> its arguments beyond ``Gen3ReachAvoid-v1``'s defaults (ManiSkill's ``register_env`` keyword
 arguments: ``gym.make(id, ...)`` takes the same arguments, and these as its defaults)."""
 VARIANTS[CLUTTER_TWO_CAMERA_TASK_ID] = dict(VARIANTS[CLUTTER_TASK_ID], **VARIANTS[TWO_CAMERA_TASK_ID])
+VARIANTS[DEPTH_TASK_ID] = dict(camera_depth=True)
+VARIANTS[CLUTTER_DEPTH_TASK_ID] = dict(VARIANTS[CLUTTER_TASK_ID], camera_depth=True)
 VARIANTS[RANDOMIZED_TASK_ID] = dict(
     camera_offset_cm=(0.0, 2.0), camera_tilt_deg=(0.0, 3.0), camera_fov_deg=(-1.0, 1.0), segmentation_boundary_px=(-1, 1),
     segmentation_speckle=0.001, segmentation_drop=0.02, segmentation_patch=0.02, joint_noise_deg=0.1, tool_noise_mm=1.0,
@@ -204,8 +227,16 @@ VARIANTS[RANDOMIZED_TASK_ID] = dict(
 """The dissertation's task with a real setup's gap (the ranges are justified in ``ms_visavoid.task.reality_gap``)."""
 
 
+def check_task_id(env_id: str, option: str = "") -> str:
+    """``env_id`` when it is a registered task of this package; otherwise a ValueError that names ``option`` (the
+    command-line flag that gave it, e.g. ``--env-id``) and the ids to use."""
+    if env_id not in VARIANTS:
+        given = f"{option} {env_id!r}" if option else repr(env_id)
+        raise ValueError(f"{given} is not a task of this package: use one of {', '.join(VARIANTS)}")
+    return env_id
+
+
 def task_config(env_id: str = TASK_ID, **overrides) -> TaskConfig:
     """The config of the registered task ``env_id`` (with ``overrides``); a ValueError naming the ids otherwise."""
-    if env_id not in VARIANTS:
-        raise ValueError(f"{env_id!r} is not a task of this package: use one of {', '.join(VARIANTS)}")
+    check_task_id(env_id)
     return TaskConfig(**{**VARIANTS[env_id], **overrides})

@@ -6,8 +6,10 @@ never the policies or the tools.
 
 from ms_visavoid.spec.variants import (
     CAMERAS,
+    CLUTTER_DEPTH_TASK_ID,
     CLUTTER_TASK_ID,
     CLUTTER_TWO_CAMERA_TASK_ID,
+    DEPTH_TASK_ID,
     RANDOMIZED_TASK_ID,
     TASK_ID,
     TWO_CAMERA_TASK_ID,
@@ -16,6 +18,7 @@ from ms_visavoid.spec.variants import (
 from ms_visavoid.task.checks import INFO_KEYS, INFO_SCHEMA
 from ms_visavoid.task.env import Gen3ReachAvoidEnv
 
-__all__ = ["CAMERAS", "CLUTTER_TASK_ID", "CLUTTER_TWO_CAMERA_TASK_ID", "RANDOMIZED_TASK_ID",
+__all__ = ["CAMERAS", "CLUTTER_DEPTH_TASK_ID", "CLUTTER_TASK_ID", "CLUTTER_TWO_CAMERA_TASK_ID", "DEPTH_TASK_ID",
+           "RANDOMIZED_TASK_ID",
            "TASK_ID", "TWO_CAMERA_TASK_ID", "VARIANTS",
            "INFO_KEYS", "INFO_SCHEMA", "Gen3ReachAvoidEnv"]

@@ -60,6 +60,8 @@ class Gen3ReachAvoidEnv(BaseEnv):
     | | ``obstacle_size_range=(0.05, 0.1)`` |
     | ``Gen3ReachAvoidTwoCam-v1`` | ``camera_views=("top", "side")`` |
     | ``Gen3ReachAvoidClutterTwoCam-v1`` | the clutter variant's arguments and ``camera_views=("top", "side")`` |
+    | ``Gen3ReachAvoidDepth-v1`` | ``camera_depth=True`` (the top camera's depth image beside its segmentation) |
+    | ``Gen3ReachAvoidClutterDepth-v1`` | the clutter variant's arguments and ``camera_depth=True`` |
     | ``Gen3ReachAvoidRandomized-v1`` | the reality gap's arguments on (Reality Gap, below) |
 
     *Shapes, sizes and how they are drawn.* Every obstacle is axis-aligned: a box does not turn, a capsule stands
@@ -141,13 +143,14 @@ class Gen3ReachAvoidEnv(BaseEnv):
     wall looking along +y at (0.25, 0, 0.55) m, 90 degree field of view, near 0.01 m, far 2.5 m, image up +z, image
     right +x: it sees height, which the top view does not.
 
-    ``ms_visavoid.task.wrappers.VisAvoidObservation(env, model="visual")`` (needs ``obs_mode="segmentation"``) gives the
-    dissertation's visual state, a dict (the image has one channel per entry of ``camera_views``, in that order: V = 1
-    by default):
+    ``ms_visavoid.task.wrappers.VisAvoidObservation(env, model="visual")`` (needs ``obs_mode="segmentation"``, with
+    ``camera_depth`` ``"depth+segmentation"``) gives the dissertation's visual state, a dict (the image has one channel
+    per entry of ``camera_views``, in that order: V = 1 by default):
 
     | key / index | meaning | unit |
     |---|---|---|
     | ``image`` | uint8 (N, V, 64, 64): floor/walls 0, obstacles 85, arm 255 (target and agent never drawn) | - |
+    | ``depth`` | only with ``camera_depth``: uint8 (N, V, 64, 64), distance along each camera's axis, 255 beyond | cm |
     | ``state[0:3]`` | target position | m |
     | ``state[3:6]`` | agent position | m |
     | ``state[6:10]`` | agent orientation, quaternion wxyz with w >= 0 | - |
@@ -244,6 +247,7 @@ class Gen3ReachAvoidEnv(BaseEnv):
     | ``obstacle_shapes`` | ``("sphere",)`` | each obstacle's shape is drawn from these: "sphere", "box", "capsule" |
     | ``obstacle_size_range`` | ``None`` | (lo, hi): sizes uniform in it, per reconfiguration (m); None: obstacle_radius |
     | ``camera_views`` | ``("top",)`` | the cameras, in image channel order: ``"top"`` (the dissertation's), ``"side"`` |
+    | ``camera_depth`` | ``False`` | the visual observation also holds each camera's depth image (``depth``, cm) |
     | ``success_distance`` | ``0.10`` | tool point to target distance that counts as success (m) |
     | ``max_decoupling`` | ``0.3`` | largest agent to tool point distance (m; *project choice*) |
     | ``decoupling_deadband`` | ``0.02`` | d_decoupling counts as 0 below it (m) |
@@ -277,7 +281,8 @@ class Gen3ReachAvoidEnv(BaseEnv):
 
     - v1: the dissertation's task on ManiSkill3 (``ms_visavoid`` 0.1.0); obstacle shapes, sizes and cameras
       added as arguments with defaults that leave it unchanged, and the Clutter and TwoCam variants; the reality gap's
-      arguments (off by default) and the Randomized variant.
+      arguments (off by default) and the Randomized variant; ``camera_depth`` (off by default) and the Depth and
+      ClutterDepth variants.
     """
 
     SUPPORTED_ROBOTS = list(SUPPORTED_ROBOTS)

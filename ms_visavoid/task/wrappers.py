@@ -1,9 +1,14 @@
 """The dissertation's agent state as an observation wrapper.
 
-``VisAvoidObservation(env, model="visual")`` needs ``obs_mode="segmentation"`` and gives a dict:
+``VisAvoidObservation(env, model="visual")`` needs ``obs_mode="segmentation"`` (``"depth+segmentation"`` where the task has
+``camera_depth``: ``TaskConfig.obs_mode``) and gives a dict:
 
 - ``image``: uint8 (N, V, 64, 64), one grey level per class (floor/walls 0, obstacles 85, arm 255), one channel per
   camera of the task's ``camera_views`` in that order (V = 1, the top camera, by default);
+- ``depth`` (only with ``camera_depth``): uint8 (N, V, 64, 64), each pixel's distance along its camera's axis in cm
+  (``spec.encode_depth``: 1 cm a level, 255 at 2.55 m and beyond), the same cameras in the same order: from the top
+  camera, 200 minus a surface's height in cm. The reality gap's segmentation noise leaves it alone (no depth-sensor
+  model); the camera's randomised pose and field of view apply to it as to the segmentation;
 - ``state``: float32 (N, 23): target (3), agent position (3), agent quaternion wxyz with w >= 0 (4), joints
   1, 2, 4, 5, 6, 7 divided by pi (6; joint 3 is the IK's free parameter), tool point (3), tool
   quaternion wxyz (4). Positions are in the sub-scene frame.
@@ -31,7 +36,7 @@ import numpy as np
 import torch
 
 from ms_visavoid.robot.constants import ARM_LINKS, TOOL_LINKS
-from ms_visavoid.spec.state import GREY, REQUIRED_OBS_MODE, state_from_poses
+from ms_visavoid.spec.state import GREY, REQUIRED_OBS_MODE, encode_depth, state_from_poses
 from ms_visavoid.task.reality_gap import ObservationNoise
 
 
@@ -56,7 +61,7 @@ class VisAvoidObservation(gym.ObservationWrapper):
         if model not in REQUIRED_OBS_MODE:
             raise ValueError(f"VisAvoidObservation: model must be 'visual' or 'scalar', got {model!r}.")
         base = env.unwrapped
-        needed = REQUIRED_OBS_MODE[model]
+        needed = base.config.obs_mode(model)
         if base.obs_mode != needed:
             raise ValueError(
                 f"VisAvoidObservation(model={model!r}) needs the task made with obs_mode={needed!r}, "
@@ -65,6 +70,7 @@ class VisAvoidObservation(gym.ObservationWrapper):
         self.model = model
         self.noise = None  # the first observation (below) is the spaces' example: undisturbed
         self.cameras = base.camera_names
+        self.depth = model == "visual" and base.config.camera_depth
         self.obstacle_dim = base.obstacle_label_dim
         self.single_observation_space = base.config.observation_space(model)
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, base.num_envs)
@@ -152,4 +158,12 @@ class VisAvoidObservation(gym.ObservationWrapper):
             image = self.grey[torch.stack(views, dim=1).long()]
         if self.noise is not None:  # the reality gap's segmentation and proprioception noise (task.reality_gap)
             image, state = self.noise(image, state)
-        return dict(image=torch.from_numpy(image) if isinstance(image, np.ndarray) else image, state=state)
+        out = dict(image=torch.from_numpy(image) if isinstance(image, np.ndarray) else image)
+        if self.depth:
+            depth = [data[name]["depth"][..., 0] for name in self.cameras]  # (N, H, W) int16 mm each
+            if depth[0].device.type == "cpu":
+                out["depth"] = torch.from_numpy(encode_depth(np.stack([d.numpy() for d in depth], axis=1)))
+            else:
+                out["depth"] = encode_depth(torch.stack(depth, dim=1))
+        out["state"] = state
+        return out

@@ -38,7 +38,7 @@ from mani_skill.utils.wrappers.record import RecordEpisode
 from tqdm import tqdm
 
 from ms_visavoid.policies import load_policy
-from ms_visavoid.spec import TASK_ID, VARIANTS
+from ms_visavoid.spec import TASK_ID, check_task_id
 from ms_visavoid.task.wrappers import VisAvoidObservation
 from ms_visavoid.tools.cli import run_command_line
 
@@ -67,8 +67,7 @@ def record(args: Args) -> dict:
     """Play and record until ``args.episodes`` are kept; returns counts, the files and the wall time."""
     if args.episodes < 1 or args.seed < 0:
         raise ValueError(f"--episodes must be >= 1 and --seed >= 0, got {args.episodes} and {args.seed}")
-    if args.env_id not in VARIANTS:
-        raise ValueError(f"--env-id {args.env_id!r} is not a task of this package: use one of {', '.join(VARIANTS)}")
+    check_task_id(args.env_id, "--env-id")
     policy = load_policy(args.policy, model="scalar", seed=args.seed, env_id=args.env_id)
     if policy.model != "scalar":
         raise ValueError(f"{args.policy} reads the {policy.model} observation; demonstrations are recorded from the "

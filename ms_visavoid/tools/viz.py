@@ -11,7 +11,9 @@ info). Timelines: ``step`` (recorded steps, episodes one after another), ``episo
 - ``/camera/segmentation``: the policy camera's 64x64 segmentation; class ids are the grey levels
   (0 workspace, 85 obstacle, 255 arm), named and coloured by a static annotation context; with several
   camera views (the task's ``camera_views``, given to the recorder), the first is ``/camera/segmentation``
-  and each other one ``/camera/segmentation_<view>`` (e.g. ``/camera/segmentation_side``);
+  and each other one ``/camera/segmentation_<view>`` (e.g. ``/camera/segmentation_side``); with a task's
+  ``camera_depth``, the depth image beside each as ``/camera/depth`` (``/camera/depth_<view>``), a Rerun depth image
+  in cm (``meter`` = 100);
   ``/camera/rgb``: the human render camera (512x512 JPEG), only with ``rgb=True`` on in-process envs;
 - ``/world`` (z up): ``arm`` (one capsule axis per link, radii from the URDF capsules), ``tool_point``,
   ``agent``, ``target``, every obstacle with its shape and true size at the episode's first step: ``obstacle``
@@ -43,7 +45,7 @@ import torch
 
 from ms_visavoid.robot.constants import ARM_LINKS, URDF_PATH, WORKSPACE_HALF
 from ms_visavoid.robot.kinematics import read_capsules
-from ms_visavoid.spec import GREY, OBSTACLE_SHAPES, TaskConfig
+from ms_visavoid.spec import DEPTH_UNIT_MM, GREY, OBSTACLE_SHAPES, TaskConfig
 from ms_visavoid.tools.evaluation import COLLISION_KINDS, collision_kind, outcome
 
 CLASSES = [
@@ -251,6 +253,7 @@ class EpisodeRecorder:
         for k in ("success", "fail", *(f"collision_{kind}" for kind in COLLISION_KINDS)):
             data[k] = _numpy(info[k]) if k in info else np.zeros(len(rows), dtype=bool)
         image = _numpy(obs["image"]) if isinstance(obs, dict) and "image" in obs else None  # (N, views, H, W)
+        depth = _numpy(obs["depth"]) if isinstance(obs, dict) and "depth" in obs else None  # camera_depth: the same
         reward, action = _numpy(reward), _numpy(action)
         prediction = None if prediction is None else _numpy(prediction)
         terminated, truncated = _numpy(done["terminated"]), _numpy(done["truncated"])
@@ -267,6 +270,8 @@ class EpisodeRecorder:
             ep.add("action", action[i])
             if image is not None:
                 ep.add("image", image[i])
+            if depth is not None:
+                ep.add("depth", depth[i])
             if prediction is not None:
                 ep.add("prediction", prediction[i])
             if self._tap is not None and (frame := self._tap.frame(i)) is not None:
@@ -314,6 +319,14 @@ class EpisodeRecorder:
             for v in range(views.shape[1]):
                 rec.send_columns(camera_entity(v, self.camera_views), indexes=idx, columns=rr.SegmentationImage.columns(
                     buffer=views[:, v].reshape(t, -1), format=[fmt] * t))
+        if "depth" in ep.steps:  # the policy's depth image, cm (DEPTH_UNIT_MM): 100 levels a metre
+            depths = ep.array("depth").astype(np.uint8, copy=False)
+            fmt = rr.components.ImageFormat(width=depths.shape[3], height=depths.shape[2], color_model="L",
+                                            channel_datatype="U8")
+            for v in range(depths.shape[1]):
+                rec.send_columns(camera_entity(v, self.camera_views).replace("segmentation", "depth"), indexes=idx,
+                                 columns=rr.DepthImage.columns(buffer=depths[:, v].reshape(t, -1), format=[fmt] * t,
+                                                               meter=[1000.0 / DEPTH_UNIT_MM] * t))
         if "rgb" in ep.steps and len(ep.steps["rgb"]) == t:
             rec.send_columns("/camera/rgb", indexes=idx,
                              columns=rr.EncodedImage.columns(blob=ep.steps["rgb"], media_type=["image/jpeg"] * t))

@@ -63,7 +63,7 @@ def make_task(model: str, num_envs: int = 1, task_kwargs: dict | None = None, si
               env_id: str = TASK_ID) -> gym.Env:
     """One ``env_id`` (``Gen3ReachAvoid-v1`` or a variant) wrapped in ``VisAvoidObservation(model)``."""
     import ms_visavoid  # noqa: F401  (registers the task)
-    from ms_visavoid.spec import REQUIRED_OBS_MODE
+    from ms_visavoid.spec import REQUIRED_OBS_MODE, TaskConfig, task_config
     from ms_visavoid.task.wrappers import VisAvoidObservation
 
     if model not in REQUIRED_OBS_MODE:
@@ -73,7 +73,10 @@ def make_task(model: str, num_envs: int = 1, task_kwargs: dict | None = None, si
         if fixed in kwargs:
             raise ValueError(f"task_kwargs may not set {fixed!r}: it follows from model / num_envs")
     backend = "physx_cuda" if use_gpu(sim_backend) else "physx_cpu"
-    env = gym.make(env_id, num_envs=num_envs, obs_mode=REQUIRED_OBS_MODE[model], sim_backend=backend, **kwargs)
+    _, maniskill = TaskConfig.split(kwargs)  # the task's own arguments given here override the variant's
+    own = {k: v for k, v in kwargs.items() if k not in maniskill}
+    obs_mode = task_config(env_id, **own).obs_mode(model)
+    env = gym.make(env_id, num_envs=num_envs, obs_mode=obs_mode, sim_backend=backend, **kwargs)
     return VisAvoidObservation(env, model)
 
 
