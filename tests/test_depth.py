@@ -177,3 +177,39 @@ def test_a_recording_shows_the_depth_image_beside_the_segmentation(tmp_path):
     assert depth.shape == (length, 64 * 64) and len(data["/camera/segmentation"]) == length
     assert data["/camera/depth"][0]["DepthImage:meter"] == [100.0]
     assert np.bincount(depth[0]).argmax() == round(TOP_CM)  # mostly floor, 2 m below the camera
+
+
+def test_the_depth_cameras_error_grows_with_depth_squared_and_replays_with_its_seed():
+    from ms_visavoid.spec import RANDOMIZED_DEPTH_TASK_ID, RANDOMIZED_TASK_ID
+
+    assert VARIANTS[RANDOMIZED_DEPTH_TASK_ID] == {**VARIANTS[RANDOMIZED_TASK_ID], "camera_depth": True,
+                                                  "depth_noise_cm": 1.0, "depth_hole": 0.01}
+    with pytest.raises(ValueError, match="only camera_depth=True gives"):
+        task_config(TASK_ID, depth_noise_cm=1.0)
+    with pytest.raises(ValueError, match="depth_hole is a probability"):
+        task_config(DEPTH_TASK_ID, depth_hole=1.5)
+    exact = make_task("visual", env_id=DEPTH_TASK_ID)
+    noisy = make_task("visual", env_id=DEPTH_TASK_ID, task_kwargs=dict(depth_noise_cm=1.0, depth_hole=0.01))
+    try:
+        frames = []
+        for seed in (21, 21, 22):
+            a, _ = exact.reset(seed=seed)
+            b, info = noisy.reset(seed=seed)
+            for _ in range(2):
+                a, *_ = exact.step(torch.zeros(1, 6))
+                b, _, _, _, info = noisy.step(torch.zeros(1, 6))
+            frames.append((a, b))
+        (a, b), (_, b_again), _ = frames
+        assert torch.equal(b["depth"], b_again["depth"])  # the same seed, the same error
+        assert not torch.equal(frames[2][1]["depth"], b["depth"])
+        assert torch.equal(a["image"], b["image"])  # the segmentation is not disturbed
+        true, seen = a["depth"][0, 0].int(), b["depth"][0, 0].int()
+        holes = (seen == 0) & (true > 0)
+        assert 0.003 < holes.float().mean() < 0.02  # 1% of the pixels
+        floor = (a["image"][0, 0] == GREY["workspace"]) & (true == round(TOP_CM)) & ~holes
+        error = (seen - true)[floor].float()
+        assert abs(error.mean()) < 0.5 and 3.4 < error.std() < 4.6  # 1 cm at 1 m: 4 cm at the floor, 2 m away
+        near = (a["image"][0, 0] == GREY["arm"]) & (true < 150) & ~holes
+        assert (seen - true)[near].float().std() < error.std()  # nearer pixels, smaller errors
+    finally:
+        exact.close(), noisy.close()

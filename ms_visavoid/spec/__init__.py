@@ -30,6 +30,7 @@ from ms_visavoid.spec.variants import (
     CLUTTER_TWO_CAMERA_TASK_ID,
     DEPTH_TASK_ID,
     MAX_EPISODE_STEPS,
+    RANDOMIZED_DEPTH_TASK_ID,
     RANDOMIZED_TASK_ID,
     SUPPORTED_ROBOTS,
     TASK_ID,
@@ -46,6 +47,6 @@ __all__ = [
     "MODELS", "REQUIRED_OBS_MODE", "STATE_DIM", "STATE_FIELDS", "STATE_JOINTS", "STATE_SLICES", "AgentState",
     "canonical_quaternion", "encode_depth", "state_from_poses", "state_of", "CAMERA_POSES", "CAMERAS",
     "CLUTTER_DEPTH_TASK_ID", "CLUTTER_TASK_ID", "CLUTTER_TWO_CAMERA_TASK_ID", "DEPTH_TASK_ID", "MAX_EPISODE_STEPS",
-    "RANDOMIZED_TASK_ID", "SUPPORTED_ROBOTS", "TASK_ID", "TWO_CAMERA_TASK_ID", "VARIANTS", "TaskConfig",
-    "check_task_id", "single_observation_space", "task_config",
+    "RANDOMIZED_DEPTH_TASK_ID", "RANDOMIZED_TASK_ID", "SUPPORTED_ROBOTS", "TASK_ID", "TWO_CAMERA_TASK_ID", "VARIANTS",
+    "TaskConfig", "check_task_id", "single_observation_space", "task_config",
 ]

@@ -44,13 +44,11 @@ MODELS = tuple(REQUIRED_OBS_MODE)
 
 
 def encode_depth(depth_mm):
-    """ManiSkill's depth (int16 mm, any shape; numpy or torch) as the policy's uint8 levels of ``DEPTH_UNIT_MM``,
-    rounded to the nearest level and clipped to 0 .. 255."""
+    """Depth in mm (ManiSkill's int16, or float; any shape; numpy or torch) as the policy's uint8 levels of
+    ``DEPTH_UNIT_MM``, rounded to the nearest level and clipped to 0 .. 255."""
     if isinstance(depth_mm, torch.Tensor):
-        return torch.div(depth_mm.to(torch.int32) + DEPTH_UNIT_MM // 2, DEPTH_UNIT_MM, rounding_mode="floor").clamp(
-            0, 255).to(torch.uint8)
-    depth = (np.asarray(depth_mm, dtype=np.int32) + DEPTH_UNIT_MM // 2) // DEPTH_UNIT_MM
-    return np.clip(depth, 0, 255).astype(np.uint8)
+        return torch.floor(depth_mm.float() / DEPTH_UNIT_MM + 0.5).clamp(0, 255).to(torch.uint8)
+    return np.clip(np.floor(np.asarray(depth_mm, dtype=np.float32) / DEPTH_UNIT_MM + 0.5), 0, 255).astype(np.uint8)
 
 
 def canonical_quaternion(q):

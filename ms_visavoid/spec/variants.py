@@ -18,6 +18,7 @@ TASK_ID = "Gen3ReachAvoid-v1"
 CLUTTER_TASK_ID = "Gen3ReachAvoidClutter-v1"
 TWO_CAMERA_TASK_ID = "Gen3ReachAvoidTwoCam-v1"
 RANDOMIZED_TASK_ID = "Gen3ReachAvoidRandomized-v1"
+RANDOMIZED_DEPTH_TASK_ID = "Gen3ReachAvoidRandomizedDepth-v1"
 CLUTTER_TWO_CAMERA_TASK_ID = "Gen3ReachAvoidClutterTwoCam-v1"
 DEPTH_TASK_ID = "Gen3ReachAvoidDepth-v1"
 CLUTTER_DEPTH_TASK_ID = "Gen3ReachAvoidClutterDepth-v1"
@@ -68,6 +69,8 @@ class TaskConfig:
     segmentation_patch: float = 0.0
     joint_noise_deg: float = 0.0
     tool_noise_mm: float = 0.0
+    depth_noise_cm: float = 0.0
+    depth_hole: float = 0.0
     action_latency: tuple[int, int] = (0, 0)
 
     def __post_init__(self):
@@ -140,7 +143,13 @@ class TaskConfig:
     def observation_noise(self) -> bool:
         """Whether the policy's observation is disturbed (a segmentation or proprioception argument not 0)."""
         return (self.segmentation_boundary_px != (0, 0) or self.joint_noise_deg > 0 or self.tool_noise_mm > 0
-                or max(self.segmentation_speckle, self.segmentation_drop, self.segmentation_patch) > 0)
+                or max(self.segmentation_speckle, self.segmentation_drop, self.segmentation_patch) > 0
+                or self.depth_noise)
+
+    @property
+    def depth_noise(self) -> bool:
+        """Whether the depth image is disturbed (``depth_noise_cm`` or ``depth_hole`` not 0)."""
+        return self.depth_noise_cm > 0 or self.depth_hole > 0
 
     @property
     def camera_names(self) -> list[str]:
@@ -169,7 +178,7 @@ class TaskConfig:
 GAP_RANGES = {"camera_offset_cm": (0.0, float), "camera_tilt_deg": (0.0, float), "camera_fov_deg": (-30.0, float),
               "segmentation_boundary_px": (-16, int), "action_latency": (0, int)}
 """The reality-gap arguments that are (lo, hi) ranges: the least lo each admits, and the type of its values."""
-GAP_PROBABILITIES = ("segmentation_speckle", "segmentation_drop", "segmentation_patch")
+GAP_PROBABILITIES = ("segmentation_speckle", "segmentation_drop", "segmentation_patch", "depth_hole")
 
 
 def check_reality_gap(config: TaskConfig, put) -> None:
@@ -189,9 +198,12 @@ def check_reality_gap(config: TaskConfig, put) -> None:
     for name in GAP_PROBABILITIES:
         if not 0 <= getattr(config, name) <= 1:
             raise ValueError(f"{TASK_ID}: {name} is a probability per step, in [0, 1]; got {getattr(config, name)!r}.")
-    for name in ("joint_noise_deg", "tool_noise_mm"):
+    for name in ("joint_noise_deg", "tool_noise_mm", "depth_noise_cm"):
         if not getattr(config, name) >= 0:
             raise ValueError(f"{TASK_ID}: {name} is a standard deviation, >= 0; got {getattr(config, name)!r}.")
+    if (config.depth_noise_cm or config.depth_hole) and not config.camera_depth:
+        raise ValueError(f"{TASK_ID}: depth_noise_cm and depth_hole disturb the depth image, which only camera_depth=True "
+                         f"gives; got them without it.")
 
 
 def single_observation_space(model: str, camera_size: int = 64, num_views: int = 1, obstacle_dim: int = 3,
@@ -225,6 +237,9 @@ VARIANTS[RANDOMIZED_TASK_ID] = dict(
     action_latency=(0, 1),
 )
 """The dissertation's task with a real setup's gap (the ranges are justified in ``ms_visavoid.task.reality_gap``)."""
+VARIANTS[RANDOMIZED_DEPTH_TASK_ID] = dict(VARIANTS[RANDOMIZED_TASK_ID], camera_depth=True, depth_noise_cm=1.0,
+                                          depth_hole=0.01)
+"""The Randomized variant with the top camera's depth, and a stereo depth camera's error on it."""
 
 
 def check_task_id(env_id: str, option: str = "") -> str:

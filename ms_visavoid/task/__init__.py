@@ -10,6 +10,7 @@ from ms_visavoid.spec.variants import (
     CLUTTER_TASK_ID,
     CLUTTER_TWO_CAMERA_TASK_ID,
     DEPTH_TASK_ID,
+    RANDOMIZED_DEPTH_TASK_ID,
     RANDOMIZED_TASK_ID,
     TASK_ID,
     TWO_CAMERA_TASK_ID,
@@ -19,6 +20,6 @@ from ms_visavoid.task.checks import INFO_KEYS, INFO_SCHEMA
 from ms_visavoid.task.env import Gen3ReachAvoidEnv
 
 __all__ = ["CAMERAS", "CLUTTER_DEPTH_TASK_ID", "CLUTTER_TASK_ID", "CLUTTER_TWO_CAMERA_TASK_ID", "DEPTH_TASK_ID",
-           "RANDOMIZED_TASK_ID",
+           "RANDOMIZED_DEPTH_TASK_ID", "RANDOMIZED_TASK_ID",
            "TASK_ID", "TWO_CAMERA_TASK_ID", "VARIANTS",
            "INFO_KEYS", "INFO_SCHEMA", "Gen3ReachAvoidEnv"]

@@ -63,6 +63,8 @@ class Gen3ReachAvoidEnv(BaseEnv):
     | ``Gen3ReachAvoidDepth-v1`` | ``camera_depth=True`` (the top camera's depth image beside its segmentation) |
     | ``Gen3ReachAvoidClutterDepth-v1`` | the clutter variant's arguments and ``camera_depth=True`` |
     | ``Gen3ReachAvoidRandomized-v1`` | the reality gap's arguments on (Reality Gap, below) |
+    | ``Gen3ReachAvoidRandomizedDepth-v1`` | the Randomized variant's, ``camera_depth=True``, ``depth_noise_cm=1.0``, |
+    | | ``depth_hole=0.01`` |
 
     *Shapes, sizes and how they are drawn.* Every obstacle is axis-aligned: a box does not turn, a capsule stands
     upright (its axis along z). Its size is ``half_extents``, the half sizes of its axis-aligned bounding box: (r, r, r)
@@ -269,6 +271,8 @@ class Gen3ReachAvoidEnv(BaseEnv):
     | ``segmentation_patch`` | ``0.0`` | probability of a 4-12 px square of one random class, per step and camera |
     | ``joint_noise_deg`` | ``0.0`` | std of the Gaussian noise on the joint values of the 23, per step (degrees) |
     | ``tool_noise_mm`` | ``0.0`` | std of the Gaussian noise on the tool point of the 23, per step (mm) |
+    | ``depth_noise_cm`` | ``0.0`` | std of each depth pixel's Gaussian error at 1 m, growing with depth squared (cm) |
+    | ``depth_hole`` | ``0.0`` | probability a depth pixel has no reading (0), per step |
     | ``action_latency`` | ``(0, 0)`` | k in lo .. hi per episode: each step applies the action of k steps before |
 
     Plus ManiSkill's own (``num_envs``, ``obs_mode``, ``control_mode``, ``sim_backend``, ``render_mode``, ...);
@@ -281,8 +285,8 @@ class Gen3ReachAvoidEnv(BaseEnv):
 
     - v1: the dissertation's task on ManiSkill3 (``ms_visavoid`` 0.1.0); obstacle shapes, sizes and cameras
       added as arguments with defaults that leave it unchanged, and the Clutter and TwoCam variants; the reality gap's
-      arguments (off by default) and the Randomized variant; ``camera_depth`` (off by default) and the Depth and
-      ClutterDepth variants.
+      arguments (off by default) and the Randomized variant; ``camera_depth`` with its error (off by default) and the Depth,
+      ClutterDepth and RandomizedDepth variants.
     """
 
     SUPPORTED_ROBOTS = list(SUPPORTED_ROBOTS)

@@ -23,6 +23,9 @@ What each argument does, and when it is drawn. Every draw comes from ManiSkill's
 | ``tool_noise_mm`` | per step, Gaussian std | added to each coordinate of the tool point (``state[16:19]``) |
 | ``action_latency=(lo, hi)`` | per episode, sub-scene | an integer k uniform in lo .. hi: the step applies the action |
 | | | given k steps earlier (zero actions, which hold the agent, for the episode's first k steps) |
+| ``depth_noise_cm`` | per step and pixel, Gaussian std | with ``camera_depth``: added to the pixel's depth, this std at |
+| | | 1 m and growing with the depth squared (a stereo camera's error), before the depth is encoded in cm |
+| ``depth_hole`` | per step and pixel, probability | with ``camera_depth``: the pixel has no depth reading (0) |
 
 Where. The cameras are moved in the scene (each on a kinematic mount actor, ManiSkill's way of moving a camera per
 sub-scene, e.g. its SO100 digital twin; built only where the pose is randomised), so every image shows the moved
@@ -61,6 +64,11 @@ the optical axis. The segmentation errors are class-level (what a segmenter's ma
   is a conservative reading noise below that; ``tool_noise_mm=1.0``: about what 0.1 degree at the joints makes at
   the arm's 0.6 m reach;
 - ``action_latency=(0, 1)``: a 20 Hz loop over Kinova's Kortex API answers within one control period.
+
+``Gen3ReachAvoidRandomizedDepth-v1`` adds the top camera's depth to those, with ``depth_noise_cm=1.0`` and
+``depth_hole=0.01``: a stereo depth camera's error grows with the distance squared, and a RealSense D435's data sheet
+bounds it at 2% of 2 m (4 cm), which 1 cm at 1 m gives at 2 m (the floor; 2.2 cm at an obstacle 1.5 m from the camera,
+per pixel, before the image's 1 cm levels); about 1% of its pixels per frame have no reading (edges, reflections).
 """
 
 from __future__ import annotations
@@ -274,6 +282,22 @@ class ObservationNoise:
             state[:, joints.start:tool.stop] += g * scale
         fresh[:] = False
         return image, state
+
+    def depth(self, depth_mm):
+        """The depth images (N, V, H, W) in mm (ManiSkill's int16) disturbed by ``depth_noise_cm`` and ``depth_hole``,
+        drawn from the episode RNG after the step's other draws: float32 mm, numpy in, numpy out; torch in, torch out.
+        A pixel that hit nothing (0) stays 0."""
+        config, rngs = self.config, self.base._batched_episode_rng.rngs
+        on_torch = isinstance(depth_mm, torch.Tensor)
+        depth = (depth_mm.cpu().numpy() if on_torch else np.asarray(depth_mm)).astype(np.float32)
+        shape = depth.shape[1:]
+        if config.depth_noise_cm:
+            g = np.stack([rng.normal(size=shape) for rng in rngs]).astype(np.float32)
+            depth = depth + g * np.float32(10.0 * config.depth_noise_cm) * (depth / 1000.0) ** 2
+        if config.depth_hole:
+            depth[np.stack([rng.uniform(size=shape) for rng in rngs]) < config.depth_hole] = 0.0
+        depth = np.maximum(depth, 0.0)
+        return torch.from_numpy(depth).to(depth_mm.device) if on_torch else depth
 
     def image(self, img, rngs, fresh):
         """The policy's image (N, V, H, W) uint8 disturbed: numpy in, numpy out (the CPU path); torch in, torch out."""

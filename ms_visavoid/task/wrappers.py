@@ -7,8 +7,9 @@
   camera of the task's ``camera_views`` in that order (V = 1, the top camera, by default);
 - ``depth`` (only with ``camera_depth``): uint8 (N, V, 64, 64), each pixel's distance along its camera's axis in cm
   (``spec.encode_depth``: 1 cm a level, 255 at 2.55 m and beyond), the same cameras in the same order: from the top
-  camera, 200 minus a surface's height in cm. The reality gap's segmentation noise leaves it alone (no depth-sensor
-  model); the camera's randomised pose and field of view apply to it as to the segmentation;
+  camera, 200 minus a surface's height in cm. The reality gap's segmentation noise leaves it alone; its own error is
+  ``depth_noise_cm`` and ``depth_hole`` (``task.reality_gap``); the camera's randomised pose and field of view apply to
+  it as to the segmentation;
 - ``state``: float32 (N, 23): target (3), agent position (3), agent quaternion wxyz with w >= 0 (4), joints
   1, 2, 4, 5, 6, 7 divided by pi (6; joint 3 is the IK's free parameter), tool point (3), tool
   quaternion wxyz (4). Positions are in the sub-scene frame.
@@ -161,9 +162,10 @@ class VisAvoidObservation(gym.ObservationWrapper):
         out = dict(image=torch.from_numpy(image) if isinstance(image, np.ndarray) else image)
         if self.depth:
             depth = [data[name]["depth"][..., 0] for name in self.cameras]  # (N, H, W) int16 mm each
-            if depth[0].device.type == "cpu":
-                out["depth"] = torch.from_numpy(encode_depth(np.stack([d.numpy() for d in depth], axis=1)))
-            else:
-                out["depth"] = encode_depth(torch.stack(depth, dim=1))
+            cpu = depth[0].device.type == "cpu"
+            depth = np.stack([d.numpy() for d in depth], axis=1) if cpu else torch.stack(depth, dim=1)
+            if self.noise is not None and self.noise.config.depth_noise:  # a depth camera's error (task.reality_gap)
+                depth = self.noise.depth(depth)
+            out["depth"] = torch.from_numpy(encode_depth(depth)) if cpu else encode_depth(depth)
         out["state"] = state
         return out
