@@ -213,3 +213,21 @@ def test_the_depth_cameras_error_grows_with_depth_squared_and_replays_with_its_s
         assert (seen - true)[near].float().std() < error.std()  # nearer pixels, smaller errors
     finally:
         exact.close(), noisy.close()
+
+
+def test_a_dagger_student_trains_on_depth_and_ships_reading_it(tmp_path):
+    from ms_visavoid.baselines import dagger
+    from ms_visavoid.policies import load_policy
+
+    args = dagger.Args(model="visual", env_id=CLUTTER_DEPTH_TASK_ID, num_envs=2, num_workers=0, expert_steps=8,
+                       round_steps=8, total_timesteps=16, updates=2, batch_size=4, eval_episodes=1, buffer_size=100,
+                       reset_scenes=2, torch_threads=1, run_dir=tmp_path / "depth")
+    out = dagger.main(args)
+    assert out["dataset_size"] == 18
+    policy = load_policy(tmp_path / "depth" / "latest.pt")
+    assert policy.env_id == CLUTTER_DEPTH_TASK_ID and policy.actor.depth_channels == 1
+    obs = {"image": torch.zeros(3, 1, 64, 64, dtype=torch.uint8), "depth": torch.zeros(3, 1, 64, 64, dtype=torch.uint8),
+           "state": torch.zeros(3, 23)}
+    assert policy(obs).shape == (3, 6) and policy.predict_obstacle(obs).shape == (3, 27)
+    with pytest.raises(ValueError, match="camera_depth=False"):
+        policy.check_task(CLUTTER_TASK_ID)
