@@ -10,7 +10,9 @@ at each of ``--batch-sizes`` (what a larger batch costs per update: the input to
 them, the supervised step of ``baselines/dagger.py`` (the same actor; action MSE + auxiliary MSE) at its batch of 256;
 (6) the update rate at batch 128 of every learner variant of ``LEARNERS`` (td3.py's levers beside the dissertation's);
 (7) training steps/s of the loop itself (collect, then the updates owed) for the settings of ``LOOPS``, with and without
-``--overlap`` (the learner updating while the workers step): what an hour of training collects.
+``--overlap`` (the learner updating while the workers step): what an hour of training collects; (8) the learners of
+(6) again with one torch thread (``td3.py --torch-threads 1``, the setting of runs side by side), and the visual
+learner with privileged LayerNorm critics on the depth variants' observation (segmentation + depth).
 Collection and updates run one after the other in the training loop, so
 time per 25 transitions = 25 / collection rate + 1 / update rate.
 """
@@ -97,12 +99,14 @@ def collection_rate(model: str, num_envs: int, num_workers: int, steps: int) -> 
     return rate
 
 
-def filled_buffer(model: str, n: int = 4096) -> ReplayBuffer:
-    """A replay buffer of ``n`` random transitions of ``model``."""
-    buffer = ReplayBuffer(n, single_observation_space(model), ACTION_SPACE)
+def filled_buffer(model: str, n: int = 4096, depth: bool = False) -> ReplayBuffer:
+    """A replay buffer of ``n`` random transitions of ``model`` (``depth``: with the depth variants' depth image)."""
+    buffer = ReplayBuffer(n, single_observation_space(model, depth=depth), ACTION_SPACE)
     if model == "visual":
-        obs = {"image": torch.randint(0, 256, (n, 1, 64, 64), dtype=torch.uint8), "state": torch.randn(n, 23)}
-        next_obs = {"image": torch.randint(0, 256, (n, 1, 64, 64), dtype=torch.uint8), "state": torch.randn(n, 23)}
+        def pixels() -> dict[str, torch.Tensor]:
+            return {key: torch.randint(0, 256, (n, 1, 64, 64), dtype=torch.uint8)
+                    for key in ("image", "depth")[: 2 if depth else 1]}
+        obs, next_obs = ({**pixels(), "state": torch.randn(n, 23)} for _ in range(2))
     else:
         obs, next_obs = torch.randn(n, 26), torch.randn(n, 26)
     buffer.add(obs, torch.rand(n, 6) * 2 - 1, torch.randn(n), next_obs, torch.zeros(n), torch.randn(n, 3), torch.randn(n, 3))
@@ -145,10 +149,10 @@ def training_rate(model: str, num_envs: int, num_workers: int, steps: int, repla
     return rate
 
 
-def update_rate(model: str, batch_size: int, updates: int, **learner) -> float:
+def update_rate(model: str, batch_size: int, updates: int, depth: bool = False, **learner) -> float:
     rng = np.random.default_rng(0)
-    buffer = filled_buffer(model)
-    agent = td3.TD3(single_observation_space(model), ACTION_SPACE, **learner)
+    buffer = filled_buffer(model, depth=depth)
+    agent = td3.TD3(single_observation_space(model, depth=depth), ACTION_SPACE, **learner)
     if learner.get("anchor_weight"):
         agent.start_from(agent.actor)
     for _ in range(5):
@@ -196,6 +200,14 @@ def main(args: Args) -> None:
         row["dagger_updates_per_s_batch256"] = round(dagger_update_rate(model, 256, max(args.updates // 2, 10)), 1)
         row["updates_per_s_batch128_by_learner"] = {
             name: round(update_rate(model, 128, args.updates, **learner), 1) for name, learner in LEARNERS[model].items()}
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)  # td3.py --torch-threads 1: the setting of runs side by side
+        row["updates_per_s_batch128_by_learner_one_torch_thread"] = {
+            name: round(update_rate(model, 128, args.updates, **learner), 1) for name, learner in LEARNERS[model].items()}
+        torch.set_num_threads(threads)
+        if model == "visual":  # the depth variants' encoder reads one more channel
+            row["updates_per_s_batch128_with_depth_privileged_critics"] = round(update_rate(
+                model, 128, args.updates, depth=True, critic_input="privileged", critic_layer_norm=True), 1)
         row["training_steps_per_s_by_loop"] = {
             f"{name}{', --overlap' if overlap else ''}": round(training_rate(
                 model, args.num_envs, args.num_workers, args.steps, ratio, overlap, **learner), 1)
