@@ -231,3 +231,24 @@ def test_a_dagger_student_trains_on_depth_and_ships_reading_it(tmp_path):
     assert policy(obs).shape == (3, 6) and policy.predict_obstacle(obs).shape == (3, 27)
     with pytest.raises(ValueError, match="camera_depth=False"):
         policy.check_task(CLUTTER_TASK_ID)
+
+
+def test_the_depth_error_is_the_same_on_numpy_and_torch_arrays():
+    from types import SimpleNamespace
+
+    from ms_visavoid.task.reality_gap import ObservationNoise
+
+    def noise():
+        rngs = [np.random.default_rng(s) for s in (1, 2)]
+        base = SimpleNamespace(config=task_config(DEPTH_TASK_ID, depth_noise_cm=1.0, depth_hole=0.05),
+                               _batched_episode_rng=SimpleNamespace(rngs=rngs))
+        return ObservationNoise(base)
+
+    mm = np.random.default_rng(0).integers(0, 2500, size=(2, 1, 64, 64)).astype(np.int16)
+    mm[0, 0, :4] = 0  # nothing hit: stays 0
+    on_numpy = noise().depth(mm)
+    on_torch = noise().depth(torch.from_numpy(mm))
+    assert isinstance(on_torch, torch.Tensor) and on_numpy.dtype == np.float32
+    np.testing.assert_array_equal(on_numpy, on_torch.numpy())
+    assert (on_numpy[0, 0, :4] == 0).all() and 0.03 < (on_numpy == 0).mean() < 0.08
+    assert torch.equal(encode_depth(on_torch), torch.from_numpy(encode_depth(on_numpy)))
