@@ -30,6 +30,10 @@ Levers beyond the dissertation, off by default (the defaults are its Table 2; ev
   and Gu 2021, anchored to the frozen initial policy instead of dataset actions).
 - ``--overlap``: the learner's updates run while the workers step the next transitions (``step_async`` /
   ``step_wait`` of ``ms_visavoid.vector``); the actions come from the actor one step's updates earlier.
+- ``--preactivation-penalty w``: the actor's loss adds w * mean(Fc5's output before the tanh, squared), which keeps
+  the actor off the tanh's flat ends: a saturated actor (every action at +-1, whatever it sees) gets no gradient
+  through the tanh and never comes back (a run of the privileged visual recipe did, docs/results.md); the penalty's
+  gradient does not vanish there. The actor network is unchanged.
 - ``--reward-weights T O D S``: the learner's reward weighs the task's four terms (target, obstacle, decoupling,
   outcome: success or collision); 1 1 1 1 is the task's reward. What the run reports is always the task's reward.
 - Demonstrations: ``--demos FILE.h5`` (``python -m ms_visavoid.tools.demos``'s ManiSkill-format file) is replayed
@@ -191,6 +195,8 @@ class Args:
     anchor_weight: float = 0.0
     """with --init-actor: the actor's loss is -Q / mean|Q| + anchor_weight * MSE(pi(s), pi_init(s)), pi_init the
     frozen initial actor (TD3+BC's form, Fujimoto and Gu 2021, anchored to the initial policy); 0: TD3's -Q"""
+    preactivation_penalty: float = 0.0
+    """the actor's loss adds this weight * mean(pre-tanh output ** 2): keeps the tanh from saturating (0: TD3's loss)"""
     actor_delay: int = 0
     """critic updates before the first actor update (the actor and its target frozen until then): with --init-actor,
     the critics first learn the initial actor's values instead of steering it with untrained ones"""
@@ -224,8 +230,9 @@ def resolve_args(args: Args) -> Args:
     if args.critic_input == "privileged" and args.model != "visual":
         raise ValueError("--critic-input privileged gives a visual actor's critics the obstacle label and the state; "
                          "the scalar model's critics see them already: leave it out with --model scalar")
-    if args.anchor_weight < 0 or args.actor_delay < 0:
-        raise ValueError(f"--anchor-weight and --actor-delay must be >= 0, got {args.anchor_weight}, {args.actor_delay}")
+    if args.anchor_weight < 0 or args.actor_delay < 0 or args.preactivation_penalty < 0:
+        raise ValueError(f"--anchor-weight, --actor-delay and --preactivation-penalty must be >= 0, got "
+                         f"{args.anchor_weight}, {args.actor_delay}, {args.preactivation_penalty}")
     if args.anchor_weight > 0 and args.init_actor is None:
         raise ValueError("--anchor-weight anchors the actor to its initial policy: give that policy with --init-actor")
     if not all(np.isfinite(args.reward_weights)):
@@ -273,11 +280,13 @@ class TD3:
                  exploration_noise: float = 0.2, actor_lr: float = 1e-4, critic_lr: float = 1e-4,
                  aux_lr: float | None = None, hidden_dim: int = 256, feature_dim: int = 128,
                  critic_input: str = "observation", critic_layer_norm: bool = False, anchor_weight: float = 0.0,
-                 actor_delay: int = 0, obstacle_dim: int = OBSTACLE_DIM, device: torch.device | str = "cpu"):
+                 actor_delay: int = 0, obstacle_dim: int = OBSTACLE_DIM, preactivation_penalty: float = 0.0,
+                 device: torch.device | str = "cpu"):
         self.device = torch.device(device)
         self.gamma, self.tau, self.policy_noise, self.noise_clip = gamma, tau, policy_noise, noise_clip
         self.policy_frequency, self.exploration_noise = policy_frequency, exploration_noise
         self.critic_input, self.anchor_weight, self.actor_delay = critic_input, anchor_weight, actor_delay
+        self.preactivation_penalty = preactivation_penalty
         self.net_kwargs = net_kwargs(observation_space, action_space, hidden_dim, feature_dim, obstacle_dim)
         self.critic_kwargs = critic_kwargs(self.net_kwargs, critic_input, critic_layer_norm)
         self.actor = Actor(**self.net_kwargs).to(self.device)
@@ -304,7 +313,7 @@ class TD3:
                    exploration_noise=args.exploration_noise, actor_lr=args.actor_lr, critic_lr=args.critic_lr,
                    aux_lr=args.aux_lr, critic_input=args.critic_input, critic_layer_norm=args.critic_layer_norm,
                    anchor_weight=args.anchor_weight, actor_delay=args.actor_delay,
-                   obstacle_dim=label_layout(args).dim, device=device)
+                   obstacle_dim=label_layout(args).dim, preactivation_penalty=args.preactivation_penalty, device=device)
 
     def start_from(self, actor: Actor) -> None:
         """RL fine-tuning: the actor and its target become a copy of ``actor`` (same sizes), and the anchor too where
@@ -383,9 +392,10 @@ class TD3:
 
     def actor_step(self, batch: Batch, critic_obs: Obs) -> dict[str, float]:
         """One Adam step of the actor on -Q1(s, pi(s)), or with an anchor on -Q1 / mean|Q1| + anchor_weight * MSE(pi(s),
-        pi_init(s))."""
+        pi_init(s)); plus preactivation_penalty * mean(pre-tanh ** 2) where it is > 0."""
         self.qf1.requires_grad_(False)  # the actor's loss needs no critic gradients (a visual critic's are costly)
-        action = self.actor(batch.obs)
+        preactivation = self.actor.preactivation(batch.obs)
+        action = torch.tanh(preactivation)  # = self.actor(batch.obs)
         q = self.qf1(critic_obs, action)
         losses = {}
         if self.anchor is None:
@@ -396,6 +406,10 @@ class TD3:
             anchor_loss = F.mse_loss(action, initial_action)
             actor_loss = -q.mean() / q.abs().mean().detach().clamp_min(1e-6) + self.anchor_weight * anchor_loss
             losses["anchor_loss"] = anchor_loss.item()
+        if self.preactivation_penalty > 0:
+            penalty = preactivation.pow(2).mean()
+            actor_loss = actor_loss + self.preactivation_penalty * penalty
+            losses["preactivation_sq"] = penalty.item()
         self.actor_optimizer.zero_grad()
         actor_loss.backward()
         self.actor_optimizer.step()

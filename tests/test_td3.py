@@ -450,3 +450,25 @@ def test_reward_weights_train_on_a_weighted_sum_of_the_tasks_terms(scalar_envs):
         td3.resolve_args(td3.Args(reward_weights=(1.0, float("nan"), 1.0, 1.0)))
     with pytest.raises(ValueError, match="--demos replays the recorded rewards"):
         td3.resolve_args(td3.Args(reward_weights=(0.0, 0.0, 0.0, 1.0), demos=Path("demos/expert.h5")))
+
+
+def test_a_saturated_actor_comes_back_only_with_the_preactivation_penalty():
+    torch.manual_seed(0)
+    batch = make_batch("scalar")
+
+    def saturated(penalty):
+        agent = tiny_agent("scalar", policy_frequency=1, actor_lr=1e-2, preactivation_penalty=penalty)
+        with torch.no_grad():  # every action at +-1 whatever the state: a constant bang action, as a collapsed run's
+            agent.actor.fc5.bias.copy_(torch.tensor([20.0, 20.0, -20.0, -20.0, -20.0, -20.0]))
+        return agent
+
+    plain, penalised = saturated(0.0), saturated(1e-2)
+    torch.testing.assert_close(plain.actor.preactivation(batch.obs).tanh(), plain.actor(batch.obs))
+    for _ in range(300):
+        plain.actor_step(batch, batch.obs)
+        losses = penalised.actor_step(batch, batch.obs)
+    assert "preactivation_sq" in losses
+    assert (plain.actor(batch.obs).abs() > 0.999).all()  # no gradient through the flat tanh: it stays saturated
+    assert penalised.actor.preactivation(batch.obs).abs().max() < 5 and (penalised.actor(batch.obs).abs() < 0.999).any()
+    with pytest.raises(ValueError, match="--preactivation-penalty must be >= 0"):
+        td3.resolve_args(td3.Args(preactivation_penalty=-1.0))

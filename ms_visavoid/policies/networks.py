@@ -162,6 +162,11 @@ class Actor(_ObsNet):
     def forward(self, obs: Obs) -> torch.Tensor:
         return self._head(self.embed(obs))
 
+    def preactivation(self, obs: Obs) -> torch.Tensor:
+        """Fc5's output before the tanh (N, actions): ``self(obs)`` is its tanh."""
+        x = F.leaky_relu(self.fc3(self.embed(obs)))
+        return self.fc5(F.leaky_relu(self.fc4(x)))
+
     def _head(self, x: torch.Tensor) -> torch.Tensor:
         x = F.leaky_relu(self.fc3(x))
         x = F.leaky_relu(self.fc4(x))
