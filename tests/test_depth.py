@@ -215,6 +215,7 @@ def test_the_depth_cameras_error_grows_with_depth_squared_and_replays_with_its_s
         exact.close(), noisy.close()
 
 
+@pytest.mark.slow
 def test_a_dagger_student_trains_on_depth_and_ships_reading_it(tmp_path):
     from ms_visavoid.baselines import dagger
     from ms_visavoid.policies import load_policy

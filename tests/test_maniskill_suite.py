@@ -20,7 +20,7 @@ from mani_skill.utils.wrappers.flatten import FlattenObservationWrapper
 from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
 
 import ms_visavoid  # noqa: F401
-from ms_visavoid.spec import VARIANTS
+from ms_visavoid.spec import VARIANTS, task_config
 from ms_visavoid.task.wrappers import VisAvoidObservation
 
 ENV_IDS = list(VARIANTS)
@@ -260,8 +260,9 @@ def test_pointcloud_tells_obstacle_points_from_the_arm(env_id):
 
 
 # ---------------------------------------------------------------------------------------------- wrappers and check_env
-@pytest.mark.parametrize("model,obs_mode", [("scalar", "state_dict"), ("visual", "segmentation")])
-def test_wrapped_observation_space_holds_every_observation(model, obs_mode):
+@pytest.mark.parametrize("model", ["scalar", "visual"])
+def test_wrapped_observation_space_holds_every_observation(model):
+    obs_mode = task_config(ENV_IDS[-1]).obs_mode(model)  # the last variant's: with depth, "depth+segmentation"
     env = CPUGymWrapper(VisAvoidObservation(gym.make(ENV_IDS[-1], obs_mode=obs_mode), model))
     assert env.observation_space == env.unwrapped.single_observation_space
     obs, _ = env.reset(seed=0)
@@ -276,7 +277,7 @@ CHECKED = {"state": lambda env_id: CPUGymWrapper(gym.make(env_id, obs_mode="stat
            "scalar": lambda env_id: CPUGymWrapper(VisAvoidObservation(
                gym.make(env_id, obs_mode="state_dict", enhanced_determinism=True), "scalar")),
            "visual": lambda env_id: CPUGymWrapper(VisAvoidObservation(
-               gym.make(env_id, obs_mode="segmentation", enhanced_determinism=True), "visual"))}
+               gym.make(env_id, obs_mode=task_config(env_id).obs_mode("visual"), enhanced_determinism=True), "visual"))}
 
 
 @pytest.mark.parametrize("env_id", [pytest.param(e, marks=slow_unless(i == 0)) for i, e in enumerate(ENV_IDS)])
