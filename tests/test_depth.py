@@ -47,7 +47,7 @@ def test_the_depth_variants_add_depth_and_nothing_else():
     assert "depth" not in task_config(TASK_ID).observation_space("visual").spaces
     space = config.observation_space("visual")
     assert space["depth"] == space["image"] == gym.spaces.Box(0, 255, (1, 64, 64), np.uint8)
-    assert config.encoder_channels == 2 and task_config(CLUTTER_DEPTH_TASK_ID).encoder_channels == 2
+    assert task_config(CLUTTER_DEPTH_TASK_ID).observation_space("visual")["depth"].shape == (1, 64, 64)
     with pytest.raises(ValueError, match="camera_depth must be True or False"):
         task_config(TASK_ID, camera_depth="yes")
 

@@ -141,7 +141,7 @@ class TaskConfig:
 
     @property
     def observation_noise(self) -> bool:
-        """Whether the policy's observation is disturbed (a segmentation or proprioception argument not 0)."""
+        """Whether the policy's observation is disturbed (a segmentation, proprioception or depth argument not 0)."""
         return (self.segmentation_boundary_px != (0, 0) or self.joint_noise_deg > 0 or self.tool_noise_mm > 0
                 or max(self.segmentation_speckle, self.segmentation_drop, self.segmentation_patch) > 0
                 or self.depth_noise)
@@ -155,12 +155,6 @@ class TaskConfig:
     def camera_names(self) -> list[str]:
         """The ManiSkill sensor names of ``camera_views``, in image channel order."""
         return [CAMERAS[view] for view in self.camera_views]
-
-    @property
-    def encoder_channels(self) -> int:
-        """What a visual policy's encoder reads per pixel: one segmentation channel per camera, and with
-        ``camera_depth`` one depth channel per camera as well."""
-        return len(self.camera_views) * (2 if self.camera_depth else 1)
 
     def obs_mode(self, model: str) -> str:
         """The ManiSkill ``obs_mode`` the ``model`` kind of observation is made from (``VisAvoidObservation``)."""
