@@ -274,7 +274,7 @@ class DeployedPolicy:
             if not np.isfinite(depth).all() or depth.min() < 0:
                 raise DeployInputError(f"depths[{view}]: expected finite distances >= 0 (m; 0 where the sensor has no "
                                        "reading); replace NaN / inf / negative pixels with 0")
-            out.append(encode_depth(np.round(depth * 1000.0)))
+            out.append(encode_depth(depth * 1000.0))
         return np.stack(out)
 
     def state(self, joints: Any, tool_pose: Any, target_pos: Any) -> np.ndarray:

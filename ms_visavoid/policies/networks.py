@@ -164,13 +164,15 @@ class Actor(_ObsNet):
 
     def preactivation(self, obs: Obs) -> torch.Tensor:
         """Fc5's output before the tanh (N, actions): ``self(obs)`` is its tanh."""
-        x = F.leaky_relu(self.fc3(self.embed(obs)))
-        return self.fc5(F.leaky_relu(self.fc4(x)))
+        return self._linear_head(self.embed(obs))
 
-    def _head(self, x: torch.Tensor) -> torch.Tensor:
+    def _linear_head(self, x: torch.Tensor) -> torch.Tensor:
         x = F.leaky_relu(self.fc3(x))
         x = F.leaky_relu(self.fc4(x))
-        return torch.tanh(self.fc5(x))
+        return self.fc5(x)
+
+    def _head(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self._linear_head(x))
 
     def act_and_predict(self, obs: Obs) -> tuple[torch.Tensor, torch.Tensor]:
         """``(self(obs), self.predict_obstacle(obs))`` with one pass of the encoder (what a supervised step needs)."""

@@ -113,10 +113,16 @@ class TaskConfig:
                 put(f.name, float(getattr(self, f.name)))
 
     @classmethod
+    def partition(cls, kwargs: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+        """``kwargs`` split into the task's own arguments and the rest (ManiSkill's), unchecked."""
+        own = {f.name for f in dataclasses.fields(cls)}
+        return {k: v for k, v in kwargs.items() if k in own}, {k: v for k, v in kwargs.items() if k not in own}
+
+    @classmethod
     def split(cls, kwargs: dict[str, Any]) -> tuple[TaskConfig, dict[str, Any]]:
         """The task's own arguments of ``kwargs`` as a config, and the rest (ManiSkill's)."""
-        own = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: v for k, v in kwargs.items() if k in own}), {k: v for k, v in kwargs.items() if k not in own}
+        own, rest = cls.partition(kwargs)
+        return cls(**own), rest
 
     @property
     def label_layout(self) -> LabelLayout:
@@ -195,7 +201,7 @@ def check_reality_gap(config: TaskConfig, put) -> None:
     for name in ("joint_noise_deg", "tool_noise_mm", "depth_noise_cm"):
         if not getattr(config, name) >= 0:
             raise ValueError(f"{TASK_ID}: {name} is a standard deviation, >= 0; got {getattr(config, name)!r}.")
-    if (config.depth_noise_cm or config.depth_hole) and not config.camera_depth:
+    if config.depth_noise and not config.camera_depth:
         raise ValueError(f"{TASK_ID}: depth_noise_cm and depth_hole disturb the depth image, which only camera_depth=True "
                          f"gives; got them without it.")
 

@@ -33,7 +33,6 @@ reproducible and the episodes with seeds ``seed .. seed + E - 1`` are each playe
 
 from __future__ import annotations
 
-import dataclasses
 import multiprocessing as mp
 import os
 import signal
@@ -74,8 +73,8 @@ def make_task(model: str, num_envs: int = 1, task_kwargs: dict | None = None, si
         if fixed in kwargs:
             raise ValueError(f"task_kwargs may not set {fixed!r}: it follows from model / num_envs")
     backend = "physx_cuda" if use_gpu(sim_backend) else "physx_cpu"
-    own = {f.name for f in dataclasses.fields(TaskConfig)}  # the task's arguments given here override the variant's
-    obs_mode = task_config(env_id, **{k: v for k, v in kwargs.items() if k in own}).obs_mode(model)
+    own, _ = TaskConfig.partition(kwargs)  # the task's arguments given here override the variant's
+    obs_mode = task_config(env_id, **own).obs_mode(model)
     env = gym.make(env_id, num_envs=num_envs, obs_mode=obs_mode, sim_backend=backend, **kwargs)
     return VisAvoidObservation(env, model)
 
