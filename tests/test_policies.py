@@ -52,16 +52,16 @@ def test_load_policy_names_checkpoints_and_errors(tmp_path):
 
 def test_every_shipped_policy_loads_with_the_dissertation_actor():
     """Old files (sizes stored as the model's name) and new ones load through the one loader, with the sizes of the
-    dissertation's actor (a two-camera variant's: one more input channel of its first convolution, 256 weights; the
-    clutter variant's: an auxiliary head of 27 outputs instead of 3, 24 x 129 more)."""
+    dissertation's actor (a two-camera variant's, or a depth camera's: one more input channel of its first
+    convolution, 256 weights; the clutter variant's: an auxiliary head of 27 outputs instead of 3, 24 x 129 more)."""
     from ms_visavoid.policies.networks import count_parameters
 
     expected = {("visual", 1, 3): 315_961, ("visual", 2, 3): 316_217, ("visual", 1, 27): 319_057,
                 ("visual", 2, 27): 319_313, ("scalar", None, 3): 74_246}
     for path in sorted((REPO / "baselines" / "policies").glob("*.pt")):
         policy = load_policy(path)
-        views = policy.actor.image_shape[0] if policy.model == "visual" else None
-        key = policy.model, views, policy.actor.obstacle_dim
+        channels = policy.actor.image_shape[0] + policy.actor.depth_channels if policy.model == "visual" else None
+        key = policy.model, channels, policy.actor.obstacle_dim
         assert count_parameters(policy.actor) == expected[key], path.name
 
 
