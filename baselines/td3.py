@@ -176,6 +176,9 @@ class Args:
     """T O D S: the learner's reward is T reward_target + O reward_obstacle + D reward_decoupling + S reward_outcome
     (the task's four terms, its docstring's Rewards); 1 1 1 1, the default, is the task's reward. Evaluations, logs and
     best.pt always score the task's reward"""
+    collision_weight: float = 1.0
+    """the outcome term's collision penalty is weighted by S * collision_weight, its success reward by S alone (1: as
+    --reward-weights says): a learner that prices a contact above what a closer or quicker path earns"""
     device: str = "auto"
     """torch device of the networks: auto (cuda if available), cpu, cuda, cuda:1, ..."""
     torch_threads: int = 0
@@ -238,9 +241,11 @@ def resolve_args(args: Args) -> Args:
     if not all(np.isfinite(args.reward_weights)):
         raise ValueError(f"--reward-weights must be 4 finite numbers (target, obstacle, decoupling, outcome), got "
                          f"{args.reward_weights}")
-    if args.demos is not None and tuple(args.reward_weights) != TASK_REWARD:
-        raise ValueError("--demos replays the recorded rewards of the task; --reward-weights would train on others: "
-                         "use one of the two")
+    if not (np.isfinite(args.collision_weight) and args.collision_weight >= 0):
+        raise ValueError(f"--collision-weight must be a finite number >= 0, got {args.collision_weight}")
+    if args.demos is not None and (tuple(args.reward_weights) != TASK_REWARD or args.collision_weight != 1.0):
+        raise ValueError("--demos replays the recorded rewards of the task; --reward-weights and --collision-weight "
+                         "would train on others: use --demos or those")
     if not 0.0 < args.demo_ratio < 1.0:
         raise ValueError(f"--demo-ratio must be in (0, 1), got {args.demo_ratio}")
     if args.init_actor is not None and not Path(args.init_actor).is_file():
@@ -460,7 +465,7 @@ def store_step(obs: Obs, label: torch.Tensor, action: torch.Tensor, result: tupl
     next_obs, reward, terminated, truncated, info = result
     ended = terminated | truncated
     final = info["final_info"]
-    reward = learner_reward(reward, final, args.reward_weights)
+    reward = learner_reward(reward, final, args.reward_weights, args.collision_weight)
     real_next_obs = replace_rows(next_obs, info["final_observation"], ended)
     next_label = torch.where(ended[:, None], final["obstacle_label"], info["obstacle_label"])
     done = terminated if args.bootstrap_on_truncation else ended
@@ -472,11 +477,15 @@ def store_step(obs: Obs, label: torch.Tensor, action: torch.Tensor, result: tupl
     return next_obs, info["obstacle_label"]
 
 
-def learner_reward(reward: torch.Tensor, final: dict, weights) -> torch.Tensor:
-    """The reward the learner stores: the task's (``weights`` 1 1 1 1), else the weighted sum of its terms."""
-    if tuple(weights) == TASK_REWARD:
+def learner_reward(reward: torch.Tensor, final: dict, weights, collision_weight: float = 1.0) -> torch.Tensor:
+    """The reward the learner stores: the task's (``weights`` 1 1 1 1, ``collision_weight`` 1), else the weighted sum
+    of its terms, the outcome's collision penalty (its negative values) weighted by ``collision_weight`` more."""
+    if tuple(weights) == TASK_REWARD and collision_weight == 1.0:
         return reward
-    return sum(w * final[term].to(reward.dtype) for w, term in zip(weights, REWARD_TERMS, strict=True))
+    terms = {term: final[term].to(reward.dtype) for term in REWARD_TERMS}
+    outcome = terms["reward_outcome"]
+    terms["reward_outcome"] = torch.where(outcome < 0, collision_weight * outcome, outcome)
+    return sum(w * terms[term] for w, term in zip(weights, REWARD_TERMS, strict=True))
 
 
 def sample_batch(buffer: ReplayBuffer, demos: ReplayBuffer | None, args: Args, rng: np.random.Generator,

@@ -452,6 +452,25 @@ def test_reward_weights_train_on_a_weighted_sum_of_the_tasks_terms(scalar_envs):
         td3.resolve_args(td3.Args(reward_weights=(0.0, 0.0, 0.0, 1.0), demos=Path("demos/expert.h5")))
 
 
+def test_collision_weight_prices_a_contact_apart_from_success():
+    """--collision-weight scales the outcome term's collision penalty and leaves its success reward: on steps that end
+    in a success, a collision or neither, the learner's outcome is +20, -15 * w or 0 (the task's own at w = 1)."""
+    outcome = torch.tensor([20.0, -15.0, 0.0])
+    final = {"reward_target": torch.tensor([0.0, -1.0, -2.0]), "reward_obstacle": torch.tensor([0.0, -0.5, -0.1]),
+             "reward_decoupling": torch.zeros(3), "reward_outcome": outcome}
+    reward = sum(final.values())
+    assert td3.learner_reward(reward, final, td3.TASK_REWARD, 1.0) is reward
+    torch.testing.assert_close(td3.learner_reward(reward, final, (0.0, 0.0, 0.0, 1.0), 5.0),
+                               torch.tensor([20.0, -75.0, 0.0]))
+    torch.testing.assert_close(td3.learner_reward(reward, final, td3.TASK_REWARD, 2.0),
+                               reward + torch.tensor([0.0, -15.0, 0.0]))
+    for bad in (-1.0, float("inf")):
+        with pytest.raises(ValueError, match="--collision-weight must be a finite number >= 0"):
+            td3.resolve_args(td3.Args(collision_weight=bad))
+    with pytest.raises(ValueError, match="--demos replays the recorded rewards"):
+        td3.resolve_args(td3.Args(collision_weight=5.0, demos=Path("demos/expert.h5")))
+
+
 def test_a_saturated_actor_comes_back_only_with_the_preactivation_penalty():
     torch.manual_seed(0)
     batch = make_batch("scalar")
