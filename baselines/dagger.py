@@ -9,7 +9,7 @@ segmentation image and the 23 values; scalar: 74,246 on the 26 values), the same
 ``baselines/td3.py``, so it loads, evaluates and ships like every policy. At test time it sees only its observation.
 While training, every state it visits is labelled by a teacher that reads the true obstacle position
 (``info["obstacle_label"]``: the obstacle position, or on a several-obstacle variant every obstacle's position, size
-and shape): DAgger (Ross, Gordon and Bagnell, AISTATS 2011). Two teachers (``--teacher``):
+and shape): DAgger (Ross, Gordon and Bagnell, AISTATS 2011). Three teachers (``--teacher``):
 
 - ``detour`` (default): ``ms_visavoid.policies.DetourPolicy``, a closed-loop rule whose action is a continuous
   function of the observed state alone (one detour waypoint beside the obstacle), so equal states get equal labels
@@ -68,7 +68,7 @@ import torch.nn.functional as F
 from ms_visavoid.baselines.common import evaluate_and_log, label_layout, make_envs, run_summary, training_envs
 from ms_visavoid.baselines.replay import LabelledStates
 from ms_visavoid.baselines.run_dir import Means, TrainState, begin_run, log_line, parse_resumable, save_latest, start_state
-from ms_visavoid.policies import DetourPolicy, PolicySpec
+from ms_visavoid.policies import DetourPolicy, FieldPolicy, PolicySpec
 from ms_visavoid.policies.expert import ExpertPolicy
 from ms_visavoid.policies.networks import Actor, Obs, count_parameters, net_kwargs, obs_to
 from ms_visavoid.spec import TASK_ID, LabelLayout
@@ -88,8 +88,9 @@ class Args:
     teacher: str = "detour"
     """who labels every state, in the policy grammar of evaluation (ms_visavoid.policies.PolicySpec): "detour" (the detour
     rule, a function of the state), "detour:NAME=VALUE,..." (with other settings: trigger, clearance, lift, band,
-    rot_gain, height_weight; the visual recipe's is detour:clearance=0.35,lift=0.5,height_weight=0) or "expert" (the
-    whole-arm planner, tracking its plan)"""
+    rot_gain, height_weight; the visual recipe's is detour:clearance=0.35,lift=0.5,height_weight=0), "field" or
+    "field:NAME=VALUE,..." (the navigation-field rule for several obstacles, a function of the state too) or "expert"
+    (the whole-arm planner, tracking its plan)"""
     reset_scenes: int = 20_000
     """scenes whose first observation is labelled before round 0 (a reset each, no steps; 0: none)"""
     expert_steps: int = 16_000
@@ -291,10 +292,13 @@ def expert_input(obs: Obs, obstacle_label: torch.Tensor) -> torch.Tensor:
 
 
 def make_teacher(args: Args):
-    """The labelling policy on the scalar observation: ``DetourPolicy`` or ``ExpertPolicy`` in tracking mode."""
+    """The labelling policy on the scalar observation: ``DetourPolicy``, ``FieldPolicy`` or ``ExpertPolicy`` in tracking
+    mode."""
     spec = PolicySpec.parse(args.teacher)
     if spec.kind == "detour":
         return DetourPolicy(layout=label_layout(args), **dict(spec.settings))
+    if spec.kind == "field":
+        return FieldPolicy(layout=label_layout(args), **dict(spec.settings))
     return ExpertPolicy(track_tolerance=args.track_tolerance, layout=label_layout(args), same_way=args.same_way)
 
 

@@ -8,15 +8,17 @@ the obstacle label, which evaluation and Rerun review show beside the true one; 
 ``check_task(env_id)`` says whether it was trained on that task (and refuses one it cannot see).
 
 Here: ``spec`` (the policy grammar, ``PolicySpec`` and ``load_policy``), ``rules`` (random, naive, the detour rule),
-``trained`` (checkpoints and the modular baseline), ``expert`` (the privileged whole-arm planner), ``networks`` and
-``checkpoint`` (the dissertation's actor and critic, their files). May import ``spec``, ``robot`` (constants and
-kinematics, no simulator) and ``geometry``; never the task or the tools.
+``field`` (the navigation-field rule for several obstacles), ``trained`` (checkpoints and the modular baseline),
+``expert`` (the privileged whole-arm planner), ``networks`` and ``checkpoint`` (the dissertation's actor and critic,
+their files). May import ``spec``, ``robot`` (constants and kinematics, no simulator) and ``geometry``; never the task
+or the tools.
 """
 
 from ms_visavoid.policies.expert import ExpertPolicy
+from ms_visavoid.policies.field import FieldPolicy
 from ms_visavoid.policies.rules import SPHERE_RADIUS, DetourPolicy, NaivePolicy, RandomPolicy
-from ms_visavoid.policies.spec import DETOUR_SETTINGS, POLICY_NAMES, PolicySpec, load_policy
+from ms_visavoid.policies.spec import DETOUR_SETTINGS, FIELD_SETTINGS, POLICY_NAMES, PolicySpec, load_policy
 from ms_visavoid.policies.trained import ModularPolicy, TrainedPolicy
 
-__all__ = ["ExpertPolicy", "SPHERE_RADIUS", "DetourPolicy", "NaivePolicy", "RandomPolicy", "DETOUR_SETTINGS",
-           "POLICY_NAMES", "PolicySpec", "load_policy", "ModularPolicy", "TrainedPolicy"]
+__all__ = ["ExpertPolicy", "FieldPolicy", "SPHERE_RADIUS", "DetourPolicy", "NaivePolicy", "RandomPolicy",
+           "DETOUR_SETTINGS", "FIELD_SETTINGS", "POLICY_NAMES", "PolicySpec", "load_policy", "ModularPolicy", "TrainedPolicy"]

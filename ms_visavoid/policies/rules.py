@@ -30,7 +30,7 @@ def _norm(v: torch.Tensor) -> torch.Tensor:
     return torch.linalg.norm(v, dim=1, keepdim=True).clamp_min(1e-9)
 
 
-def _step_towards(goal: torch.Tensor, agent_pos: torch.Tensor, agent_quat: torch.Tensor, align: bool,
+def step_towards(goal: torch.Tensor, agent_pos: torch.Tensor, agent_quat: torch.Tensor, align: bool,
                   rot_gain: float = 1.0) -> torch.Tensor:
     """The action moving the agent at most one step (1 cm) straight to ``goal``; with ``align``, also turning the tool
     axis (the agent frame's z) towards the goal: the rotation vector / (``rot_gain`` * one rotation step, 2 degrees),
@@ -63,7 +63,7 @@ class NaivePolicy:
 
     def __call__(self, obs) -> torch.Tensor:
         s = AgentState.of(obs)
-        return _step_towards(s.target_pos, s.agent_pos, s.agent_quat, self.align)
+        return step_towards(s.target_pos, s.agent_pos, s.agent_quat, self.align)
 
 
 class DetourPolicy:
@@ -117,7 +117,7 @@ class DetourPolicy:
 
     def __call__(self, obs) -> torch.Tensor:
         goal, _, agent_pos, agent_quat = self._goal(obs)
-        return _step_towards(goal, agent_pos, agent_quat, align=True, rot_gain=self.rot_gain)
+        return step_towards(goal, agent_pos, agent_quat, align=True, rot_gain=self.rot_gain)
 
     def detour_weight(self, obs) -> torch.Tensor:
         """(N, 1) in [0, 1]: how far the rule's goal has moved from the target to its detour point in each state (0:

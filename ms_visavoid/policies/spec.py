@@ -3,6 +3,7 @@ comparison, demonstrations, the DAgger teacher), and ``load_policy``, the one wa
 
     random | naive | naive-align          rules (any observation; random is seeded)
     detour | detour:NAME=VALUE,...        the privileged detour rule, default or with other settings
+    field | field:NAME=VALUE,...          the privileged navigation-field rule (several obstacles), default or other
     expert                                the privileged whole-arm planner
     expert:FILE.pt                        the modular baseline: the expert on FILE's obstacle estimate
     FILE.pt                               a checkpoint or shipped policy (baselines/td3.py, dagger.py)
@@ -19,42 +20,51 @@ from pathlib import Path
 import torch
 
 from ms_visavoid.policies.expert import ExpertPolicy
+from ms_visavoid.policies.field import FieldPolicy
 from ms_visavoid.policies.rules import DetourPolicy, NaivePolicy, RandomPolicy
 from ms_visavoid.policies.trained import ModularPolicy, TrainedPolicy
 from ms_visavoid.spec import LabelLayout
 
-POLICY_NAMES = ("random", "naive", "naive-align", "detour", "expert")
-"""Policies known by name; ``detour:...`` and ``expert:FILE.pt`` take arguments; anything else is a .pt file."""
+POLICY_NAMES = ("random", "naive", "naive-align", "detour", "field", "expert")
+"""Policies known by name; ``detour:...``, ``field:...`` and ``expert:FILE.pt`` take arguments; anything else is a .pt
+file."""
 DETOUR_SETTINGS = ("trigger", "clearance", "lift", "band", "rot_gain", "height_weight")
 """The ``DetourPolicy`` arguments that "detour:NAME=VALUE,..." may set."""
-PRIVILEGED = ("detour", "expert")
+FIELD_SETTINGS = ("resolution", "pad", "block", "safe", "slow", "floor", "up", "lookahead", "rot_gain")
+"""The ``FieldPolicy`` arguments that "field:NAME=VALUE,..." may set."""
+RULES = {"detour": (DetourPolicy, DETOUR_SETTINGS), "field": (FieldPolicy, FIELD_SETTINGS)}
+"""The privileged rules that take settings: kind -> (class, the arguments "KIND:NAME=VALUE,..." may set)."""
+PRIVILEGED = ("detour", "field", "expert")
 """Kinds that read the scalar observation's obstacle label (the true obstacles)."""
 
 
-def _detour_settings(text: str) -> tuple[tuple[str, float], ...]:
-    """"clearance=0.35,lift=0.5" -> (("clearance", 0.35), ("lift", 0.5)), with a clear error for anything else."""
+def _rule_settings(kind: str, text: str) -> tuple[tuple[str, float], ...]:
+    """("detour", "clearance=0.35,lift=0.5") -> (("clearance", 0.35), ("lift", 0.5)), with a clear error for anything
+    else (a name the rule ``kind`` does not take, a value that is not a finite number)."""
+    names = RULES[kind][1]
     settings: dict[str, float] = {}
     for item in filter(None, text.split(",")):
         name, sep, value = item.partition("=")
         name = name.strip()
-        if not sep or name not in DETOUR_SETTINGS:
-            raise ValueError(f"detour:{text}: {item!r} is not NAME=VALUE with NAME one of {', '.join(DETOUR_SETTINGS)}")
+        if not sep or name not in names:
+            raise ValueError(f"{kind}:{text}: {item!r} is not NAME=VALUE with NAME one of {', '.join(names)}")
         try:
             settings[name] = float(value)
         except ValueError:
             settings[name] = math.nan
         if not math.isfinite(settings[name]):
-            raise ValueError(f"detour:{text}: the value of {name} must be a finite number, got {value!r}")
+            raise ValueError(f"{kind}:{text}: the value of {name} must be a finite number, got {value!r}")
     if not settings:
-        raise ValueError(f"detour:{text}: give at least one NAME=VALUE (NAME one of {', '.join(DETOUR_SETTINGS)})")
+        raise ValueError(f"{kind}:{text}: give at least one NAME=VALUE (NAME one of {', '.join(names)})")
     return tuple(settings.items())
 
 
 @dataclasses.dataclass(frozen=True)
 class PolicySpec:
-    """A parsed policy name: its ``kind`` (one of ``POLICY_NAMES``, "modular" or "checkpoint"), the detour rule's
-    ``settings``, and the ``path`` of a checkpoint (a modular policy's perception). ``PolicySpec.parse(text)`` checks
-    everything that can be checked without loading a file (a DetourPolicy is built once to check its settings)."""
+    """A parsed policy name: its ``kind`` (one of ``POLICY_NAMES``, "modular" or "checkpoint"), a rule's
+    ``settings`` (detour, field), and the ``path`` of a checkpoint (a modular policy's perception).
+    ``PolicySpec.parse(text)`` checks everything that can be checked without loading a file (a rule is built once to
+    check its settings)."""
 
     text: str
     kind: str
@@ -66,20 +76,21 @@ class PolicySpec:
         text = str(text)
         if text in POLICY_NAMES:
             return cls(text, text)
-        if text.startswith("detour:"):
-            spec = cls(text, "detour", _detour_settings(text[len("detour:"):]))
-            DetourPolicy(**dict(spec.settings))  # its own checks (band >= 0, ...), now rather than later
+        kind, sep, rest = text.partition(":")
+        if sep and kind in RULES:
+            spec = cls(text, kind, _rule_settings(kind, rest))
+            RULES[kind][0](**dict(spec.settings))  # its own checks (band >= 0, ...), now rather than later
             return spec
         if text.startswith("expert:"):
             return cls(text, "modular", path=text[len("expert:"):])
         if Path(text).suffix != ".pt" and not Path(text).exists():
             raise ValueError(f"unknown policy {text!r}: use one of {', '.join(POLICY_NAMES)}, detour:NAME=VALUE,..., "
-                             "expert:FILE.pt or a policy file (.pt)")
+                             "field:NAME=VALUE,..., expert:FILE.pt or a policy file (.pt)")
         return cls(text, "checkpoint", path=text)
 
     @property
     def privileged(self) -> bool:
-        """Whether it reads the true obstacles (the scalar observation's label): the detour rule and the expert."""
+        """Whether it reads the true obstacles (the scalar observation's label): the detour and field rules, the expert."""
         return self.kind in PRIVILEGED
 
     @property
@@ -106,7 +117,7 @@ class PolicySpec:
 
     def load(self, model: str = "visual", seed: int = 0, device: torch.device | str = "cpu", env_id: str | None = None):
         """The policy. ``model``: the observation random and naive read; ``seed``: random's generator (and the model
-        of a ``{seed}`` file); ``env_id``: the task whose scalar observation the detour rule and the expert parse (None:
+        of a ``{seed}`` file); ``env_id``: the task whose scalar observation the rules and the expert parse (None:
         the registered task its width names)."""
         spec = self.for_seed(seed)
         layout = LabelLayout.of(env_id) if env_id is not None else None
@@ -114,8 +125,8 @@ class PolicySpec:
             return RandomPolicy(model, seed)
         if spec.kind in ("naive", "naive-align"):
             return NaivePolicy(model, align=spec.kind == "naive-align")
-        if spec.kind == "detour":
-            return DetourPolicy(layout=layout, **dict(spec.settings))
+        if spec.kind in RULES:
+            return RULES[spec.kind][0](layout=layout, **dict(spec.settings))
         if spec.kind == "expert":
             return ExpertPolicy(layout=layout)
         if spec.kind == "modular":
