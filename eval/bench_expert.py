@@ -2,10 +2,12 @@
 ``--driver``, its cost per label as a DAgger teacher on another policy's states.
 
     python eval/bench_expert.py [--episodes 100] [--num-envs 10] [--json results/bench_expert.json]
+    python eval/bench_expert.py --policy field --env-id Gen3ReachAvoidClutter-v1 --json results/bench_field_clutter.json
     python eval/bench_expert.py --driver baselines/policies/dagger_clutter_s0.pt --env-id Gen3ReachAvoidClutter-v1 \
         --steps 4000 --json results/bench_teacher_clutter.json
 
-Without ``--driver``: plays ``--episodes`` evaluation-style episodes (seeds 10^9 + 0 ..) on in-process environments
+Without ``--driver``: ``--policy`` (the expert by default, or any policy on the scalar observation, e.g. ``field``) plays
+``--episodes`` evaluation-style episodes (seeds 10^9 + 0 ..) of ``--env-id`` on in-process environments
 (one process, so the two clocks do not overlap) and times every call of the policy and every batched environment step.
 Prints and saves the mean time per environment step of each (a call's time divided by the rows it acted for), the
 median and the slowest call.
@@ -50,7 +52,7 @@ class Args:
     driver: str | None = None
     """the labelling benchmark: the policy whose states the teachers label (a .pt, or a policy name)"""
     env_id: str = TASK_ID
-    """the labelling benchmark's task"""
+    """the task (of both benchmarks)"""
     steps: int = 4000
     """the labelling benchmark's transitions, all environments together"""
     noise: float = 0.1
@@ -139,9 +141,10 @@ def main(args: Args) -> dict:
 
 
 def cost_benchmark(args: Args) -> dict:
-    """The expert (or ``args.policy``) acting, its calls and the environment steps timed (see the module docstring)."""
-    policy = Timed(load_policy(args.policy, model="scalar"))
-    envs = make_vec_env(args.num_envs, "scalar", seed=1_000_000_000, num_workers=0)
+    """The expert (or ``args.policy``) acting on ``args.env_id``, its calls and the environment steps timed (see the
+    module docstring)."""
+    policy = Timed(load_policy(args.policy, model="scalar", env_id=args.env_id))
+    envs = make_vec_env(args.num_envs, "scalar", seed=1_000_000_000, num_workers=0, env_id=args.env_id)
     step, env_time = envs.step, []
 
     def timed_step(action):
@@ -156,7 +159,7 @@ def cost_benchmark(args: Args) -> dict:
     wall = time.perf_counter() - start
     envs.close()
     calls = np.array(policy.calls)
-    out = {"command": command_line("eval/bench_expert.py"),
+    out = {"command": command_line("eval/bench_expert.py"), "policy": args.policy, "env_id": args.env_id,
            "episodes": args.episodes, "num_envs": args.num_envs, "success_rate": result["success_rate"],
            "env_steps": policy.rows, "wall_time_s": wall,
            "policy_ms_per_step": 1000 * calls.sum() / policy.rows,
