@@ -70,5 +70,5 @@ def test_field_settings_are_checked_where_it_is_named():
         PolicySpec.parse("field:clearance=0.3")
     with pytest.raises(ValueError, match="30 values fits no registered task"):
         FieldPolicy()(torch.zeros(2, 30))
-    assert np.isfinite(FieldPolicy(layout="Gen3ReachAvoid-v1")(torch.tensor([[0.0, 0.0, 0.6, *TARGET, *AGENT,
-                                                                               0.0, 1.0, 0.0, 0.0, *[0.0] * 13]])).numpy()).all()
+    one_sphere = torch.tensor([[0.0, 0.0, 0.6, *TARGET, *AGENT, 0.0, 1.0, 0.0, 0.0, *[0.0] * 13]])  # 26 values
+    assert np.isfinite(FieldPolicy(layout="Gen3ReachAvoid-v1")(one_sphere).numpy()).all()

@@ -16,7 +16,7 @@ import tyro
 from ms_visavoid.baselines import export_policy as export
 from ms_visavoid.baselines import td3
 from ms_visavoid.baselines.run_dir import TrainState, checkpoint_payload
-from ms_visavoid.eval import bench_env, bench_td3, compare, label_fit, plot, sensitivity, tune_detour
+from ms_visavoid.eval import bench_env, bench_td3, compare, head_fit, label_fit, plot, sensitivity, tune_detour
 from ms_visavoid.eval import evaluate as cli
 from ms_visavoid.policies import DetourPolicy, load_policy
 from ms_visavoid.policies.checkpoint import CHECKPOINT_FORMAT, atomic_save
@@ -366,3 +366,35 @@ def test_the_mean_over_no_spread_is_the_rule_and_a_spread_blurs_the_way_around()
     exact, blurred = rule(obs)[:, 1], AveragedOverNoise(rule, (0.02, 0.02, 0.04), 64)(obs)[:, 1]
     # both go right (-y); 1 cm off the path, 2 cm of error leaves under half of that side in the mean, 8 cm off nearly all
     assert exact[0] < -0.4 and blurred[0] > 0.5 * exact[0] and blurred[1] < 0.9 * exact[1]
+
+
+def test_head_fit_trains_each_encoder_on_the_stored_images_and_scores_the_held_out_states(tmp_path):
+    """eval/head_fit.py on a small stored dataset: every encoder named is fitted (its loss on held-out states finite,
+    its centre error per obstacle), a label whose position is drawn in the image is learned below its spread, and a
+    wrong encoder name or a label of another task's width is refused saying what fits."""
+    rng = np.random.default_rng(0)
+    n = 700
+    label = np.zeros((n, 27), np.float32)  # three obstacles' x, y; the rest 0
+    for k in range(3):
+        label[:, 9 * k: 9 * k + 2] = rng.uniform(-0.3, 0.3, (n, 2))
+    image = np.zeros((n, 1, 64, 64), np.uint8)
+    for i in range(n):  # each obstacle's x, y as a bright square: the images carry the label's centres
+        for k in range(3):
+            r, c = (32 + label[i, 9 * k: 9 * k + 2] * 90).astype(int)
+            image[i, 0, r - 2:r + 2, c - 2:c + 2] = 85
+    run = tmp_path / "run"
+    run.mkdir()
+    np.savez(run / "replay.npz", obs_image=image, obs_state=np.zeros((n, 23), np.float32), obstacle_pos=label)
+    out = head_fit.main([str(run), "--env-id", "Gen3ReachAvoidClutter-v1", "--encoders", "dissertation", "wide",
+                         "--steps", "100", "--batch-size", "32", "--holdout", "100", "--json", str(tmp_path / "fit.json")])
+    rows = {row["encoder"]: row for row in out["encoders"]}
+    assert set(rows) == {"dissertation", "wide"} and json.loads((tmp_path / "fit.json").read_text())["states"] == n
+    blank = head_fit.centre_error(head_fit.LabelLayout.of("Gen3ReachAvoidClutter-v1"), torch.zeros(100, 27),
+                                  torch.as_tensor(label[-100:])).mean().item()  # the estimate at the centres' mean
+    for row in rows.values():
+        assert np.isfinite(row["held_out_loss"]) and len(row["held_out_error_each_cm"]) == 3
+    assert rows["wide"]["held_out_error_cm"] < 0.8 * 100 * blank  # it read the squares' places from the images
+    with pytest.raises(ValueError, match="--encoders must name some of dissertation, wide, coord"):
+        head_fit.main([str(run), "--env-id", "Gen3ReachAvoidClutter-v1", "--encoders", "resnet"])
+    with pytest.raises(ValueError, match="needs a visual run's images and 3 label values of Gen3ReachAvoid-v1"):
+        head_fit.main([str(run), "--env-id", "Gen3ReachAvoid-v1"])
