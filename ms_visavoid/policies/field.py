@@ -17,10 +17,11 @@ field traces from the agent) and the action moves 1 cm towards that point and tu
 (the field is a function of the scene), so equal states get equal labels, which is what made the detour rule a
 teacher students could imitate; unlike that rule it goes around any number of obstacles of any shape.
 
-Its settings were chosen on tuning scenes (evaluation seed 5000, 100 episodes of ``Gen3ReachAvoidClutter-v1``), never
-on the evaluation seeds; what each did: docs/results.md, "A navigation-field teacher for clutter". The field models the
-tool point only (the arm's links are covered by the margins and the preference for over), which is where it falls short
-of the whole-arm planner (``ExpertPolicy``).
+Its settings were chosen on tuning scenes of ``Gen3ReachAvoidClutter-v1`` (a vector env seeded 5000, then
+``eval/evaluate.py``'s seed 4999), never on the evaluation seeds; what each did: docs/results.md, "Clutter: a
+navigation-field teacher and order-free perception with depth". The field models the tool point only (the arm's links
+are covered by the margins and the preference for over), which is where it falls short of the whole-arm planner
+(``ExpertPolicy``). In the open the preference for height arcs the path upwards.
 """
 
 from __future__ import annotations
