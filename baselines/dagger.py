@@ -68,9 +68,10 @@ import torch.nn.functional as F
 from ms_visavoid.baselines.common import evaluate_and_log, label_layout, make_envs, run_summary, training_envs
 from ms_visavoid.baselines.replay import LabelledStates
 from ms_visavoid.baselines.run_dir import Means, TrainState, begin_run, log_line, parse_resumable, save_latest, start_state
-from ms_visavoid.policies import DetourPolicy, FieldPolicy, PolicySpec
+from ms_visavoid.policies import DetourPolicy, PolicySpec
 from ms_visavoid.policies.expert import ExpertPolicy
 from ms_visavoid.policies.networks import Actor, Obs, count_parameters, net_kwargs, obs_to
+from ms_visavoid.policies.spec import RULES
 from ms_visavoid.spec import TASK_ID, LabelLayout
 from ms_visavoid.tools.cli import run_command_line
 
@@ -295,10 +296,8 @@ def make_teacher(args: Args):
     """The labelling policy on the scalar observation: ``DetourPolicy``, ``FieldPolicy`` or ``ExpertPolicy`` in tracking
     mode."""
     spec = PolicySpec.parse(args.teacher)
-    if spec.kind == "detour":
-        return DetourPolicy(layout=label_layout(args), **dict(spec.settings))
-    if spec.kind == "field":
-        return FieldPolicy(layout=label_layout(args), **dict(spec.settings))
+    if spec.kind in RULES:  # the rule of the policy grammar, on this run's label layout (--num-obstacles)
+        return RULES[spec.kind][0](layout=label_layout(args), **dict(spec.settings))
     return ExpertPolicy(track_tolerance=args.track_tolerance, layout=label_layout(args), same_way=args.same_way)
 
 

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 import ms_visavoid  # noqa: F401
+from ms_visavoid.baselines import dagger
 from ms_visavoid.policies import FieldPolicy, NaivePolicy, PolicySpec, load_policy
 from ms_visavoid.task.wrappers import VisAvoidObservation
 from tests.test_expert import DETOUR_SCENES, play_clutter
@@ -64,6 +65,8 @@ def test_field_settings_are_checked_where_it_is_named():
     spec = PolicySpec.parse("field:up=2,lookahead=0.25")
     assert spec.kind == "field" and spec.privileged and dict(spec.settings) == {"up": 2.0, "lookahead": 0.25}
     assert isinstance(spec.load(env_id="Gen3ReachAvoidClutter-v1"), FieldPolicy)
+    teacher = dagger.make_teacher(dagger.Args(teacher="field:up=2", env_id="Gen3ReachAvoidClutter-v1"))
+    assert isinstance(teacher, FieldPolicy) and teacher.up == 2.0 and teacher.layout.num_obstacles == 3  # DAgger's
     with pytest.raises(ValueError, match="0 <= block < safe"):
         PolicySpec.parse("field:block=0.3")
     with pytest.raises(ValueError, match="'clearance=0.3' is not NAME=VALUE with NAME one of resolution"):

@@ -102,14 +102,15 @@ class FieldPolicy:
         """The grid's lower corner (3,) and the unit descent direction of the travel time to ``target`` (3, X, Y, Z)
         for one scene's ``obstacles``, on a grid around them, ``target`` and ``start`` inside the workspace."""
         began = time.perf_counter()
-        points = np.concatenate([np.asarray(obstacles.centre).reshape(-1, 3), target[None], start[None]])
+        centres = np.asarray(obstacles.centre).reshape(-1, 3)
+        points = np.concatenate([centres, target[None], start[None]])
         inner = WORKSPACE_HALF - 0.05
         lo = np.maximum(points.min(0) - self.pad, [-inner, -inner, 0.0])
         hi = np.minimum(points.max(0) + self.pad, [inner, inner, 2 * WORKSPACE_HALF - 0.05])
         axes = [np.arange(a, b + self.resolution, self.resolution) for a, b in zip(lo, hi, strict=True)]
         grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1)  # (X, Y, Z, 3)
         clearance = np.full(grid.shape[:-1], np.inf)
-        if len(points) > 2:
+        if len(centres):
             clearance = point_obstacle_distance(grid[..., None, :], obstacles.centre, obstacles.shape,
                                                 obstacles.half).min(-1)
         clearance = np.minimum(clearance, grid[..., 2] + (self.safe - self.floor))

@@ -31,7 +31,7 @@ def _norm(v: torch.Tensor) -> torch.Tensor:
 
 
 def step_towards(goal: torch.Tensor, agent_pos: torch.Tensor, agent_quat: torch.Tensor, align: bool,
-                  rot_gain: float = 1.0) -> torch.Tensor:
+                 rot_gain: float = 1.0) -> torch.Tensor:
     """The action moving the agent at most one step (1 cm) straight to ``goal``; with ``align``, also turning the tool
     axis (the agent frame's z) towards the goal: the rotation vector / (``rot_gain`` * one rotation step, 2 degrees),
     clipped to one step per axis (``rot_gain`` = 1: full steps unless nearly aligned)."""
