@@ -72,7 +72,7 @@ from ms_visavoid.policies import DetourPolicy, PolicySpec
 from ms_visavoid.policies.expert import ExpertPolicy
 from ms_visavoid.policies.networks import Actor, Obs, count_parameters, net_kwargs, obs_to
 from ms_visavoid.policies.spec import RULES
-from ms_visavoid.spec import TASK_ID, LabelLayout
+from ms_visavoid.spec import TASK_ID, LabelLayout, task_config
 from ms_visavoid.tools.cli import run_command_line
 
 
@@ -156,6 +156,9 @@ class Args:
     the label of all three obstacles), Gen3ReachAvoidClutterTwoCam-v1 (both)"""
     num_obstacles: int | None = None
     """obstacles per scene (None: the task's own)"""
+    gap_probability: float | None = None
+    """the task's gap_probability (None: the task's own, 1): the share of episodes, in training and in the in-training
+    evaluation, with the reality gap of --env-id's Randomized variant; the rest are the nominal task's"""
     device: str = "auto"
     """torch device of the actor: auto (cuda if available), cpu, cuda, ..."""
     torch_threads: int = 2
@@ -208,6 +211,8 @@ def resolve_args(args: Args) -> Args:
         raise ValueError(f"need --lr > 0 and 0 < --lr-final <= --lr, got {args.lr} and {args.lr_final}")
     if args.num_obstacles is not None and args.num_obstacles < 1:
         raise ValueError(f"--num-obstacles must be >= 1 (the teacher goes around an obstacle), got {args.num_obstacles}")
+    if args.gap_probability is not None:
+        task_config(args.env_id, gap_probability=args.gap_probability)  # one clear line for a bad value
     label_layout(args)  # refuses an unknown --env-id
     return args
 

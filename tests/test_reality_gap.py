@@ -13,7 +13,8 @@ import torch
 from transforms3d.quaternions import quat2mat
 
 from ms_visavoid.baselines import dagger
-from ms_visavoid.spec import GREY, RANDOMIZED_TASK_ID, TASK_ID, TaskConfig, task_config
+from ms_visavoid.spec import (DEPTH_TASK_ID, GREY, RANDOMIZED_DEPTH_TASK_ID, RANDOMIZED_TASK_ID, TASK_ID, TaskConfig,
+                              task_config)
 from ms_visavoid.task import reality_gap
 from ms_visavoid.task.sim_state import TASK_KEYS
 from ms_visavoid.task.wrappers import VisAvoidObservation
@@ -43,6 +44,7 @@ def rollout(env, seed=3, steps=6, action=0.5):
     (dict(camera_fov_deg=3.0), "camera_fov_deg must be a range"),
     (dict(segmentation_drop=1.5), "segmentation_drop is a probability"),
     (dict(joint_noise_deg=-0.1), "joint_noise_deg is a standard deviation"),
+    (dict(gap_probability=1.5), "gap_probability is a probability per episode"),
 ])
 def test_bad_gap_arguments_are_refused_in_one_line(bad, needle):
     with pytest.raises(ValueError, match=r"^Gen3ReachAvoid-v1: ") as e:
@@ -197,6 +199,25 @@ def test_the_state_carries_the_episodes_draws_and_restores_them():
     for a, b in zip(after, replay, strict=True):  # as ManiSkill's own check (tests/test_maniskill_suite.py)
         np.testing.assert_allclose(a["state"].numpy(), b["state"].numpy(), atol=1e-5, rtol=0)
         assert (a["image"] != b["image"]).float().mean() <= 0.002
+
+
+def test_an_episode_without_the_gap_is_the_nominal_tasks_episode():
+    """gap_probability 0.5: some seeds' episodes have the gap and differ from the nominal task's, the others are the
+    nominal task's to the pixel and the bit (image, depth, the 23 values, the latency); the state carries which."""
+    mixed_env, nominal_env = (VisAvoidObservation(gym.make(env_id, obs_mode="depth+segmentation", **kwargs))
+                              for env_id, kwargs in ((RANDOMIZED_DEPTH_TASK_ID, dict(gap_probability=0.5)),
+                                                     (DEPTH_TASK_ID, {})))
+    seen = set()
+    for seed in range(4):
+        mixed, _ = rollout(mixed_env, seed=seed, steps=3)
+        nominal, _ = rollout(nominal_env, seed=seed, steps=3)
+        same = all(torch.equal(torch.as_tensor(a[k]), torch.as_tensor(b[k])) for a, b in zip(mixed, nominal) for k in a)
+        on = bool(mixed_env.unwrapped.get_state_dict()["task"]["gap_on"].item())
+        assert same != on, (seed, on)
+        seen.add(on)
+    mixed_env.close()
+    nominal_env.close()
+    assert seen == {True, False}
 
 
 def test_dagger_trains_on_the_randomized_variant_unchanged(tmp_path):

@@ -72,6 +72,7 @@ class TaskConfig:
     depth_noise_cm: float = 0.0
     depth_hole: float = 0.0
     action_latency: tuple[int, int] = (0, 0)
+    gap_probability: float = 1.0
 
     def __post_init__(self):
         def put(name, value):
@@ -198,6 +199,9 @@ def check_reality_gap(config: TaskConfig, put) -> None:
     for name in GAP_PROBABILITIES:
         if not 0 <= getattr(config, name) <= 1:
             raise ValueError(f"{TASK_ID}: {name} is a probability per step, in [0, 1]; got {getattr(config, name)!r}.")
+    if not 0 <= config.gap_probability <= 1:
+        raise ValueError(f"{TASK_ID}: gap_probability is a probability per episode, in [0, 1]; "
+                         f"got {config.gap_probability!r}.")
     for name in ("joint_noise_deg", "tool_noise_mm", "depth_noise_cm"):
         if not getattr(config, name) >= 0:
             raise ValueError(f"{TASK_ID}: {name} is a standard deviation, >= 0; got {getattr(config, name)!r}.")

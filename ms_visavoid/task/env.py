@@ -274,6 +274,7 @@ class Gen3ReachAvoidEnv(BaseEnv):
     | ``depth_noise_cm`` | ``0.0`` | std of each depth pixel's Gaussian error at 1 m, growing with depth squared (cm) |
     | ``depth_hole`` | ``0.0`` | probability a depth pixel has no reading (0), per step |
     | ``action_latency`` | ``(0, 0)`` | k in lo .. hi per episode: each step applies the action of k steps before |
+    | ``gap_probability`` | ``1.0`` | probability an episode has the arguments above; else it is the nominal task's |
 
     Plus ManiSkill's own (``num_envs``, ``obs_mode``, ``control_mode``, ``sim_backend``, ``render_mode``, ...);
     ``render_backend`` defaults to ``"gpu"`` with CUDA, else ``"cpu"``, or ``"none"`` where no renderer works (then only

@@ -26,6 +26,9 @@ What each argument does, and when it is drawn. Every draw comes from ManiSkill's
 | ``depth_noise_cm`` | per step and pixel, Gaussian std | with ``camera_depth``: added to the pixel's depth, this std at |
 | | | 1 m and growing with the depth squared (a stereo camera's error), before the depth is encoded in cm |
 | ``depth_hole`` | per step and pixel, probability | with ``camera_depth``: the pixel has no depth reading (0) |
+| ``gap_probability`` | per episode, sub-scene, probability | the episode has the gap (every argument above); else |
+| | | it is the nominal task's episode: cameras at their nominal pose and field of view, an exact image, depth and 23 |
+| | | values, no latency (the other draws are made all the same, so an episode's gap does not depend on it) |
 
 Where. The cameras are moved in the scene (each on a kinematic mount actor, ManiSkill's way of moving a camera per
 sub-scene, e.g. its SO100 digital twin; built only where the pose is randomised), so every image shows the moved
@@ -37,9 +40,9 @@ read the 23 noisy values where it plays from the policy's observation). The late
 ``step``: it delays the action a policy gives, whoever gives it.
 
 State. ``get_state_dict`` carries the per-episode draws (``task``: ``camera_fovy`` (N, V) in rad,
-``segmentation_boundary_px`` (N, 1), ``action_latency`` (N, 1), ``action_queue`` (N, 6 (hi + 1)), each where its
-argument is on; the mounts' poses are ManiSkill's actor states), so a restored state steps on as the original: same
-camera, boundary, latency and queued actions. The per-step draws continue from the RNG as it is, and the first frame
+``segmentation_boundary_px`` (N, 1), ``action_latency`` (N, 1), ``action_queue`` (N, 6 (hi + 1)), ``gap_on`` (N, 1),
+each where its argument is on; the mounts' poses are ManiSkill's actor states), so a restored state steps on as the
+original: same camera, boundary, latency, queued actions and gap. The per-step draws continue from the RNG as it is, and the first frame
 after a reset or a restored state is never a dropped one.
 
 Cost. On the CPU path (one sub-scene) the noise is numpy on the 64x64 image (a few shifted copies per boundary pixel
@@ -121,7 +124,8 @@ def _ranged(lo: float, hi: float, u: np.ndarray) -> np.ndarray:
 
 def draw_episode(env, env_idx: torch.Tensor) -> None:
     """Draw the episode's camera poses and fields of view, boundary error and latency for the sub-scenes ``env_idx``,
-    and apply them (the mounts, the cameras, the action queue). Draws nothing where every argument is 0."""
+    and whether the episode has the gap at all (``gap_probability`` < 1), and apply them (the mounts, the cameras, the
+    action queue). Draws nothing where every argument is 0."""
     config = env.config
     fov_on, boundary_on, latency_on = (config.camera_fov_deg != (0.0, 0.0), config.segmentation_boundary_px != (0, 0),
                                        config.action_latency[1] > 0)
@@ -129,26 +133,40 @@ def draw_episode(env, env_idx: torch.Tensor) -> None:
         return
     rng = env._batched_episode_rng[env_idx.cpu().numpy()]
     views = env.camera_views
+    # every draw is made whether or not the episode has the gap, so an episode's draws do not depend on gap_probability
     if config.camera_randomized or fov_on:
         u = rng.uniform(size=(len(views), 4))  # (n, V, 4): offset, tilt, tilt direction, fov
         g = rng.normal(size=(len(views), 3))  # (n, V, 3): offset direction
+    if boundary_on:
+        boundary = rng.randint(config.segmentation_boundary_px[0], config.segmentation_boundary_px[1] + 1)
+    if latency_on:
+        latency = rng.randint(config.action_latency[0], config.action_latency[1] + 1)
+    on = np.ones(len(env_idx), dtype=bool)
+    if config.gap_probability < 1:
+        on = rng.uniform() < config.gap_probability
+        _per_env(env, "_gap_on", (), torch.bool)[env_idx.cpu()] = torch.as_tensor(on)
+    if config.camera_randomized or fov_on:
         for v, view in enumerate(views):
             if config.camera_randomized:
-                _place_camera(env, view, u[:, v], g[:, v])
+                _place_camera(env, view, u[:, v], g[:, v], on)
             if fov_on:
-                fovy = np.radians(CAMERA_POSES[view]["fov_deg"] + _ranged(*config.camera_fov_deg, u[:, v, 3]))
-                _set_fovy(env, view, env_idx, fovy)
+                change = np.where(on, _ranged(*config.camera_fov_deg, u[:, v, 3]), 0.0)
+                _set_fovy(env, view, env_idx, np.radians(CAMERA_POSES[view]["fov_deg"] + change))
     device = env.device
     if boundary_on:
-        lo, hi = config.segmentation_boundary_px
-        k = torch.as_tensor(rng.randint(lo, hi + 1), dtype=torch.int64)
+        k = torch.as_tensor(np.where(on, boundary, 0), dtype=torch.int64)
         _per_env(env, "_segmentation_boundary_px", (), torch.int64)[env_idx.cpu()] = k
     if latency_on:
-        lo, hi = config.action_latency
-        k = torch.as_tensor(rng.randint(lo, hi + 1), dtype=torch.int64, device=device)
+        k = torch.as_tensor(np.where(on, latency, 0), dtype=torch.int64, device=device)
         _per_env(env, "_action_latency", (), torch.int64, device)[env_idx] = k
-        _per_env(env, "_action_queue", (hi + 1, 6), torch.float32, device)[env_idx] = 0.0
+        _per_env(env, "_action_queue", (config.action_latency[1] + 1, 6), torch.float32, device)[env_idx] = 0.0
     _per_env(env, "_gap_fresh", (), torch.bool)[env_idx.cpu()] = True
+
+
+def gap_on(env) -> np.ndarray:
+    """(N,) bool: which sub-scenes' episodes have the gap (all of them unless ``gap_probability`` < 1)."""
+    on = getattr(env, "_gap_on", None)
+    return np.ones(env.num_envs, dtype=bool) if on is None else on.numpy()
 
 
 def _per_env(env, name: str, shape: tuple, dtype, device="cpu") -> torch.Tensor:
@@ -158,13 +176,14 @@ def _per_env(env, name: str, shape: tuple, dtype, device="cpu") -> torch.Tensor:
     return getattr(env, name)
 
 
-def _place_camera(env, view: str, u: np.ndarray, g: np.ndarray) -> None:
-    """Move ``view``'s mount for the sub-scenes being reset: ``u`` (n, 4) uniforms, ``g`` (n, 3) normals."""
+def _place_camera(env, view: str, u: np.ndarray, g: np.ndarray, on: np.ndarray) -> None:
+    """Move ``view``'s mount for the sub-scenes being reset: ``u`` (n, 4) uniforms, ``g`` (n, 3) normals; the rows
+    where ``on`` (n,) is False at the nominal pose."""
     config, nominal = env.config, nominal_pose(view).sp
     rotation = quat2mat(nominal.q)  # columns: forward (optical axis), left, up
     offset = g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12) * _ranged(*config.camera_offset_cm, u[:, 0])[
-        :, None] / 100.0
-    tilt, direction = np.radians(_ranged(*config.camera_tilt_deg, u[:, 1])), 2 * math.pi * u[:, 2]
+        :, None] / 100.0 * on[:, None]
+    tilt, direction = np.radians(_ranged(*config.camera_tilt_deg, u[:, 1])) * on, 2 * math.pi * u[:, 2]
     p, q = np.asarray(nominal.p) + offset, np.empty((len(u), 4))
     for i in range(len(u)):
         axis = math.cos(direction[i]) * rotation[:, 1] + math.sin(direction[i]) * rotation[:, 2]
@@ -195,7 +214,7 @@ def delay_action(env, action):
 
 
 STATE_ATTRIBUTES = {"camera_fovy": "_camera_fovy", "segmentation_boundary_px": "_segmentation_boundary_px",
-                    "action_latency": "_action_latency", "action_queue": "_action_queue"}
+                    "action_latency": "_action_latency", "action_queue": "_action_queue", "gap_on": "_gap_on"}
 """``get_state_dict()["task"]`` key -> the task's attribute that holds it (where its argument is on)."""
 
 
@@ -269,9 +288,9 @@ class ObservationNoise:
     def __call__(self, image, state):
         base, config = self.base, self.config
         rngs = base._batched_episode_rng.rngs
-        fresh = _per_env(base, "_gap_fresh", (), torch.bool).numpy()
+        fresh, on = _per_env(base, "_gap_fresh", (), torch.bool).numpy(), gap_on(base)
         if image is not None:
-            image = self.image(image, rngs, fresh)
+            image = self.image(image, rngs, fresh, on)
         if config.joint_noise_deg or config.tool_noise_mm:
             g = torch.as_tensor(np.stack([rng.normal(size=9) for rng in rngs]), dtype=torch.float32,
                                 device=state.device)
@@ -279,7 +298,7 @@ class ObservationNoise:
                                  device=state.device)
             state = state.clone()
             joints, tool = STATE_SLICES["joints"], STATE_SLICES["tcp_pos"]
-            state[:, joints.start:tool.stop] += g * scale
+            state[:, joints.start:tool.stop] += g * scale * torch.as_tensor(on, device=state.device)[:, None]
         fresh[:] = False
         return image, state
 
@@ -290,17 +309,18 @@ class ObservationNoise:
         config, rngs = self.config, self.base._batched_episode_rng.rngs
         on_torch = isinstance(depth_mm, torch.Tensor)
         depth = (depth_mm.cpu().numpy() if on_torch else np.asarray(depth_mm)).astype(np.float32)
-        shape = depth.shape[1:]
+        shape, on = depth.shape[1:], gap_on(self.base).reshape(-1, *[1] * (depth.ndim - 1))
         if config.depth_noise_cm:
-            g = np.stack([rng.normal(size=shape) for rng in rngs]).astype(np.float32)
+            g = np.stack([rng.normal(size=shape) for rng in rngs]).astype(np.float32) * on
             depth = depth + g * np.float32(10.0 * config.depth_noise_cm) * (depth / 1000.0) ** 2
         if config.depth_hole:
-            depth[np.stack([rng.uniform(size=shape) for rng in rngs]) < config.depth_hole] = 0.0
+            depth[(np.stack([rng.uniform(size=shape) for rng in rngs]) < config.depth_hole) & on] = 0.0
         depth = np.maximum(depth, 0.0)
         return torch.from_numpy(depth).to(depth_mm.device) if on_torch else depth
 
-    def image(self, img, rngs, fresh):
-        """The policy's image (N, V, H, W) uint8 disturbed: numpy in, numpy out (the CPU path); torch in, torch out."""
+    def image(self, img, rngs, fresh, on):
+        """The policy's image (N, V, H, W) uint8 disturbed where ``on`` (N,): numpy in, numpy out (the CPU path); torch
+        in, torch out."""
         config, on_torch = self.config, isinstance(img, torch.Tensor)
         n, v, h, w = img.shape
         k = getattr(self.base, "_segmentation_boundary_px", None)
@@ -312,7 +332,7 @@ class ObservationNoise:
                 img[rows] = shift_boundaries(img[rows], value)
         draws = {}
         if config.segmentation_drop:
-            draws["drop"] = np.stack([rng.uniform(size=v) for rng in rngs]) < config.segmentation_drop
+            draws["drop"] = (np.stack([rng.uniform(size=v) for rng in rngs]) < config.segmentation_drop) & on[:, None]
         if config.segmentation_patch:
             draws["patch"] = np.stack([rng.uniform(size=(v, 5)) for rng in rngs])
         if config.segmentation_speckle:
@@ -321,14 +341,14 @@ class ObservationNoise:
             return img
         out = img.cpu().numpy().copy() if on_torch else img.copy()
         if "patch" in draws:
-            for i, j in zip(*np.nonzero(draws["patch"][..., 0] < config.segmentation_patch), strict=True):
+            for i, j in zip(*np.nonzero((draws["patch"][..., 0] < config.segmentation_patch) & on[:, None]), strict=True):
                 _, a, b, c, d = draws["patch"][i, j]
                 side = PATCH_SIDES[0] + int(a * (PATCH_SIDES[1] - PATCH_SIDES[0] + 1))
                 y, x = int(b * (h - side + 1)), int(c * (w - side + 1))
                 out[i, j, y:y + side, x:x + side] = CLASSES[int(d * 3)]
         if "speckle" in draws:
             r, p = draws["speckle"], config.segmentation_speckle
-            hit = r < p
+            hit = (r < p) & on[:, None, None, None]
             out[hit] = np.asarray(CLASSES, dtype=np.uint8)[np.minimum((r[hit] / p * 3).astype(np.int64), 2)]
         if "drop" in draws and self.last is not None:
             drop = draws["drop"] & ~fresh[:, None]
