@@ -147,6 +147,32 @@ def test_sizes_are_drawn_at_each_reconfiguration(clutter):
         assert torch.equal(info[key], again[key])
 
 
+def test_sizes_per_episode_follow_the_reset_seed_and_draw_what_a_rebuilt_scene_draws():
+    """obstacle_size_per_episode: every reset draws the sizes from its seed without a rebuild, whatever the env played
+    before; its image is a rebuilt scene's with those sizes, pixel for pixel; a state restores its sizes."""
+    per_episode = VisAvoidObservation(gym.make(CLUTTER_TASK_ID, obs_mode="segmentation", obstacle_size_per_episode=True))
+    rebuilt = VisAvoidObservation(gym.make(CLUTTER_TASK_ID, obs_mode="segmentation"))
+    base = per_episode.unwrapped
+    first, info5 = per_episode.reset(seed=5)
+    _, info6 = per_episode.reset(seed=6)
+    assert not torch.equal(info5["obstacle_half_extents"], info6["obstacle_half_extents"])
+    state6 = base.get_state_dict()
+    again, info = per_episode.reset(seed=5)  # after another episode: seed 5's sizes and image again
+    assert torch.equal(info["obstacle_half_extents"], info5["obstacle_half_extents"])
+    assert torch.equal(again["image"], first["image"])
+    obs, ref = rebuilt.reset(seed=5, options=dict(reconfigure=True))
+    assert torch.equal(ref["obstacle_half_extents"], info5["obstacle_half_extents"])
+    assert torch.equal(obs["image"], first["image"])
+    base.set_state_dict(state6)  # seed 6's sizes come back with its state (no rebuild, no refusal)
+    restored = per_episode.observation(base.get_obs())
+    obs, _ = rebuilt.reset(seed=6, options=dict(reconfigure=True))
+    assert torch.equal(restored["image"], obs["image"])
+    per_episode.close()
+    rebuilt.close()
+    with pytest.raises(ValueError, match="obstacle_size_per_episode=True resizes"):
+        gym.make(CLUTTER_TASK_ID, num_envs=2, obstacle_size_per_episode=True, sim_backend="physx_cuda")
+
+
 def test_the_label_lists_every_obstacle_nearest_to_the_start_first(clutter):
     """Label and scalar observation: per obstacle its centre, half extents and a one-hot of its shape over
     ("sphere", "box", "capsule"), ordered by the centre's distance to the start tool point."""

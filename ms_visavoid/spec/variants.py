@@ -46,6 +46,7 @@ class TaskConfig:
     obstacle_radius: float = SPHERE_RADIUS
     obstacle_shapes: tuple[str, ...] = ("sphere",)
     obstacle_size_range: tuple[float, float] | None = None
+    obstacle_size_per_episode: bool = False
     camera_views: tuple[str, ...] = ("top",)
     camera_depth: bool = False
     success_distance: float = 0.10
@@ -106,6 +107,10 @@ class TaskConfig:
         if not isinstance(self.camera_depth, (bool, np.bool_)):
             raise ValueError(f"{TASK_ID}: camera_depth must be True or False, got {self.camera_depth!r}.")
         put("camera_depth", bool(self.camera_depth))
+        if not isinstance(self.obstacle_size_per_episode, (bool, np.bool_)):
+            raise ValueError(f"{TASK_ID}: obstacle_size_per_episode must be True or False, "
+                             f"got {self.obstacle_size_per_episode!r}.")
+        put("obstacle_size_per_episode", bool(self.obstacle_size_per_episode))
         check_reality_gap(self, put)
         put("num_obstacles", int(self.num_obstacles))
         put("camera_size", int(self.camera_size))
@@ -124,6 +129,11 @@ class TaskConfig:
         """The task's own arguments of ``kwargs`` as a config, and the rest (ManiSkill's)."""
         own, rest = cls.partition(kwargs)
         return cls(**own), rest
+
+    @property
+    def sizes_per_episode(self) -> bool:
+        """Whether every reset draws the obstacle sizes (``obstacle_size_per_episode`` with a size range)."""
+        return self.obstacle_size_per_episode and self.obstacle_size_range is not None
 
     @property
     def label_layout(self) -> LabelLayout:

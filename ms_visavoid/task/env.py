@@ -79,8 +79,11 @@ class Gen3ReachAvoidEnv(BaseEnv):
     ``reconfiguration_freq=1`` redraws the sizes at every reset on the CPU backend, from the reset's seed (each such
     reset rebuilds the scene). ``ms_visavoid.vector`` reconfigures at every full reset of a task with a size range, so
     row i's sizes follow from its first seed on either backend; ManiSkill cannot reconfigure on a partial reset, so GPU
-    batches keep their sizes between full resets. The sizes in use are ``info["obstacle_half_extents"]`` and the
-    collision check reads them, per sub-scene.
+    batches keep their sizes between full resets: every episode a row plays until its next full reset has its sizes.
+    ``obstacle_size_per_episode=True`` (one scene per process: the CPU backend) draws them at every reset instead,
+    from the reset's seed, and swaps each obstacle's render body for one of that size (``scene.resize_obstacles``, no
+    rebuild): an episode's sizes then follow from its own seed, whichever row plays it and whatever it played before.
+    The sizes in use are ``info["obstacle_half_extents"]`` and the collision check reads them, per sub-scene.
 
     The task of Sanches & Romero (2021), "End-to-End Visual Obstacle Avoidance for a Robotic Manipulator using Deep
     Reinforcement Learning" (ICMC-USP), rebuilt on ManiSkill3; numbers are the dissertation's unless *project choice*.
@@ -248,6 +251,7 @@ class Gen3ReachAvoidEnv(BaseEnv):
     | ``obstacle_radius`` | ``0.075`` | sphere radius (m; the dissertation's 15 cm sphere); all sizes without a range |
     | ``obstacle_shapes`` | ``("sphere",)`` | each obstacle's shape is drawn from these: "sphere", "box", "capsule" |
     | ``obstacle_size_range`` | ``None`` | (lo, hi): sizes uniform in it, per reconfiguration (m); None: obstacle_radius |
+    | ``obstacle_size_per_episode`` | ``False`` | draw the sizes at every reset instead, without a rebuild (one scene) |
     | ``camera_views`` | ``("top",)`` | the cameras, in image channel order: ``"top"`` (the dissertation's), ``"side"`` |
     | ``camera_depth`` | ``False`` | the visual observation also holds each camera's depth image (``depth``, cm) |
     | ``success_distance`` | ``0.10`` | tool point to target distance that counts as success (m) |
@@ -328,6 +332,11 @@ class Gen3ReachAvoidEnv(BaseEnv):
         if kwargs.get("render_backend") is None:
             # Without a renderer, state-only use still works: SAPIEN then gets no render system at all.
             kwargs["render_backend"] = ("gpu" if torch.cuda.is_available() else "cpu") if renderer_available() else "none"
+        if self.config.sizes_per_episode and kwargs.get("num_envs", 1) > 1:
+            raise ValueError(f"{TASK_ID}: obstacle_size_per_episode=True resizes each sub-scene's obstacles at its "
+                             f"reset, which one scene per process allows (the CPU backend); a batch of "
+                             f"{kwargs['num_envs']} sub-scenes cannot change an actor's shapes after the scene is "
+                             "built. Leave it False there (sizes are drawn per reconfiguration) or use num_envs=1.")
         super().__init__(robot_uids=self.config.robot_uids, **kwargs)
 
     # ------------------------------------------------------------------ configuration
@@ -375,7 +384,9 @@ class Gen3ReachAvoidEnv(BaseEnv):
         self.camera_mounts = reality_gap.build_camera_mounts(self)
         # Obstacles carry no physics shape: contact is decided analytically on the same capsules
         # (project choice: the episode ends at the first touch, so no contact response is needed).
-        rng = self._batched_episode_rng if self.obstacle_size_range is not None else None
+        # per episode, _initialize_episode draws the sizes: the build draws none, so a reconfiguration changes no draw
+        rng = self._batched_episode_rng if self.obstacle_size_range is not None and not self.config.sizes_per_episode \
+            else None
         half = scene.draw_sizes(self.config, self.num_envs, rng)
         self._built_half_extents = torch.as_tensor(half, dtype=torch.float32, device=self.device)
         self.obstacle_actors = scene.build_obstacles(self, half)
@@ -407,6 +418,9 @@ class Gen3ReachAvoidEnv(BaseEnv):
                 self._obstacle_shape = torch.zeros(self.num_envs, 0, dtype=torch.int64)
                 self._obstacle_half_extents = torch.zeros(self.num_envs, 0, 3)
                 return
+            if self.config.sizes_per_episode:
+                scene.resize_obstacles(self, env_idx, scene.draw_sizes(self.config, n,
+                                                                       self._batched_episode_rng[env_idx.cpu().numpy()]))
             local = scene.sample_shapes(self.config, n, options)
             shape = torch.tensor([OBSTACLE_SHAPES.index(name) for name in self.obstacle_shapes])[local]
             built = self._built_half_extents[env_idx]  # (n, K, S, 3)

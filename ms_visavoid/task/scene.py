@@ -20,6 +20,8 @@ from ms_visavoid.robot.kinematics import Gen3Model
 from ms_visavoid.spec.label import OBSTACLE_SHAPES
 from ms_visavoid.spec.variants import TASK_ID, TaskConfig
 
+CAPSULE_UPRIGHT = sapien.Pose(q=[math.sqrt(0.5), 0, -math.sqrt(0.5), 0])
+"""SAPIEN's capsule lies along x: its visual turned -90 deg about y to stand along z."""
 PARKED_Z = -10.0
 """Height (m) where an obstacle actor of a shape not drawn this episode waits: below the floor, beyond every camera."""
 COLORS = dict(floor=[0.55, 0.55, 0.55, 1], wall=[0.8, 0.8, 0.8, 1], obstacle=[0.85, 0.15, 0.1, 1],
@@ -35,9 +37,8 @@ def build(scene, name: str, color, body_type: str, pose, *, half_size=None, radi
         builder.add_box_collision(half_size=half_size) if radius is None else builder.add_sphere_collision(radius=radius)
     if scene.can_render():
         material = sapien.render.RenderMaterial(base_color=color)
-        if capsule is not None:  # SAPIEN's capsule lies along x: turned -90 deg about y to stand along z
-            builder.add_capsule_visual(sapien.Pose(q=[math.sqrt(0.5), 0, -math.sqrt(0.5), 0]), radius=capsule[0],
-                                       half_length=capsule[1], material=material)
+        if capsule is not None:
+            builder.add_capsule_visual(CAPSULE_UPRIGHT, radius=capsule[0], half_length=capsule[1], material=material)
         elif radius is None:
             builder.add_box_visual(half_size=half_size, material=material)
         else:
@@ -66,11 +67,11 @@ def build_workspace(scene) -> list:
 
 def draw_sizes(config: TaskConfig, num_envs: int, rng) -> np.ndarray:
     """The half extents (num_envs, K, S, 3) of every obstacle actor (slot, shape of ``obstacle_shapes``) in each
-    sub-scene: uniform in ``obstacle_size_range`` from ManiSkill's per-sub-scene episode RNG ``rng``, else
-    ``obstacle_radius``. A sphere uses the first draw as its radius, a capsule the first as its radius and the third as
+    sub-scene: uniform in ``obstacle_size_range`` from ManiSkill's per-sub-scene episode RNG ``rng``, else (no range,
+    or ``rng`` None) ``obstacle_radius``. A sphere uses the first draw as its radius, a capsule the first as its radius and the third as
     its axis half-length."""
     shape = (config.num_obstacles, len(config.obstacle_shapes), 3)
-    if config.obstacle_size_range is None:
+    if config.obstacle_size_range is None or rng is None:
         draw = np.full((num_envs, *shape), config.obstacle_radius)
     else:
         draw = rng.uniform(*config.obstacle_size_range, size=shape).reshape(num_envs, *shape)
@@ -111,6 +112,43 @@ def build_obstacles(env, half: np.ndarray) -> list[dict]:
                 env.add_to_state_dict_registry(slot[shape])
         slots.append(slot)
     return slots
+
+
+def obstacle_visual(shape: str, half: np.ndarray) -> sapien.render.RenderBodyComponent:
+    """A render body of one obstacle of ``shape`` and half extents ``half`` (3,), as ``build`` makes it: what
+    ``resize_obstacles`` swaps in."""
+    material = sapien.render.RenderMaterial(base_color=COLORS["obstacle"])
+    r = float(half[0])
+    if shape == "sphere":
+        part = sapien.render.RenderShapeSphere(r, material)
+    elif shape == "box":
+        part = sapien.render.RenderShapeBox([float(v) for v in half], material)
+    else:
+        part = sapien.render.RenderShapeCapsule(r, float(half[2]) - r, material)
+        part.local_pose = CAPSULE_UPRIGHT
+    body = sapien.render.RenderBodyComponent()
+    body.attach(part)
+    return body
+
+
+def resize_obstacles(env, env_idx: torch.Tensor, half: np.ndarray) -> None:
+    """Give the obstacle actors of the sub-scenes ``env_idx`` the half extents ``half`` (n, K, S, 3), without
+    rebuilding the scene (``obstacle_size_per_episode``; CPU backend: each actor's render body is swapped for one of
+    the new size, a fraction of a millisecond each; its segmentation id is the entity's and stays). Without a renderer only the sizes
+    the collision check reads change."""
+    rows = env_idx.cpu().tolist()
+    env._built_half_extents[env_idx] = torch.as_tensor(half, dtype=torch.float32, device=env.device)
+    if not env.scene.can_render():
+        return
+    for k, slot in enumerate(env.obstacle_actors):
+        for s, (shape, actor) in enumerate(slot.items()):
+            for row, i in enumerate(rows):
+                entity = actor._objs[i]
+                old = entity.find_component_by_type(sapien.render.RenderBodyComponent)
+                body = obstacle_visual(shape, half[row, k, s])
+                body.visibility = old.visibility
+                entity.remove_component(old)
+                entity.add_component(body)
 
 
 def sample_target(start: torch.Tensor) -> torch.Tensor:

@@ -15,7 +15,8 @@ velocities) with two more entries, every value a copy, float32 (N, D):
 (ManiSkill 3.0.1's own ignores ``controller``). The obstacle sizes an env can show are fixed when its scene is built
 (per reconfiguration): a state whose sizes differ from the built ones is refused with a ``ValueError`` that says how to
 build them (the same task arguments and reset seed, ``options=dict(reconfigure=True)``) rather than restored into a
-scene that would draw other sizes than the collision check reads. ``get_state`` / ``set_state`` are the same,
+scene that would draw other sizes than the collision check reads; with ``obstacle_size_per_episode`` the state's sizes
+are built in instead (``scene.resize_obstacles``). ``get_state`` / ``set_state`` are the same,
 flattened in the order of ``get_state_dict`` (ManiSkill's ``set_state`` reads only actors and articulations).
 """
 
@@ -25,7 +26,7 @@ import torch
 from mani_skill.utils.structs import Pose
 
 from ms_visavoid.spec.label import OBSTACLE_SHAPES
-from ms_visavoid.task import reality_gap
+from ms_visavoid.task import reality_gap, scene
 
 TASK_KEYS = ("target_pos", "obstacle_pos", "obstacle_shape", "obstacle_half_extents", "elapsed_steps")
 
@@ -99,7 +100,7 @@ def check(env, state: dict, env_idx=None) -> None:
         raise ValueError(f"the state has obstacle shapes {global_shape.tolist()} (indices of {OBSTACLE_SHAPES}); this "
                          f"env builds only {env.obstacle_shapes}: make it with the task arguments the state came from.")
     drawn = torch.gather(built, 2, local[:, :, None, None].expand(-1, k, 1, 3))[:, :, 0]
-    if not torch.allclose(drawn, half.float(), atol=1e-6):
+    if not env.config.sizes_per_episode and not torch.allclose(drawn, half.float(), atol=1e-6):
         raise ValueError(
             f"the state's obstacle sizes {half.tolist()} differ from the sizes this env built {drawn.tolist()}: sizes "
             "are drawn when the scene is built (obstacle_size_range, per reconfiguration). Make the env with the state's "
@@ -132,6 +133,14 @@ def restore(env, state: dict, env_idx=None) -> None:
         env._obstacle_shape[rows] = _rows(task["obstacle_shape"], env_idx, n, device).long()
         env._obstacle_half_extents[rows] = _rows(task["obstacle_half_extents"], env_idx, n, device).float().reshape(
             -1, k, 3)
+        if env.config.sizes_per_episode:  # the state's sizes, built in: each slot's drawn shape takes its size
+            idx = torch.arange(n) if env_idx is None else torch.as_tensor(env_idx).cpu()
+            built = env._built_half_extents[idx.to(device)].clone()
+            local = torch.as_tensor([[env.obstacle_shapes.index(OBSTACLE_SHAPES[g]) for g in row]
+                                     for row in env._obstacle_shape[idx.to(device)].cpu().tolist()])
+            built[torch.arange(len(idx))[:, None], torch.arange(k)[None], local] = env._obstacle_half_extents[
+                idx.to(device)]
+            scene.resize_obstacles(env, idx, built.cpu().double().numpy())
     env._elapsed_steps[rows] = _rows(task["elapsed_steps"], env_idx, n, device)[:, 0].to(env._elapsed_steps.dtype)
     reality_gap.restore(env, task, env_idx, lambda value: _rows(value, env_idx, n, device))
 

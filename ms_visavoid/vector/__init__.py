@@ -16,7 +16,8 @@ the obstacle's position for the dissertation's task), and so is the visual obser
 Any registered variant (``env_id``, ``ms_visavoid.spec.VARIANTS``) batches the same way; the observation space is
 the task's own (``VisAvoidObservation.single_observation_space``: more camera views, a longer scalar label). For a
 task with an ``obstacle_size_range`` every full ``reset`` reconfigures the scenes, so that row i's obstacle sizes are
-drawn from its own first seed, the same on either backend (see the task's docstring).
+drawn from its own first seed, the same on either backend (see the task's docstring); with
+``obstacle_size_per_episode=True`` (CPU) every reset draws them from its own seed and nothing is reconfigured.
 
 The info of every row is the task's step info, the keys of ``ms_visavoid.task.INFO_SCHEMA``, plus
 ``episode_return``, ``episode_length``, ``episode_seed`` and ``timeout`` in ``final_info``. In-process
@@ -116,7 +117,9 @@ class EnvGroup:
         ]
         self.device = self.envs[0].unwrapped.device
         self.single_observation_space = self.envs[0].single_observation_space
-        self.reset_options = dict(reconfigure=True) if self.envs[0].unwrapped.obstacle_size_range is not None else None
+        config = self.envs[0].unwrapped.config
+        self.reset_options = dict(reconfigure=True) if config.obstacle_size_range is not None \
+            and not config.sizes_per_episode else None
         """Options of a full reset: a reconfiguration where the obstacle sizes are drawn (from each row's seed)."""
         self.seeds = np.zeros(n, dtype=np.int64)
         self.stride = n
