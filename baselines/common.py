@@ -28,12 +28,12 @@ EVAL_KEYS = ("success_rate", "episodic_reward", "episodic_reward_std", "episode_
 
 def make_envs(args: Any, num_envs: int, seed: int):
     """The training (or in-training evaluation) environments of a td3.py or dagger.py run: a ``VisAvoidVecEnv`` of
-    ``args.model`` stepped by ``args.num_workers`` processes, with ``args.num_obstacles`` and ``args.gap_probability``
-    where given (None or absent: the task's own) on ``args.env_id``."""
+    ``args.model`` stepped by ``args.num_workers`` processes, with ``args.num_obstacles``, ``args.gap_probability`` and
+    ``args.obstacle_size_per_episode`` where given (None, False or absent: the task's own) on ``args.env_id``."""
     from ms_visavoid.vector import make_vec_env  # the simulator loads only when environments are made
 
-    task_kwargs = {name: getattr(args, name) for name in ("num_obstacles", "gap_probability")
-                   if getattr(args, name, None) is not None}
+    task_kwargs = {name: getattr(args, name) for name in ("num_obstacles", "gap_probability", "obstacle_size_per_episode")
+                   if getattr(args, name, None) not in (None, False)}
     return make_vec_env(num_envs, args.model, seed=seed, num_workers=args.num_workers, task_kwargs=task_kwargs or None,
                         env_id=getattr(args, "env_id", TASK_ID))
 

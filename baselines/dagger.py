@@ -156,6 +156,9 @@ class Args:
     the label of all three obstacles), Gen3ReachAvoidClutterTwoCam-v1 (both)"""
     num_obstacles: int | None = None
     """obstacles per scene (None: the task's own)"""
+    obstacle_size_per_episode: bool = False
+    """the task's obstacle_size_per_episode (a task with a size range): every episode and reset scene draws its obstacle
+    sizes (no rebuild: reset scenes cost a reset, not a reconfiguration), not each environment once"""
     gap_probability: float | None = None
     """the task's gap_probability (None: the task's own, 1): the share of episodes, in training and in the in-training
     evaluation, with the reality gap of --env-id's Randomized variant; the rest are the nominal task's"""

@@ -84,6 +84,9 @@ class Args:
     env_id: str = TASK_ID
     """the task: Gen3ReachAvoid-v1 (the dissertation's) or a registered variant (Gen3ReachAvoidClutter-v1,
     Gen3ReachAvoidTwoCam-v1, Gen3ReachAvoidClutterTwoCam-v1)"""
+    obstacle_size_per_episode: bool = False
+    """the task's obstacle_size_per_episode (a task with a size range): every episode's obstacle sizes drawn from its own
+    seed, not from its row's first (the task's docstring); False: the task's default"""
     model: Literal["auto", "visual", "scalar"] = "auto"
     """observation for random / naive (their actions do not depend on it): auto = visual when recording
     (the camera image), else scalar (no rendering, faster); a checkpoint always uses its own model"""
@@ -201,7 +204,8 @@ def run(args: Args, argv: list[str] | None = None) -> dict[str, Any]:
                                    outcomes=args.rerun_outcomes, camera_views=task_config(args.env_id).camera_views)
     per_seed = []
     envs = make_vec_env(num_envs, model, seed=EVAL_SEED_BASE + args.seeds[0] * SEED_STRIDE, num_workers=num_workers,
-                        env_id=args.env_id)
+                        env_id=args.env_id, task_kwargs=dict(obstacle_size_per_episode=True)
+                        if args.obstacle_size_per_episode else None)
     try:
         for seed in args.seeds:
             if spec.trained:

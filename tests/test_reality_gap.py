@@ -13,8 +13,15 @@ import torch
 from transforms3d.quaternions import quat2mat
 
 from ms_visavoid.baselines import dagger
-from ms_visavoid.spec import (DEPTH_TASK_ID, GREY, RANDOMIZED_DEPTH_TASK_ID, RANDOMIZED_TASK_ID, TASK_ID, TaskConfig,
-                              task_config)
+from ms_visavoid.spec import (
+    DEPTH_TASK_ID,
+    GREY,
+    RANDOMIZED_DEPTH_TASK_ID,
+    RANDOMIZED_TASK_ID,
+    TASK_ID,
+    TaskConfig,
+    task_config,
+)
 from ms_visavoid.task import reality_gap
 from ms_visavoid.task.sim_state import TASK_KEYS
 from ms_visavoid.task.wrappers import VisAvoidObservation
@@ -211,7 +218,8 @@ def test_an_episode_without_the_gap_is_the_nominal_tasks_episode():
     for seed in range(4):
         mixed, _ = rollout(mixed_env, seed=seed, steps=3)
         nominal, _ = rollout(nominal_env, seed=seed, steps=3)
-        same = all(torch.equal(torch.as_tensor(a[k]), torch.as_tensor(b[k])) for a, b in zip(mixed, nominal) for k in a)
+        same = all(torch.equal(torch.as_tensor(a[k]), torch.as_tensor(b[k]))
+                   for a, b in zip(mixed, nominal, strict=True) for k in a)
         on = bool(mixed_env.unwrapped.get_state_dict()["task"]["gap_on"].item())
         assert same != on, (seed, on)
         seen.add(on)

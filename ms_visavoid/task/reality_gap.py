@@ -42,8 +42,8 @@ read the 23 noisy values where it plays from the policy's observation). The late
 State. ``get_state_dict`` carries the per-episode draws (``task``: ``camera_fovy`` (N, V) in rad,
 ``segmentation_boundary_px`` (N, 1), ``action_latency`` (N, 1), ``action_queue`` (N, 6 (hi + 1)), ``gap_on`` (N, 1),
 each where its argument is on; the mounts' poses are ManiSkill's actor states), so a restored state steps on as the
-original: same camera, boundary, latency, queued actions and gap. The per-step draws continue from the RNG as it is, and the first frame
-after a reset or a restored state is never a dropped one.
+original: same camera, boundary, latency, queued actions and gap. The per-step draws continue from the RNG as it is,
+and the first frame after a reset or a restored state is never a dropped one.
 
 Cost. On the CPU path (one sub-scene) the noise is numpy on the 64x64 image (a few shifted copies per boundary pixel
 of k, one uniform draw per pixel for speckle); on the GPU the per-step draws loop over the sub-scenes' generators

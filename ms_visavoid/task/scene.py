@@ -68,8 +68,8 @@ def build_workspace(scene) -> list:
 def draw_sizes(config: TaskConfig, num_envs: int, rng) -> np.ndarray:
     """The half extents (num_envs, K, S, 3) of every obstacle actor (slot, shape of ``obstacle_shapes``) in each
     sub-scene: uniform in ``obstacle_size_range`` from ManiSkill's per-sub-scene episode RNG ``rng``, else (no range,
-    or ``rng`` None) ``obstacle_radius``. A sphere uses the first draw as its radius, a capsule the first as its radius and the third as
-    its axis half-length."""
+    or ``rng`` None) ``obstacle_radius``. A sphere uses the first draw as its radius, a capsule the first as its radius
+    and the third as its axis half-length."""
     shape = (config.num_obstacles, len(config.obstacle_shapes), 3)
     if config.obstacle_size_range is None or rng is None:
         draw = np.full((num_envs, *shape), config.obstacle_radius)
@@ -134,8 +134,8 @@ def obstacle_visual(shape: str, half: np.ndarray) -> sapien.render.RenderBodyCom
 def resize_obstacles(env, env_idx: torch.Tensor, half: np.ndarray) -> None:
     """Give the obstacle actors of the sub-scenes ``env_idx`` the half extents ``half`` (n, K, S, 3), without
     rebuilding the scene (``obstacle_size_per_episode``; CPU backend: each actor's render body is swapped for one of
-    the new size, a fraction of a millisecond each; its segmentation id is the entity's and stays). Without a renderer only the sizes
-    the collision check reads change."""
+    the new size, a fraction of a millisecond each; its segmentation id is the entity's and stays). Without a renderer
+    only the sizes the collision check reads change."""
     rows = env_idx.cpu().tolist()
     env._built_half_extents[env_idx] = torch.as_tensor(half, dtype=torch.float32, device=env.device)
     if not env.scene.can_render():
