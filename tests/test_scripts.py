@@ -16,7 +16,7 @@ import tyro
 from ms_visavoid.baselines import export_policy as export
 from ms_visavoid.baselines import td3
 from ms_visavoid.baselines.run_dir import TrainState, checkpoint_payload
-from ms_visavoid.eval import bench_env, bench_td3, compare, head_fit, label_fit, plot, sensitivity, tune_detour
+from ms_visavoid.eval import bench_env, bench_reset, bench_td3, compare, head_fit, label_fit, plot, sensitivity, tune_detour
 from ms_visavoid.eval import evaluate as cli
 from ms_visavoid.policies import DetourPolicy, load_policy
 from ms_visavoid.policies.checkpoint import CHECKPOINT_FORMAT, atomic_save
@@ -352,6 +352,10 @@ def test_the_research_scripts_command_lines_in_the_docs_parse_to_what_they_meant
     assert (args.batch_sizes, args.num_envs, args.steps) == ([], 4, 2500)
     with pytest.raises(ValueError, match="--steps must be >= 50"):
         bench_env.main(bench_env.Args(steps=10))
+    with pytest.raises(ValueError, match="--resets and --repeats must be >= 1"):
+        bench_reset.main(["--resets", "0"])
+    with pytest.raises(ValueError, match="is not a task of this package"):
+        bench_reset.main(["--env-id", "PushCube-v1"])
 
 
 def test_the_mean_over_no_spread_is_the_rule_and_a_spread_blurs_the_way_around():
