@@ -163,10 +163,10 @@ def draw_episode(env, env_idx: torch.Tensor) -> None:
     _per_env(env, "_gap_fresh", (), torch.bool)[env_idx.cpu()] = True
 
 
-def gap_on(env) -> np.ndarray:
-    """(N,) bool: which sub-scenes' episodes have the gap (all of them unless ``gap_probability`` < 1)."""
+def gap_on(env, n: int) -> np.ndarray:
+    """(n,) bool: which of the ``n`` sub-scenes' episodes have the gap (all of them unless ``gap_probability`` < 1)."""
     on = getattr(env, "_gap_on", None)
-    return np.ones(env.num_envs, dtype=bool) if on is None else on.numpy()
+    return np.ones(n, dtype=bool) if on is None else on.numpy()
 
 
 def _per_env(env, name: str, shape: tuple, dtype, device="cpu") -> torch.Tensor:
@@ -288,7 +288,7 @@ class ObservationNoise:
     def __call__(self, image, state):
         base, config = self.base, self.config
         rngs = base._batched_episode_rng.rngs
-        fresh, on = _per_env(base, "_gap_fresh", (), torch.bool).numpy(), gap_on(base)
+        fresh, on = _per_env(base, "_gap_fresh", (), torch.bool).numpy(), gap_on(base, len(rngs))
         if image is not None:
             image = self.image(image, rngs, fresh, on)
         if config.joint_noise_deg or config.tool_noise_mm:
@@ -309,7 +309,7 @@ class ObservationNoise:
         config, rngs = self.config, self.base._batched_episode_rng.rngs
         on_torch = isinstance(depth_mm, torch.Tensor)
         depth = (depth_mm.cpu().numpy() if on_torch else np.asarray(depth_mm)).astype(np.float32)
-        shape, on = depth.shape[1:], gap_on(self.base).reshape(-1, *[1] * (depth.ndim - 1))
+        shape, on = depth.shape[1:], gap_on(self.base, len(rngs)).reshape(-1, *[1] * (depth.ndim - 1))
         if config.depth_noise_cm:
             g = np.stack([rng.normal(size=shape) for rng in rngs]).astype(np.float32) * on
             depth = depth + g * np.float32(10.0 * config.depth_noise_cm) * (depth / 1000.0) ** 2
