@@ -9,6 +9,7 @@ import sys
 
 import h5py
 import numpy as np
+import pytest
 
 from ms_visavoid.tools.demos import Args, record
 
@@ -22,6 +23,7 @@ def datasets(group: h5py.Group, prefix: str = "") -> dict[str, np.ndarray]:
     return out
 
 
+@pytest.mark.slow  # about 15 s; a variant's demonstrations replay in the default run (below)
 def test_record_then_replay_into_segmentation_keeps_the_outcomes(tmp_path):
     out = record(Args(policy="expert", episodes=2, seed=7, out=tmp_path))
     check_td3_replays_them(tmp_path / "expert.h5")

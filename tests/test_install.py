@@ -12,6 +12,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parents[1]
 CONSOLE_SCRIPTS = {
     "ms-visavoid-train-td3": "ms_visavoid.baselines.td3:cli",
@@ -60,6 +62,7 @@ def source_files(folder: str) -> set[str]:
             if "__pycache__" not in p.parts}
 
 
+@pytest.mark.slow  # a pip install (about 25 s); the checkout's own scripts run in the default run (below)
 def test_non_editable_install_is_one_package_with_console_scripts_and_plays_a_shipped_policy(tmp_path):
     # built from a copy of the checkout's sources: setuptools builds in the source tree, and a build/ left there by an
     # older layout would otherwise be packed into the wheel
