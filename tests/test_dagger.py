@@ -207,6 +207,7 @@ def test_bad_arguments_are_refused_with_what_to_change():
         dagger.resolve_args(dagger.Args(teacher_noise=-0.1))
 
 
+@pytest.mark.slow  # about 11 s of a real run with a final fit
 def test_the_final_fit_runs_once_after_the_last_round_and_is_evaluated_like_one(tmp_path, monkeypatch):
     run = tmp_path / "run"
     common = dict(model="scalar", seed=0, num_envs=2, num_workers=0, expert_steps=32, round_steps=16, updates=5,

@@ -297,6 +297,7 @@ def test_evaluate_refuses_a_policy_trained_for_another_variant_before_starting_a
                   "--episodes", "1", "--seeds", "0"])
 
 
+@pytest.mark.slow  # about 9 s of a research script's episodes
 def test_tune_detour_plays_every_setting_on_the_true_and_the_estimated_obstacle(tmp_path):
     out = tune_detour.main(["--bands", "0.05", "--rot-gains", "10", "--height-weights", "1", "0", "--episodes", "2",
                             "--num-envs", "2", "--num-workers", "0", "--perception", "baselines/policies/dagger_visual_s0.pt",

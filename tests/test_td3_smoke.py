@@ -2,12 +2,15 @@
 
 import json
 
+import pytest
 import torch
 
 from ms_visavoid.baselines import td3
 from ms_visavoid.policies import load_policy
 
 
+@pytest.mark.slow  # about 12 s; a variant's run trains, checkpoints and names its task in the default run (below), and
+# tests/test_td3.py resumes a killed loop
 def test_visual_smoke_run_checkpoints_resumes_and_evaluates(tmp_path):
     run = tmp_path / "visual"
     common = dict(model="visual", seed=0, num_envs=2, num_workers=0, learning_starts=100, replay_ratio=0.04, batch_size=32,

@@ -125,6 +125,7 @@ def test_a_worker_that_dies_gives_a_clear_error_and_the_others_are_closed():
     assert not alive.is_alive() and envs.workers == []
 
 
+@pytest.mark.slow  # about 10 s (a killed parent process); the workers' other ways to end stay in the default run
 def test_workers_exit_quietly_when_the_parent_is_killed():
     """A killed training run (SIGKILL: no clean-up runs) leaves no worker behind and no worker traceback."""
     script = (
