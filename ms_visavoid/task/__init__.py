@@ -1,7 +1,7 @@
 """The task: ``Gen3ReachAvoidEnv`` (``env``: the ManiSkill hooks), its scene and draws (``scene``), a step's collisions,
-info and reward (``checks``), the dissertation's observation as a wrapper (``wrappers``) and the renderer check
-(``render_check``). May import ``ms_visavoid.spec``, ``ms_visavoid.robot``, ``ms_visavoid.geometry`` and ManiSkill;
-never the policies or the tools.
+info and reward (``checks``), the dissertation's observation as a wrapper (``wrappers``), the constructor's argument
+checks (``arguments``) and the renderer check (``render_check``). May import ``ms_visavoid.spec``,
+``ms_visavoid.robot``, ``ms_visavoid.geometry`` and ManiSkill; never the policies or the tools.
 """
 
 from ms_visavoid.spec.variants import (

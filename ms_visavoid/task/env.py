@@ -7,7 +7,6 @@ and reward ``checks``', the cameras and observation parts ``observations``', the
 from __future__ import annotations
 
 import dataclasses
-import inspect
 from typing import Any
 
 import numpy as np
@@ -31,8 +30,8 @@ from ms_visavoid.spec.variants import (
     TaskConfig,
 )
 from ms_visavoid.task import observations, reality_gap, scene, sim_state
+from ms_visavoid.task.arguments import split_arguments
 from ms_visavoid.task.checks import step_info
-from ms_visavoid.task.render_check import CAMERA_OBS_MODES, renderer_available, require_renderer
 
 
 @register_env(TASK_ID, max_episode_steps=MAX_EPISODE_STEPS)
@@ -310,33 +309,9 @@ class Gen3ReachAvoidEnv(BaseEnv):
     its matrices again at every step."""
 
     def __init__(self, *args, **kwargs):
-        base_args = set(inspect.signature(BaseEnv.__init__).parameters) - {"self"}
-        own = [f.name for f in dataclasses.fields(TaskConfig)]
-        unknown = set(kwargs) - base_args - set(own)
-        if unknown or args:
-            raise TypeError(
-                f"{TASK_ID}: unknown argument(s) {sorted(unknown) or list(args)}. Task arguments: {own}; "
-                f"ManiSkill arguments: {sorted(base_args - set(own))}."
-            )
-        self.config, kwargs = TaskConfig.split(kwargs)
+        self.config, kwargs = split_arguments(args, kwargs)
         for field in dataclasses.fields(TaskConfig):
             setattr(self, field.name, getattr(self.config, field.name))
-
-        obs_mode = kwargs.get("obs_mode") or "state"
-        needs_camera = any(m in CAMERA_OBS_MODES for m in obs_mode.split("+")) or kwargs.get("render_mode") is not None
-        if needs_camera and kwargs.get("render_backend") == "none":
-            raise ValueError(f"{TASK_ID}: obs_mode={obs_mode!r} needs a camera, but render_backend='none' was given; "
-                             "leave render_backend out (the task picks the renderer) or use obs_mode='state'.")
-        if needs_camera:
-            require_renderer(kwargs.get("render_backend"))
-        if kwargs.get("render_backend") is None:
-            # Without a renderer, state-only use still works: SAPIEN then gets no render system at all.
-            kwargs["render_backend"] = ("gpu" if torch.cuda.is_available() else "cpu") if renderer_available() else "none"
-        if self.config.sizes_per_episode and kwargs.get("num_envs", 1) > 1:
-            raise ValueError(f"{TASK_ID}: obstacle_size_per_episode=True resizes each sub-scene's obstacles at its "
-                             f"reset, which one scene per process allows (the CPU backend); a batch of "
-                             f"{kwargs['num_envs']} sub-scenes cannot change an actor's shapes after the scene is "
-                             "built. Leave it False there (sizes are drawn per reconfiguration) or use num_envs=1.")
         super().__init__(robot_uids=self.config.robot_uids, **kwargs)
 
     # ------------------------------------------------------------------ configuration
