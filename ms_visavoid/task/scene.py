@@ -85,6 +85,13 @@ def draw_sizes(config: TaskConfig, num_envs: int, rng) -> np.ndarray:
     return half  # float64: the default's radius reaches SAPIEN as the very number obstacle_radius
 
 
+def primitive_size(shape: str, half) -> dict:
+    """``build``'s size argument of an obstacle of ``shape`` with half extents ``half`` (3,): a sphere's radius, a
+    box's half size, a capsule's (radius, axis half-length)."""
+    return dict(sphere=dict(radius=float(half[0])), box=dict(half_size=[float(v) for v in half]),
+                capsule=dict(capsule=(float(half[0]), float(half[2] - half[0]))))[shape]
+
+
 def build_obstacles(env, half: np.ndarray) -> list[dict]:
     """Per slot, one kinematic visual-only actor per shape of ``obstacle_shapes`` (a dict shape -> actor), each
     sub-scene with its own size ``half`` (num_envs, K, S, 3) where sizes are drawn (built per sub-scene and merged)."""
@@ -97,10 +104,8 @@ def build_obstacles(env, half: np.ndarray) -> list[dict]:
             pose = sapien.Pose([0, 0, 3 + k] if config.spheres_only else [0, 0, PARKED_Z])
 
             def make(actor_name, h, scene_idxs=None, shape=shape, pose=pose):
-                size = dict(sphere=dict(radius=float(h[0])), box=dict(half_size=[float(v) for v in h]),
-                            capsule=dict(capsule=(float(h[0]), float(h[2] - h[0]))))[shape]
                 return build(env.scene, actor_name, COLORS["obstacle"], "kinematic", pose, collision=False,
-                             scene_idxs=scene_idxs, **size)
+                             scene_idxs=scene_idxs, **primitive_size(shape, h))
 
             if config.obstacle_size_range is None:  # one size in every sub-scene: one actor
                 slot[shape] = make(name, half[0, k, s])
@@ -118,13 +123,13 @@ def obstacle_visual(shape: str, half: np.ndarray) -> sapien.render.RenderBodyCom
     """A render body of one obstacle of ``shape`` and half extents ``half`` (3,), as ``build`` makes it: what
     ``resize_obstacles`` swaps in."""
     material = sapien.render.RenderMaterial(base_color=COLORS["obstacle"])
-    r = float(half[0])
-    if shape == "sphere":
-        part = sapien.render.RenderShapeSphere(r, material)
-    elif shape == "box":
-        part = sapien.render.RenderShapeBox([float(v) for v in half], material)
+    size = primitive_size(shape, half)
+    if "radius" in size:
+        part = sapien.render.RenderShapeSphere(size["radius"], material)
+    elif "half_size" in size:
+        part = sapien.render.RenderShapeBox(size["half_size"], material)
     else:
-        part = sapien.render.RenderShapeCapsule(r, float(half[2]) - r, material)
+        part = sapien.render.RenderShapeCapsule(*size["capsule"], material)
         part.local_pose = CAPSULE_UPRIGHT
     body = sapien.render.RenderBodyComponent()
     body.attach(part)
