@@ -205,14 +205,13 @@ class DeployedPolicy:
         self.env_id = env_id or getattr(self.policy, "env_id", TASK_ID)
         config = task_config(self.env_id)
         self.camera_views, self.camera_size = config.camera_views, config.camera_size
-        image_shape = getattr(getattr(self.policy, "actor", None), "image_shape", None)
-        if image_shape is not None and list(image_shape) != [len(self.camera_views), *[self.camera_size] * 2]:
-            raise DeployInputError(f"{name} sees images {tuple(image_shape)}, but {self.env_id}'s cameras give "
-                                   f"{(len(self.camera_views), self.camera_size, self.camera_size)}: name its task")
         self.reads_depth = config.camera_depth
-        if image_shape is not None and bool(getattr(self.policy.actor, "depth_channels", 0)) != self.reads_depth:
-            raise DeployInputError(f"{name} and {self.env_id} differ in camera_depth (the policy's depth channels: "
-                                   f"{self.policy.actor.depth_channels}): name the task it was trained on")
+        check_task = getattr(self.policy, "check_task", None)  # a loaded policy's check: cameras, image size, depth
+        if check_task is not None:
+            try:
+                check_task(self.env_id)
+            except ValueError as error:
+                raise DeployInputError(str(error)) from None
         self.max_decoupling = float(config.max_decoupling if max_decoupling is None else max_decoupling)
         if not self.max_decoupling > 0:
             raise DeployInputError(f"max_decoupling must be > 0 (m), got {max_decoupling}")

@@ -244,7 +244,7 @@ def test_refuses_wrong_policy_class_map_and_order():
         DeployedPolicy(STUDENT, dict(arm=[1.5], obstacle=[2]))
     with pytest.raises(DeployInputError, match="give \\{'arm': ids"):
         DeployedPolicy(STUDENT, dict(robot=[1], obstacle=[2]))
-    with pytest.raises(DeployInputError, match="sees images \\(2, 64, 64\\)"):
+    with pytest.raises(DeployInputError, match="sees 2 camera view.*Gen3ReachAvoid-v1 gives 1"):
         DeployedPolicy(REPO / "baselines" / "policies" / "dagger_twocam_s0.pt", dict(arm=[1], obstacle=[2]),
                        env_id=TASK_ID)
     with pytest.raises(DeployInputError, match="before reset"):

@@ -145,7 +145,7 @@ def test_the_deployment_takes_depth_in_metres_for_a_depth_policy_only(depth_env)
     without.reset(tool)
     with pytest.raises(DeployInputError, match="reads no depth; leave it out"):
         without.act(mask, joints, tool, target, depths=depth_m)
-    with pytest.raises(DeployInputError, match="differ in camera_depth"):
+    with pytest.raises(DeployInputError, match="reads depth images, but Gen3ReachAvoid-v1 has camera_depth=False"):
         DeployedPolicy(TrainedPolicy(actor, env_id=DEPTH_TASK_ID), {"arm": [1], "obstacle": [2]}, env_id=TASK_ID)
 
 

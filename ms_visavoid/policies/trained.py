@@ -42,12 +42,17 @@ class TrainedPolicy:
 
     def check_task(self, env_id: str) -> str | None:
         """None if this policy was trained on ``env_id``; one line saying it was not, where it can still see that task
-        (evaluating it there measures transfer); a ValueError where it cannot (other cameras, another label width)."""
+        (evaluating it there measures transfer); a ValueError where it cannot (other cameras or image size, depth or
+        none, another label width). The deployment (``ms_visavoid.deploy``) refuses a task by the same check."""
         config = task_config(env_id)
         views = len(config.camera_views)
         if self.actor.image_shape is not None and self.actor.image_shape[0] != views:
             raise ValueError(f"{self.name} sees {self.actor.image_shape[0]} camera view(s), but {env_id} gives {views} "
                              f"({', '.join(config.camera_views)}): use the task it was trained on, {self.env_id}")
+        size = config.camera_size
+        if self.actor.image_shape is not None and tuple(self.actor.image_shape[1:]) != (size, size):
+            raise ValueError(f"{self.name} sees {tuple(self.actor.image_shape[1:])} images, but {env_id}'s cameras give "
+                             f"{(size, size)}: use the task it was trained on, {self.env_id}")
         if self.actor.image_shape is not None and bool(self.actor.depth_channels) != config.camera_depth:
             reads = "reads" if self.actor.depth_channels else "does not read"
             raise ValueError(f"{self.name} {reads} depth images, but {env_id} has camera_depth={config.camera_depth}: "
