@@ -205,6 +205,52 @@ def test_a_policy_spec_is_parsed_once_and_knows_its_observation_and_task():
         PolicySpec.parse("detour:trigger=0.4")  # the rule's own check, at parse time
 
 
+def test_the_modular_baseline_holds_its_estimate_until_a_centre_moves_past_hold():
+    """With ``hold`` the expert plans on a row's held estimate until an estimated centre moves more than ``hold`` m
+    or the row's target changes (a new episode); without it, on every step's own estimate."""
+    from ms_visavoid.policies import PolicySpec
+    from ms_visavoid.policies.trained import ModularPolicy
+
+    class Head:  # a visual perception whose estimate the test sets
+        model, env_id, estimate = "visual", "Gen3ReachAvoid-v1", None
+
+        def predict_obstacle(self, obs):
+            return self.estimate.clone()
+
+    class Planner:  # an expert that records the label it is given
+        layout, seen = None, []
+
+        def __call__(self, obs):
+            self.seen.append(obs[:, :3].clone())
+            return torch.zeros(len(obs), 6)
+
+    state = torch.zeros(2, 23)
+    state[:, :3] = torch.tensor([[0.4, 0.0, 0.3], [0.4, 0.1, 0.3]])
+    head, planner = Head(), Planner()
+    held = ModularPolicy(head, planner, hold=0.02)
+    first = torch.tensor([[0.5, 0.0, 0.2], [0.5, 0.1, 0.2]])
+    for estimate in (first, first + torch.tensor([0.01, 0.0, 0.0]), first + torch.tensor([[0.03, 0, 0], [0.01, 0, 0]])):
+        head.estimate = estimate
+        held({"image": None, "state": state})
+    torch.testing.assert_close(planner.seen[1], first)  # 1 cm: both rows keep the first estimate
+    torch.testing.assert_close(planner.seen[2], torch.stack([first[0] + torch.tensor([0.03, 0, 0]), first[1]]))
+    state[1, :3] += 0.05  # a new episode in row 1: its new estimate is taken, however close
+    head.estimate = planner.seen[2] + 0.005
+    held({"image": None, "state": state})
+    torch.testing.assert_close(planner.seen[3], torch.stack([planner.seen[2][0], planner.seen[2][1] + 0.005]))
+    fresh, planner.seen = ModularPolicy(head, Planner()), []
+    fresh({"image": None, "state": state})
+    assert fresh.hold == 0 and torch.equal(fresh.expert.seen[-1], head.estimate)
+    spec = PolicySpec.parse("expert:baselines/policies/dagger_visual_s{seed}.pt,hold=0.02")
+    assert spec.kind == "modular" and dict(spec.settings) == {"hold": 0.02}
+    assert spec.for_seed(1).path == "baselines/policies/dagger_visual_s1.pt" and spec.for_seed(1).settings == spec.settings
+    assert PolicySpec.parse("expert:baselines/policies/dagger_visual_s1.pt").settings == ()
+    with pytest.raises(ValueError, match="hold must be >= 0"):
+        PolicySpec.parse("expert:x.pt,hold=-0.1")
+    with pytest.raises(ValueError, match="NAME one of hold"):
+        PolicySpec.parse("expert:x.pt,radius=0.1")
+
+
 def test_a_student_on_another_task_says_so_or_is_refused_when_it_cannot_see_it():
     clutter = load_policy(REPO / "baselines/policies/dagger_clutter_s0.pt")
     assert clutter.env_id == "Gen3ReachAvoidClutter-v1" and clutter.check_task("Gen3ReachAvoidClutter-v1") is None

@@ -6,6 +6,7 @@ comparison, demonstrations, the DAgger teacher), and ``load_policy``, the one wa
     field | field:NAME=VALUE,...          the privileged navigation-field rule (several obstacles), default or other
     expert                                the privileged whole-arm planner
     expert:FILE.pt                        the modular baseline: the expert on FILE's obstacle estimate
+    expert:FILE.pt,hold=M                 the same, replanning only where an estimated centre moved > M metres
     FILE.pt                               a checkpoint or shipped policy (baselines/td3.py, dagger.py)
 
 A file may hold ``{seed}``: one model per seed (``for_seed``).
@@ -32,16 +33,19 @@ DETOUR_SETTINGS = ("trigger", "clearance", "lift", "band", "rot_gain", "height_w
 """The ``DetourPolicy`` arguments that "detour:NAME=VALUE,..." may set."""
 FIELD_SETTINGS = ("resolution", "pad", "block", "safe", "slow", "floor", "up", "lookahead", "rot_gain")
 """The ``FieldPolicy`` arguments that "field:NAME=VALUE,..." may set."""
+MODULAR_SETTINGS = ("hold",)
+"""The ``ModularPolicy`` arguments that "expert:FILE.pt,NAME=VALUE,..." may set."""
 RULES = {"detour": (DetourPolicy, DETOUR_SETTINGS), "field": (FieldPolicy, FIELD_SETTINGS)}
 """The privileged rules that take settings: kind -> (class, the arguments "KIND:NAME=VALUE,..." may set)."""
 PRIVILEGED = ("detour", "field", "expert")
 """Kinds that read the scalar observation's obstacle label (the true obstacles)."""
 
 
-def _rule_settings(kind: str, text: str) -> tuple[tuple[str, float], ...]:
+def _rule_settings(kind: str, text: str, names: tuple[str, ...] | None = None) -> tuple[tuple[str, float], ...]:
     """("detour", "clearance=0.35,lift=0.5") -> (("clearance", 0.35), ("lift", 0.5)), with a clear error for anything
-    else (a name the rule ``kind`` does not take, a value that is not a finite number)."""
-    names = RULES[kind][1]
+    else (a name the rule ``kind`` does not take, or not one of ``names`` where given; a value that is not a finite
+    number)."""
+    names = RULES[kind][1] if names is None else names
     settings: dict[str, float] = {}
     for item in filter(None, text.split(",")):
         name, sep, value = item.partition("=")
@@ -82,7 +86,13 @@ class PolicySpec:
             RULES[kind][0](**dict(spec.settings))  # its own checks (band >= 0, ...), now rather than later
             return spec
         if text.startswith("expert:"):
-            return cls(text, "modular", path=text[len("expert:"):])
+            path, sep, rest = text[len("expert:"):].partition(".pt,")
+            if not sep:
+                return cls(text, "modular", path=path)
+            spec = cls(text, "modular", _rule_settings("expert:FILE.pt", rest, MODULAR_SETTINGS), path=path + ".pt")
+            if not dict(spec.settings)["hold"] >= 0:
+                raise ValueError(f"{text}: hold must be >= 0 (m)")
+            return spec
         if Path(text).suffix != ".pt" and not Path(text).exists():
             raise ValueError(f"unknown policy {text!r}: use one of {', '.join(POLICY_NAMES)}, detour:NAME=VALUE,..., "
                              "field:NAME=VALUE,..., expert:FILE.pt or a policy file (.pt)")
@@ -130,7 +140,7 @@ class PolicySpec:
         if spec.kind == "expert":
             return ExpertPolicy(layout=layout)
         if spec.kind == "modular":
-            return ModularPolicy(TrainedPolicy.load(spec.path, device))
+            return ModularPolicy(TrainedPolicy.load(spec.path, device), ExpertPolicy(layout=layout), **dict(spec.settings))
         return TrainedPolicy.load(spec.path, device)
 
 

@@ -12,7 +12,7 @@ import torch
 from ms_visavoid.policies.checkpoint import load_checkpoint, rebuild_actor
 from ms_visavoid.policies.expert import ExpertPolicy
 from ms_visavoid.policies.networks import Actor, obs_to
-from ms_visavoid.spec import TASK_ID, task_config
+from ms_visavoid.spec import STATE_DIM, TASK_ID, AgentState, LabelLayout, task_config
 
 
 class TrainedPolicy:
@@ -69,14 +69,25 @@ class TrainedPolicy:
 class ModularPolicy:
     """The modular visual baseline: a visual checkpoint's auxiliary head estimates the obstacle position from the
     image, and the expert plans with that estimate. It sees what the visual actor sees (the image and the 23 values);
-    its ``predict_obstacle`` is the head's estimate, which evaluation scores and Rerun shows beside the true obstacle."""
+    its ``predict_obstacle`` is the head's estimate, which evaluation scores and Rerun shows beside the true obstacle.
 
-    def __init__(self, perception: TrainedPolicy, expert: ExpertPolicy | None = None):
+    ``hold`` (m; 0: none): the expert is given the estimate of an episode's first step, and a new one only where an
+    obstacle's estimated centre has moved more than ``hold`` from it (or a new episode begins: another target). The
+    expert replans whenever its obstacles change, so with ``hold`` 0 a head whose estimate moves a little every step
+    makes it replan every step (which is cheap for one sphere, and 17-211 ms a row for the clutter scenes); a hold
+    turns that into a replan when the estimate has really moved, as a perception module with a change threshold would."""
+
+    def __init__(self, perception: TrainedPolicy, expert: ExpertPolicy | None = None, hold: float = 0.0):
         if perception.model != "visual":
             raise ValueError(f"expert:FILE needs a visual model (its auxiliary head sees the image); got a "
                              f"{perception.model} one")
+        if not hold >= 0:
+            raise ValueError(f"the modular baseline's hold must be >= 0 (m), got {hold}")
         self.perception, self.expert, self.model = perception, expert or ExpertPolicy(), "visual"
-        self.env_id = perception.env_id
+        self.env_id, self.hold = perception.env_id, float(hold)
+        self.held: torch.Tensor | None = None
+        """(N, D): the estimate the expert plans with (``hold`` > 0); ``_held_target`` (N, 3) the targets it was taken for."""
+        self._held_target: torch.Tensor | None = None
 
     def predict_obstacle(self, obs: Any) -> torch.Tensor:
         return self.perception.predict_obstacle(obs)
@@ -85,5 +96,20 @@ class ModularPolicy:
         return self.perception.check_task(env_id)
 
     def __call__(self, obs: Any) -> torch.Tensor:
+        state = torch.as_tensor(obs["state"]).cpu()
         estimate = self.predict_obstacle(obs).cpu()
-        return self.expert(torch.cat([estimate, torch.as_tensor(obs["state"]).cpu()], dim=1))
+        if self.hold > 0:
+            estimate = self._hold(estimate, AgentState.of(state).target_pos)
+        return self.expert(torch.cat([estimate, state], dim=1))
+
+    def _hold(self, estimate: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """The estimate each row plans with: its held one unless the target changed or a centre moved > ``hold``."""
+        if self.held is None or self.held.shape != estimate.shape:
+            self.held, self._held_target = estimate.clone(), target.clone()
+            return self.held.clone()
+        layout = LabelLayout.resolve(estimate.shape[1] + STATE_DIM, self.expert.layout, "the modular baseline")
+        k = max(layout.num_obstacles, 1)
+        moved = (estimate - self.held).reshape(len(estimate), k, -1)[..., :3].norm(dim=-1).amax(-1) > self.hold
+        fresh = moved | (target != self._held_target).any(-1)
+        self.held[fresh], self._held_target[fresh] = estimate[fresh], target[fresh]
+        return self.held.clone()
