@@ -218,7 +218,10 @@ def test_the_modular_baseline_holds_its_estimate_until_a_centre_moves_past_hold(
             return self.estimate.clone()
 
     class Planner:  # an expert that records the label it is given
-        layout, seen = None, []
+        layout = None
+
+        def __init__(self):
+            self.seen = []
 
         def __call__(self, obs):
             self.seen.append(obs[:, :3].clone())
@@ -238,7 +241,7 @@ def test_the_modular_baseline_holds_its_estimate_until_a_centre_moves_past_hold(
     head.estimate = planner.seen[2] + 0.005
     held({"image": None, "state": state})
     torch.testing.assert_close(planner.seen[3], torch.stack([planner.seen[2][0], planner.seen[2][1] + 0.005]))
-    fresh, planner.seen = ModularPolicy(head, Planner()), []
+    fresh = ModularPolicy(head, Planner())
     fresh({"image": None, "state": state})
     assert fresh.hold == 0 and torch.equal(fresh.expert.seen[-1], head.estimate)
     spec = PolicySpec.parse("expert:baselines/policies/dagger_visual_s{seed}.pt,hold=0.02")
