@@ -90,8 +90,7 @@ class PolicySpec:
             if not sep:
                 return cls(text, "modular", path=path)
             spec = cls(text, "modular", _rule_settings("expert:FILE.pt", rest, MODULAR_SETTINGS), path=path + ".pt")
-            if not dict(spec.settings)["hold"] >= 0:
-                raise ValueError(f"{text}: hold must be >= 0 (m)")
+            ModularPolicy.check_hold(dict(spec.settings)["hold"])  # its own check, now rather than at load
             return spec
         if Path(text).suffix != ".pt" and not Path(text).exists():
             raise ValueError(f"unknown policy {text!r}: use one of {', '.join(POLICY_NAMES)}, detour:NAME=VALUE,..., "

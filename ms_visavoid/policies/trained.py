@@ -81,13 +81,18 @@ class ModularPolicy:
         if perception.model != "visual":
             raise ValueError(f"expert:FILE needs a visual model (its auxiliary head sees the image); got a "
                              f"{perception.model} one")
-        if not hold >= 0:
-            raise ValueError(f"the modular baseline's hold must be >= 0 (m), got {hold}")
+        self.check_hold(hold)
         self.perception, self.expert, self.model = perception, expert or ExpertPolicy(), "visual"
         self.env_id, self.hold = perception.env_id, float(hold)
         self.held: torch.Tensor | None = None
         """(N, D): the estimate the expert plans with (``hold`` > 0); ``_held_target`` (N, 3) the targets it was taken for."""
         self._held_target: torch.Tensor | None = None
+
+    @staticmethod
+    def check_hold(hold: float) -> None:
+        """A ValueError unless ``hold`` >= 0 (m): the constructor's check, also the policy grammar's at parse time."""
+        if not hold >= 0:
+            raise ValueError(f"the modular baseline's hold must be >= 0 (m), got {hold}")
 
     def predict_obstacle(self, obs: Any) -> torch.Tensor:
         return self.perception.predict_obstacle(obs)
