@@ -124,9 +124,9 @@ def obstacle_visual(shape: str, half: np.ndarray) -> sapien.render.RenderBodyCom
     ``resize_obstacles`` swaps in."""
     material = sapien.render.RenderMaterial(base_color=COLORS["obstacle"])
     size = primitive_size(shape, half)
-    if "radius" in size:
+    if shape == "sphere":
         part = sapien.render.RenderShapeSphere(size["radius"], material)
-    elif "half_size" in size:
+    elif shape == "box":
         part = sapien.render.RenderShapeBox(size["half_size"], material)
     else:
         part = sapien.render.RenderShapeCapsule(*size["capsule"], material)
