@@ -264,3 +264,13 @@ def test_a_student_on_another_task_says_so_or_is_refused_when_it_cannot_see_it()
     scalar = load_policy(REPO / "baselines/policies/dagger_scalar_s0.pt")
     with pytest.raises(ValueError, match="reads 26 scalar values, but Gen3ReachAvoidClutter-v1 gives 50"):
         scalar.check_task("Gen3ReachAvoidClutter-v1")
+    import gymnasium as gym
+
+    from ms_visavoid.policies.networks import Actor, net_kwargs
+    from ms_visavoid.policies.trained import TrainedPolicy
+    from ms_visavoid.spec import task_config
+
+    kwargs = net_kwargs(task_config("Gen3ReachAvoid-v1").observation_space("visual"), gym.spaces.Box(-1.0, 1.0, (6,)))
+    small = TrainedPolicy(Actor(**{**kwargs, "image_shape": [1, 32, 32]}), name="a 32x32 actor")
+    with pytest.raises(ValueError, match=r"sees \(32, 32\) images, but Gen3ReachAvoid-v1's cameras give \(64, 64\)"):
+        small.check_task("Gen3ReachAvoid-v1")
