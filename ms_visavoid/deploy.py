@@ -206,6 +206,10 @@ class DeployedPolicy:
         config = task_config(self.env_id)
         self.camera_views, self.camera_size = config.camera_views, config.camera_size
         self.reads_depth = config.camera_depth
+        if config.instance_segmentation:
+            raise DeployInputError(f"{name} was trained on {self.env_id}, whose images give each obstacle its own grey "
+                                   "level (instance_segmentation); this interface maps a segmenter's classes to the "
+                                   "three levels of spec.GREY only: deploy a policy of a task without it")
         check_task = getattr(self.policy, "check_task", None)  # a loaded policy's check: cameras, image size, depth
         if check_task is not None:
             try:

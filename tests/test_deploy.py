@@ -247,6 +247,10 @@ def test_refuses_wrong_policy_class_map_and_order():
     with pytest.raises(DeployInputError, match="sees 2 camera view.*Gen3ReachAvoid-v1 gives 1"):
         DeployedPolicy(REPO / "baselines" / "policies" / "dagger_twocam_s0.pt", dict(arm=[1], obstacle=[2]),
                        env_id=TASK_ID)
+    with pytest.raises(DeployInputError, match="each obstacle its own grey level .instance_segmentation.; this "
+                                               "interface maps a segmenter's classes to the three levels"):
+        DeployedPolicy(REPO / "baselines" / "policies" / "dagger_clutter_field_depth_s0.pt", dict(arm=[1], obstacle=[2]),
+                       env_id="Gen3ReachAvoidClutterInstanceDepth-v1")
     with pytest.raises(DeployInputError, match="before reset"):
         DeployedPolicy(STUDENT, dict(arm=[1], obstacle=[2])).act(**GOOD)
 

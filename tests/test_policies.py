@@ -274,3 +274,7 @@ def test_a_student_on_another_task_says_so_or_is_refused_when_it_cannot_see_it()
     small = TrainedPolicy(Actor(**{**kwargs, "image_shape": [1, 32, 32]}), name="a 32x32 actor")
     with pytest.raises(ValueError, match=r"sees \(32, 32\) images, but Gen3ReachAvoid-v1's cameras give \(64, 64\)"):
         small.check_task("Gen3ReachAvoid-v1")
+    with pytest.raises(ValueError, match="trained on images with one grey level for every obstacle, but "
+                                         "Gen3ReachAvoidClutterInstanceDepth-v1 has instance_segmentation=True"):
+        load_policy(REPO / "baselines/policies/dagger_clutter_field_depth_s0.pt").check_task(
+            "Gen3ReachAvoidClutterInstanceDepth-v1")

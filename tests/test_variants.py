@@ -21,6 +21,9 @@ from ms_visavoid.spec import (
     TWO_CAMERA_TASK_ID,
     VARIANTS,
     LabelLayout,
+    TaskConfig,
+    label_order,
+    obstacle_levels,
 )
 from ms_visavoid.task import Gen3ReachAvoidEnv, scene
 from ms_visavoid.task.wrappers import VisAvoidObservation
@@ -346,6 +349,34 @@ def test_each_obstacles_visible_pixels_are_reported_over_every_camera(clutter_ca
     for _ in range(3):  # each step's info describes the observation it returns
         obs, _, _, _, info = env.step(torch.zeros(1, 6))
         assert int(info["obstacle_visible_px"].sum()) == int((obs["image"] == GREY["obstacle"]).sum())
+
+
+def test_instance_segmentation_gives_each_obstacle_its_level_in_the_label_order(clutter_cameras):
+    """With instance_segmentation every obstacle's pixels carry its own level (spec.obstacle_levels), the first of the
+    label's order (nearest to the start tool point) 85; the pixels drawn are the class image's, the arm's unchanged."""
+    base = clutter_cameras.unwrapped
+    classes = VisAvoidObservation(clutter_cameras, "visual")
+    instances = VisAvoidObservation(gym.make(CLUTTER_TASK_ID, obs_mode="segmentation", camera_views=("top", "side"),
+                                             instance_segmentation=True), "visual")
+    try:
+        centres = [[0.3, 0.35, 0.55], [0.35, -0.4, 0.5], [-0.3, 0.4, 0.6]]
+        options = dict(OPEN_VIEW, obstacle_pos=centres, obstacle_shapes=OBSTACLE_SHAPES)
+        for order in ([0, 1, 2], [2, 0, 1]):  # the same obstacles, their slots in another order
+            options["obstacle_pos"] = [centres[k] for k in order]
+            a = classes.reset(seed=0, options=options)[0]["image"]
+            b, info = instances.reset(seed=0, options=options)
+            image = b["image"]
+            assert torch.equal(image == GREY["arm"], a == GREY["arm"]) and torch.equal(image > 0, a > 0)
+            inst = instances.unwrapped
+            rank = label_order(inst._obstacle_pos)[0].argsort().tolist()
+            for slot, px in enumerate(info["obstacle_visible_px"][0].tolist()):
+                assert px > 3 and int((image == obstacle_levels(K)[rank[slot]]).sum()) == px
+            assert obstacle_levels(K) == (GREY["obstacle"], 130, 175)
+        assert base.config.instance_segmentation is False
+    finally:
+        instances.close()
+    with pytest.raises(ValueError, match="leave them 0 with instance_segmentation=True"):
+        TaskConfig(instance_segmentation=True, segmentation_speckle=0.01)
 
 
 def test_the_batch_carries_a_variant():

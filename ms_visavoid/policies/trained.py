@@ -43,7 +43,8 @@ class TrainedPolicy:
     def check_task(self, env_id: str) -> str | None:
         """None if this policy was trained on ``env_id``; one line saying it was not, where it can still see that task
         (evaluating it there measures transfer); a ValueError where it cannot (other cameras or image size, depth or
-        none, another label width). The deployment (``ms_visavoid.deploy``) refuses a task by the same check."""
+        none, instance segmentation or none, another label width). The deployment (``ms_visavoid.deploy``) refuses a
+        task by the same check."""
         config = task_config(env_id)
         views = len(config.camera_views)
         if self.actor.image_shape is not None and self.actor.image_shape[0] != views:
@@ -57,6 +58,11 @@ class TrainedPolicy:
             reads = "reads" if self.actor.depth_channels else "does not read"
             raise ValueError(f"{self.name} {reads} depth images, but {env_id} has camera_depth={config.camera_depth}: "
                              f"use the task it was trained on, {self.env_id}")
+        instances = task_config(self.env_id).instance_segmentation
+        if self.actor.image_shape is not None and instances != config.instance_segmentation:
+            sees = "one grey level per obstacle" if instances else "one grey level for every obstacle"
+            raise ValueError(f"{self.name} was trained on images with {sees}, but {env_id} has instance_segmentation="
+                             f"{config.instance_segmentation}: use the task it was trained on, {self.env_id}")
         width = config.label_layout.scalar_width
         if self.actor.image_shape is None and self.actor.state_dim != width:
             raise ValueError(f"{self.name} reads {self.actor.state_dim} scalar values, but {env_id} gives {width}: use "

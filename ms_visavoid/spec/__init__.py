@@ -6,7 +6,7 @@ parsing, the obstacle record). Imports numpy, torch, gymnasium and ``ms_visavoid
 else in the package reads states, labels and task arguments through it.
 """
 
-from ms_visavoid.spec.label import OBSTACLE_SHAPES, SPHERE_RADIUS, LabelLayout, Obstacles, match_obstacles
+from ms_visavoid.spec.label import OBSTACLE_SHAPES, SPHERE_RADIUS, LabelLayout, Obstacles, label_order, match_obstacles
 from ms_visavoid.spec.state import (
     DEPTH_UNIT_MM,
     GREY,
@@ -19,6 +19,7 @@ from ms_visavoid.spec.state import (
     AgentState,
     canonical_quaternion,
     encode_depth,
+    obstacle_levels,
     state_from_poses,
     state_of,
 )
@@ -26,6 +27,7 @@ from ms_visavoid.spec.variants import (
     CAMERA_POSES,
     CAMERAS,
     CLUTTER_DEPTH_TASK_ID,
+    CLUTTER_INSTANCE_DEPTH_TASK_ID,
     CLUTTER_TASK_ID,
     CLUTTER_TWO_CAMERA_TASK_ID,
     DEPTH_TASK_ID,
@@ -43,10 +45,11 @@ from ms_visavoid.spec.variants import (
 )
 
 __all__ = [
-    "OBSTACLE_SHAPES", "SPHERE_RADIUS", "LabelLayout", "Obstacles", "match_obstacles", "DEPTH_UNIT_MM", "GREY",
-    "MODELS", "REQUIRED_OBS_MODE", "STATE_DIM", "STATE_FIELDS", "STATE_JOINTS", "STATE_SLICES", "AgentState",
-    "canonical_quaternion", "encode_depth", "state_from_poses", "state_of", "CAMERA_POSES", "CAMERAS",
-    "CLUTTER_DEPTH_TASK_ID", "CLUTTER_TASK_ID", "CLUTTER_TWO_CAMERA_TASK_ID", "DEPTH_TASK_ID", "MAX_EPISODE_STEPS",
-    "RANDOMIZED_DEPTH_TASK_ID", "RANDOMIZED_TASK_ID", "SUPPORTED_ROBOTS", "TASK_ID", "TWO_CAMERA_TASK_ID", "VARIANTS",
-    "TaskConfig", "check_task_id", "single_observation_space", "task_config",
+    "OBSTACLE_SHAPES", "SPHERE_RADIUS", "LabelLayout", "Obstacles", "label_order", "match_obstacles", "DEPTH_UNIT_MM",
+    "GREY", "MODELS", "REQUIRED_OBS_MODE", "STATE_DIM", "STATE_FIELDS", "STATE_JOINTS", "STATE_SLICES", "AgentState",
+    "canonical_quaternion", "encode_depth", "obstacle_levels", "state_from_poses", "state_of", "CAMERA_POSES",
+    "CAMERAS", "CLUTTER_DEPTH_TASK_ID", "CLUTTER_INSTANCE_DEPTH_TASK_ID", "CLUTTER_TASK_ID",
+    "CLUTTER_TWO_CAMERA_TASK_ID", "DEPTH_TASK_ID", "MAX_EPISODE_STEPS", "RANDOMIZED_DEPTH_TASK_ID",
+    "RANDOMIZED_TASK_ID", "SUPPORTED_ROBOTS", "TASK_ID", "TWO_CAMERA_TASK_ID", "VARIANTS", "TaskConfig",
+    "check_task_id", "single_observation_space", "task_config",
 ]

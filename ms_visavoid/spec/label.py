@@ -21,6 +21,12 @@ SPHERE_RADIUS = 0.075
 """The dissertation's sphere radius (m; its 15 cm sphere): the task's default ``obstacle_radius``."""
 
 
+def label_order(obstacle_pos):
+    """(N, K) int: the obstacles' slots (centres (N, K, 3), numpy or torch) in the label's order, nearest to
+    ``START_TCP`` first (a function of the scene alone). ``instance_segmentation``'s grey levels follow it too."""
+    return norm(obstacle_pos - like(START_TCP, obstacle_pos)).argsort(-1)
+
+
 def match_obstacles(pred: torch.Tensor, true: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The order of ``pred``'s obstacles (N, K, F) that fits ``true``'s (N, K, F) best, and the squared error of each
     matched obstacle: (permutations (N, K): row i's obstacle j is predicted by slot perm[i, j]; squared errors (N, K, F)).
@@ -141,7 +147,7 @@ class LabelLayout:
             parts.append(one_hot.to(obstacle_pos.dtype) if xp is torch else one_hot.astype(obstacle_pos.dtype))
         features = parts[0] if len(parts) == 1 else xp.concatenate(parts, axis=-1)
         if k > 1:
-            order = norm(obstacle_pos - like(START_TCP, obstacle_pos)).argsort(-1)[..., None]  # (N, K, 1)
+            order = label_order(obstacle_pos)[..., None]  # (N, K, 1)
             if xp is torch:
                 features = torch.take_along_dim(features, order, dim=1)
             else:

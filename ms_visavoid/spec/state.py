@@ -34,6 +34,14 @@ STATE_JOINTS = [0, 1, 3, 4, 5, 6]
 
 GREY = {"workspace": 0, "obstacle": 85, "arm": 255}
 """The policy image's grey level per class (target and agent are never drawn)."""
+
+
+def obstacle_levels(num_obstacles: int) -> tuple[int, ...]:
+    """With ``instance_segmentation`` each obstacle has its own grey level, in the label's order (``label_order``):
+    ``GREY["obstacle"]`` for the first, then evenly spaced below the arm's (85, 130, 175 for three)."""
+    return tuple(GREY["obstacle"] + k * 135 // max(num_obstacles, 1) for k in range(num_obstacles))
+
+
 DEPTH_UNIT_MM = 10
 """The policy's depth image (``camera_depth``): uint8, each pixel's distance along its camera's optical axis in units of
 10 mm (1 cm a level), 255 at 2.55 m and beyond (the cameras' far plane is 2.5 m), 0 where nothing was hit."""

@@ -22,6 +22,7 @@ RANDOMIZED_DEPTH_TASK_ID = "Gen3ReachAvoidRandomizedDepth-v1"
 CLUTTER_TWO_CAMERA_TASK_ID = "Gen3ReachAvoidClutterTwoCam-v1"
 DEPTH_TASK_ID = "Gen3ReachAvoidDepth-v1"
 CLUTTER_DEPTH_TASK_ID = "Gen3ReachAvoidClutterDepth-v1"
+CLUTTER_INSTANCE_DEPTH_TASK_ID = "Gen3ReachAvoidClutterInstanceDepth-v1"
 MAX_EPISODE_STEPS = 250
 SUPPORTED_ROBOTS = ("kinova_gen3",)
 
@@ -49,6 +50,7 @@ class TaskConfig:
     obstacle_size_per_episode: bool = False
     camera_views: tuple[str, ...] = ("top",)
     camera_depth: bool = False
+    instance_segmentation: bool = False
     success_distance: float = 0.10
     max_decoupling: float = 0.3
     decoupling_deadband: float = 0.02
@@ -107,6 +109,10 @@ class TaskConfig:
         if not isinstance(self.camera_depth, (bool, np.bool_)):
             raise ValueError(f"{TASK_ID}: camera_depth must be True or False, got {self.camera_depth!r}.")
         put("camera_depth", bool(self.camera_depth))
+        if not isinstance(self.instance_segmentation, (bool, np.bool_)):
+            raise ValueError(f"{TASK_ID}: instance_segmentation must be True or False, "
+                             f"got {self.instance_segmentation!r}.")
+        put("instance_segmentation", bool(self.instance_segmentation))
         if not isinstance(self.obstacle_size_per_episode, (bool, np.bool_)):
             raise ValueError(f"{TASK_ID}: obstacle_size_per_episode must be True or False, "
                              f"got {self.obstacle_size_per_episode!r}.")
@@ -215,6 +221,11 @@ def check_reality_gap(config: TaskConfig, put) -> None:
     for name in ("joint_noise_deg", "tool_noise_mm", "depth_noise_cm"):
         if not getattr(config, name) >= 0:
             raise ValueError(f"{TASK_ID}: {name} is a standard deviation, >= 0; got {getattr(config, name)!r}.")
+    if config.instance_segmentation and (config.segmentation_boundary_px != (0, 0) or config.segmentation_speckle > 0
+                                         or config.segmentation_patch > 0):
+        raise ValueError(f"{TASK_ID}: segmentation_boundary_px, segmentation_speckle and segmentation_patch disturb the "
+                         f"image's three classes and do not model an instance segmenter's errors; leave them 0 with "
+                         f"instance_segmentation=True (segmentation_drop works with it).")
     if config.depth_noise and not config.camera_depth:
         raise ValueError(f"{TASK_ID}: depth_noise_cm and depth_hole disturb the depth image, which only camera_depth=True "
                          f"gives; got them without it.")
@@ -245,6 +256,8 @@ arguments: ``gym.make(id, ...)`` takes the same arguments, and these as its defa
 VARIANTS[CLUTTER_TWO_CAMERA_TASK_ID] = dict(VARIANTS[CLUTTER_TASK_ID], **VARIANTS[TWO_CAMERA_TASK_ID])
 VARIANTS[DEPTH_TASK_ID] = dict(camera_depth=True)
 VARIANTS[CLUTTER_DEPTH_TASK_ID] = dict(VARIANTS[CLUTTER_TASK_ID], camera_depth=True)
+VARIANTS[CLUTTER_INSTANCE_DEPTH_TASK_ID] = dict(VARIANTS[CLUTTER_DEPTH_TASK_ID], instance_segmentation=True)
+"""The clutter scenes seen as an instance segmenter with a depth camera would: each obstacle its own grey level."""
 VARIANTS[RANDOMIZED_TASK_ID] = dict(
     camera_offset_cm=(0.0, 2.0), camera_tilt_deg=(0.0, 3.0), camera_fov_deg=(-1.0, 1.0), segmentation_boundary_px=(-1, 1),
     segmentation_speckle=0.001, segmentation_drop=0.02, segmentation_patch=0.02, joint_noise_deg=0.1, tool_noise_mm=1.0,

@@ -61,6 +61,7 @@ class Gen3ReachAvoidEnv(BaseEnv):
     | ``Gen3ReachAvoidClutterTwoCam-v1`` | the clutter variant's arguments and ``camera_views=("top", "side")`` |
     | ``Gen3ReachAvoidDepth-v1`` | ``camera_depth=True`` (the top camera's depth image beside its segmentation) |
     | ``Gen3ReachAvoidClutterDepth-v1`` | the clutter variant's arguments and ``camera_depth=True`` |
+    | ``Gen3ReachAvoidClutterInstanceDepth-v1`` | the ClutterDepth variant's and ``instance_segmentation=True`` |
     | ``Gen3ReachAvoidRandomized-v1`` | the reality gap's arguments on (Reality Gap, below) |
     | ``Gen3ReachAvoidRandomizedDepth-v1`` | the Randomized variant's, ``camera_depth=True``, ``depth_noise_cm=1.0``, |
     | | ``depth_hole=0.01`` |
@@ -154,6 +155,7 @@ class Gen3ReachAvoidEnv(BaseEnv):
     | key / index | meaning | unit |
     |---|---|---|
     | ``image`` | uint8 (N, V, 64, 64): floor/walls 0, obstacles 85, arm 255 (target and agent never drawn) | - |
+    | | with ``instance_segmentation`` each obstacle its own level (85, 130, 175 for three), in the label's order | |
     | ``depth`` | only with ``camera_depth``: uint8 (N, V, 64, 64), distance along each camera's axis, 255 beyond | cm |
     | ``state[0:3]`` | target position | m |
     | ``state[3:6]`` | agent position | m |
@@ -253,6 +255,7 @@ class Gen3ReachAvoidEnv(BaseEnv):
     | ``obstacle_size_per_episode`` | ``False`` | draw the sizes at every reset instead, without a rebuild (one scene) |
     | ``camera_views`` | ``("top",)`` | the cameras, in image channel order: ``"top"`` (the dissertation's), ``"side"`` |
     | ``camera_depth`` | ``False`` | the visual observation also holds each camera's depth image (``depth``, cm) |
+    | ``instance_segmentation`` | ``False`` | each obstacle its own grey level in the image (``spec.obstacle_levels``) |
     | ``success_distance`` | ``0.10`` | tool point to target distance that counts as success (m) |
     | ``max_decoupling`` | ``0.3`` | largest agent to tool point distance (m; *project choice*) |
     | ``decoupling_deadband`` | ``0.02`` | d_decoupling counts as 0 below it (m) |
@@ -290,7 +293,8 @@ class Gen3ReachAvoidEnv(BaseEnv):
     - v1: the dissertation's task on ManiSkill3 (``ms_visavoid`` 0.1.0); obstacle shapes, sizes and cameras
       added as arguments with defaults that leave it unchanged, and the Clutter and TwoCam variants; the reality gap's
       arguments (off by default) and the Randomized variant; ``camera_depth`` with its error (off by default) and the Depth,
-      ClutterDepth and RandomizedDepth variants.
+      ClutterDepth and RandomizedDepth variants; ``instance_segmentation`` (off by default) and the ClutterInstanceDepth
+      variant.
     """
 
     SUPPORTED_ROBOTS = list(SUPPORTED_ROBOTS)

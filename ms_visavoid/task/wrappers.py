@@ -4,7 +4,9 @@
 ``camera_depth``: ``TaskConfig.obs_mode``) and gives a dict:
 
 - ``image``: uint8 (N, V, 64, 64), one grey level per class (floor/walls 0, obstacles 85, arm 255), one channel per
-  camera of the task's ``camera_views`` in that order (V = 1, the top camera, by default);
+  camera of the task's ``camera_views`` in that order (V = 1, the top camera, by default); with
+  ``instance_segmentation`` each obstacle has its own level instead (``spec.obstacle_levels``: 85, 130, 175 for three),
+  given in the label's order (nearest to the start tool point first), as an instance segmenter's ids sorted so;
 - ``depth`` (only with ``camera_depth``): uint8 (N, V, 64, 64), each pixel's distance along its camera's axis in cm
   (``spec.encode_depth``: 1 cm a level, 255 at 2.55 m and beyond), the same cameras in the same order: from the top
   camera, 200 minus a surface's height in cm. The reality gap's segmentation noise leaves it alone; its own error is
@@ -37,7 +39,8 @@ import numpy as np
 import torch
 
 from ms_visavoid.robot.constants import ARM_LINKS, TOOL_LINKS
-from ms_visavoid.spec.state import GREY, REQUIRED_OBS_MODE, encode_depth, state_from_poses
+from ms_visavoid.spec.label import label_order
+from ms_visavoid.spec.state import GREY, REQUIRED_OBS_MODE, encode_depth, obstacle_levels, state_from_poses
 from ms_visavoid.task.reality_gap import ObservationNoise
 
 
@@ -80,6 +83,10 @@ class VisAvoidObservation(gym.ObservationWrapper):
             self.grey_numpy = self.grey.cpu().numpy()
             self.slot = self._slot_lookup(base)
             self.slot_numpy = self.slot.cpu().numpy()
+            self.instances = base.config.instance_segmentation and base.num_obstacles > 0
+            if self.instances:  # segmentation id -> 1 + its obstacle's slot, 0 for anything else
+                self.slot_index_numpy = (self.slot_numpy * np.arange(1, len(base.obstacle_actors) + 1)).sum(1)
+                self.slot_index = torch.as_tensor(self.slot_index_numpy, device=base.device)
             self.visible_px: torch.Tensor | None = None
             """(N, K): each obstacle's pixels in the last observation (``info["obstacle_visible_px"]``)."""
             base.sensor_params_in_obs = False  # not read here (see Gen3ReachAvoidEnv.sensor_params_in_obs)
@@ -127,6 +134,22 @@ class VisAvoidObservation(gym.ObservationWrapper):
         counts = torch.bincount((rows + offset).flatten(), minlength=len(rows) * ids).reshape(len(rows), ids)
         return (counts[:, :, None] * self.slot).sum(1)  # not a matmul: CUDA has none for int64
 
+    def _instance_levels(self, image, views):
+        """``image`` with each obstacle's pixels at its own level, in the label's order (``instance_segmentation``)."""
+        base = self.unwrapped
+        rank = label_order(base._obstacle_pos).argsort(-1)  # (N, K): each slot's place in the label's order
+        if isinstance(image, np.ndarray):
+            table = np.concatenate([np.zeros((len(rank), 1), np.uint8),
+                                    np.asarray(obstacle_levels(rank.shape[1]), np.uint8)[rank.numpy()]], axis=1)
+            slot = self.slot_index_numpy[np.stack([v.numpy() for v in views], axis=1)]  # (N, V, H, W)
+            levels = np.take_along_axis(table, slot.reshape(len(slot), -1), axis=1).reshape(slot.shape)
+            return np.where(slot > 0, levels, image)
+        levels = torch.tensor(obstacle_levels(rank.shape[1]), dtype=torch.uint8, device=image.device)[rank.to(image.device)]
+        table = torch.cat([torch.zeros_like(levels[:, :1]), levels], dim=1)
+        slot = self.slot_index[torch.stack(views, dim=1).long()]
+        levels = torch.gather(table, 1, slot.flatten(1)).reshape(slot.shape)
+        return torch.where(slot > 0, levels, image)
+
     def reset(self, **kwargs):
         obs, info = super().reset(**kwargs)
         return obs, self._with_visibility(info)
@@ -157,6 +180,8 @@ class VisAvoidObservation(gym.ObservationWrapper):
             image = self.grey_numpy[np.stack([v.numpy() for v in views], axis=1)]
         else:
             image = self.grey[torch.stack(views, dim=1).long()]
+        if self.instances:
+            image = self._instance_levels(image, views)
         if self.noise is not None:  # the reality gap's segmentation and proprioception noise (task.reality_gap)
             image, state = self.noise(image, state)
         out = dict(image=torch.from_numpy(image) if isinstance(image, np.ndarray) else image)
