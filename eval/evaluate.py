@@ -25,7 +25,7 @@ from typing import Annotated, Any, Literal
 import tyro
 
 from ms_visavoid.policies import PolicySpec
-from ms_visavoid.spec import TASK_ID, check_task_id, task_config
+from ms_visavoid.spec import TASK_ID, check_task_id, obstacle_levels, task_config
 from ms_visavoid.tools.cli import run_command_line
 from ms_visavoid.tools.evaluation import PERCEPTION_KEYS, evaluate, git_commit, mean_std, record_outcome
 from ms_visavoid.vector import make_vec_env
@@ -200,8 +200,11 @@ def run(args: Args, argv: list[str] | None = None) -> dict[str, Any]:
     if recording:
         from ms_visavoid.tools.viz import EpisodeRecorder
 
+        config = task_config(args.env_id)
         recorder = EpisodeRecorder(args.rerun, max_episodes=args.rerun_episodes, rgb=args.rerun_rgb,
-                                   outcomes=args.rerun_outcomes, camera_views=task_config(args.env_id).camera_views)
+                                   outcomes=args.rerun_outcomes, camera_views=config.camera_views,
+                                   instance_levels=obstacle_levels(config.num_obstacles)
+                                   if config.instance_segmentation else ())
     per_seed = []
     envs = make_vec_env(num_envs, model, seed=EVAL_SEED_BASE + args.seeds[0] * SEED_STRIDE, num_workers=num_workers,
                         env_id=args.env_id, task_kwargs=dict(obstacle_size_per_episode=True)

@@ -24,6 +24,7 @@ from ms_visavoid.spec import (
     TaskConfig,
     label_order,
     obstacle_levels,
+    obstacle_pixels,
 )
 from ms_visavoid.task import Gen3ReachAvoidEnv, scene
 from ms_visavoid.task.wrappers import VisAvoidObservation
@@ -372,6 +373,7 @@ def test_instance_segmentation_gives_each_obstacle_its_level_in_the_label_order(
             for slot, px in enumerate(info["obstacle_visible_px"][0].tolist()):
                 assert px > 3 and int((image == obstacle_levels(K)[rank[slot]]).sum()) == px
             assert obstacle_levels(K) == (GREY["obstacle"], 130, 175)
+            assert int(obstacle_pixels(image).sum()) == int(info["obstacle_visible_px"].sum())  # what evaluation counts
         assert base.config.instance_segmentation is False
     finally:
         instances.close()

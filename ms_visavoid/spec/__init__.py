@@ -20,6 +20,7 @@ from ms_visavoid.spec.state import (
     canonical_quaternion,
     encode_depth,
     obstacle_levels,
+    obstacle_pixels,
     state_from_poses,
     state_of,
 )
@@ -47,8 +48,8 @@ from ms_visavoid.spec.variants import (
 __all__ = [
     "OBSTACLE_SHAPES", "SPHERE_RADIUS", "LabelLayout", "Obstacles", "label_order", "match_obstacles", "DEPTH_UNIT_MM",
     "GREY", "MODELS", "REQUIRED_OBS_MODE", "STATE_DIM", "STATE_FIELDS", "STATE_JOINTS", "STATE_SLICES", "AgentState",
-    "canonical_quaternion", "encode_depth", "obstacle_levels", "state_from_poses", "state_of", "CAMERA_POSES",
-    "CAMERAS", "CLUTTER_DEPTH_TASK_ID", "CLUTTER_INSTANCE_DEPTH_TASK_ID", "CLUTTER_TASK_ID",
+    "canonical_quaternion", "encode_depth", "obstacle_levels", "obstacle_pixels", "state_from_poses", "state_of",
+    "CAMERA_POSES", "CAMERAS", "CLUTTER_DEPTH_TASK_ID", "CLUTTER_INSTANCE_DEPTH_TASK_ID", "CLUTTER_TASK_ID",
     "CLUTTER_TWO_CAMERA_TASK_ID", "DEPTH_TASK_ID", "MAX_EPISODE_STEPS", "RANDOMIZED_DEPTH_TASK_ID",
     "RANDOMIZED_TASK_ID", "SUPPORTED_ROBOTS", "TASK_ID", "TWO_CAMERA_TASK_ID", "VARIANTS", "TaskConfig",
     "check_task_id", "single_observation_space", "task_config",

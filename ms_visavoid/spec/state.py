@@ -42,6 +42,12 @@ def obstacle_levels(num_obstacles: int) -> tuple[int, ...]:
     return tuple(GREY["obstacle"] + k * 135 // max(num_obstacles, 1) for k in range(num_obstacles))
 
 
+def obstacle_pixels(image):
+    """Where the policy's image (any shape; numpy or torch) shows an obstacle: neither workspace nor arm, so every
+    obstacle's level with ``instance_segmentation`` and the obstacle class without."""
+    return (image != GREY["workspace"]) & (image != GREY["arm"])
+
+
 DEPTH_UNIT_MM = 10
 """The policy's depth image (``camera_depth``): uint8, each pixel's distance along its camera's optical axis in units of
 10 mm (1 cm a level), 255 at 2.55 m and beyond (the cameras' far plane is 2.5 m), 0 where nothing was hit."""

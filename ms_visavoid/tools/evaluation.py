@@ -34,7 +34,7 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from ms_visavoid.spec import GREY, match_obstacles
+from ms_visavoid.spec import match_obstacles, obstacle_pixels
 
 
 class Recorder(Protocol):
@@ -144,7 +144,7 @@ class _Sight:
         """The observation the policy acts on this step."""
         self.image = isinstance(obs, dict) and "image" in obs
         if self.image:
-            pixels = (obs["image"] == GREY["obstacle"]).flatten(1).sum(1).cpu()
+            pixels = obstacle_pixels(obs["image"]).flatten(1).sum(1).cpu()
             self.pixels += pixels.double()
             self.hidden += pixels == 0
         if self.visible is not None:

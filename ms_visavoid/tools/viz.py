@@ -53,7 +53,9 @@ CLASSES = [
     (GREY["obstacle"], "obstacle", (230, 60, 40)),
     (GREY["arm"], "arm", (70, 140, 250)),
 ]
-"""Segmentation class id (the observation's grey level), label and colour."""
+"""Segmentation class id (the observation's grey level), label and colour; with ``instance_segmentation`` the
+obstacles after the first take ``INSTANCE_COLORS`` at their own levels (``spec.obstacle_levels``)."""
+INSTANCE_COLORS = [(240, 150, 30), (250, 220, 60), (200, 60, 220), (40, 200, 70), (250, 250, 250)]
 REWARD_TERMS = {"total": None, "target": "reward_target", "obstacle": "reward_obstacle",
                 "decoupling": "reward_decoupling", "outcome": "reward_outcome"}
 DISTANCES = {"target": "d_target", "obstacle": "d_obstacle", "decoupling": "d_decoupling"}
@@ -168,13 +170,16 @@ class EpisodeRecorder:
     follow one another.
     ``rgb=True`` adds the human render camera for in-process envs (``envs.local``); it costs a render and a
     JPEG encoding per recorded step (docs/results.md, "Benchmarks"). ``camera_views`` names the observation's image
-    channels (the task's ``camera_views``) for their entities and the blueprint's panels. ``obstacle_radius`` is the size of a
-    predicted obstacle where the label holds no size. Close it (``close()`` or ``with``) to finish the file.
+    channels (the task's ``camera_views``) for their entities and the blueprint's panels. ``obstacle_radius`` is the
+    size of a predicted obstacle where the label holds no size. ``instance_levels`` (``spec.obstacle_levels`` of a task
+    with ``instance_segmentation``) names each obstacle's level in the images' legend. Close it (``close()`` or
+    ``with``) to finish the file.
     """
 
     def __init__(self, path: str | Path, max_episodes: int | None = None, app_id: str = "ms_visavoid", rgb: bool = False,
                  jpeg_quality: int = 85, recording_id: str | None = None, obstacle_radius: float = TaskConfig.obstacle_radius,
-                 outcomes: Sequence[str] | None = None, camera_views: Sequence[str] = ("top",)):
+                 outcomes: Sequence[str] | None = None, camera_views: Sequence[str] = ("top",),
+                 instance_levels: Sequence[int] = ()):
         unknown = set(outcomes or ()) - set(OUTCOMES)
         if unknown:
             raise ValueError(f"unknown outcomes {sorted(unknown)}: choose from {list(OUTCOMES)}")
@@ -183,7 +188,7 @@ class EpisodeRecorder:
         self.outcomes = None if outcomes is None else frozenset(outcomes)
         self._kept = 0
         self.rgb, self.jpeg_quality, self.obstacle_radius = rgb, jpeg_quality, obstacle_radius
-        self.camera_views = tuple(camera_views)
+        self.camera_views, self.instance_levels = tuple(camera_views), tuple(instance_levels)
         self._shapes_seen: set[str] = {"sphere"}  # the obstacle entities logged at every episode (to clear them)
         self.radii = arm_radii()
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -202,8 +207,10 @@ class EpisodeRecorder:
     # ---------------------------------------------------------------------------------------------- static
     def _log_static(self) -> None:
         rec = self.rec
+        instances = [(level, f"obstacle {k + 2}", INSTANCE_COLORS[k % len(INSTANCE_COLORS)])
+                     for k, level in enumerate(self.instance_levels[1:])]
         rec.log("/camera", rr.AnnotationContext([rr.AnnotationInfo(id=i, label=label, color=color)
-                                                 for i, label, color in CLASSES]), static=True)
+                                                 for i, label, color in CLASSES + instances]), static=True)
         rec.log("/world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         rec.log("/world/workspace", rr.Boxes3D(centers=[[0, 0, WORKSPACE_HALF]], half_sizes=[[WORKSPACE_HALF] * 3],
                                                colors=[(150, 150, 150)], fill_mode="majorwireframe"), static=True)
