@@ -30,6 +30,11 @@ Levers beyond the dissertation, off by default (the defaults are its Table 2; ev
   and Gu 2021, anchored to the frozen initial policy instead of dataset actions).
 - ``--overlap``: the learner's updates run while the workers step the next transitions (``step_async`` /
   ``step_wait`` of ``ms_visavoid.vector``); the actions come from the actor one step's updates earlier.
+- ``--actor-update crr``: the actor regresses onto the batch's own actions where the critic rates them above its own,
+  MSE(pi(s), a) over the rows with Q1(s, a) > Q1(s, pi(s)) (Critic Regularized Regression's binary filter, Wang et
+  al. 2020), instead of TD3's gradient of -Q1(s, pi(s)): it moves only towards actions the buffer has tried (with
+  exploration noise around a fine-tuned student: its perturbations that did better), never along a direction the
+  critic extrapolates. ``--anchor-weight`` adds to it as to TD3's.
 - ``--preactivation-penalty w``: the actor's loss adds w * mean(Fc5's output before the tanh, squared), which keeps
   the actor off the tanh's flat ends: a saturated actor (every action at +-1, whatever it sees) gets no gradient
   through the tanh and never comes back (a run of the privileged visual recipe did, docs/results.md); the penalty's
@@ -198,6 +203,9 @@ class Args:
     anchor_weight: float = 0.0
     """with --init-actor: the actor's loss is -Q / mean|Q| + anchor_weight * MSE(pi(s), pi_init(s)), pi_init the
     frozen initial actor (TD3+BC's form, Fujimoto and Gu 2021, anchored to the initial policy); 0: TD3's -Q"""
+    actor_update: Literal["dpg", "crr"] = "dpg"
+    """the actor's loss: dpg (TD3's, -Q1(s, pi(s))) or crr (MSE(pi(s), a) over the batch rows whose action the critic
+    rates above pi(s)'s: Critic Regularized Regression's binary filter, Wang et al. 2020)"""
     preactivation_penalty: float = 0.0
     """the actor's loss adds this weight * mean(pre-tanh output ** 2): keeps the tanh from saturating (0: TD3's loss)"""
     actor_delay: int = 0
@@ -286,12 +294,14 @@ class TD3:
                  aux_lr: float | None = None, hidden_dim: int = 256, feature_dim: int = 128,
                  critic_input: str = "observation", critic_layer_norm: bool = False, anchor_weight: float = 0.0,
                  actor_delay: int = 0, obstacle_dim: int = OBSTACLE_DIM, preactivation_penalty: float = 0.0,
-                 device: torch.device | str = "cpu"):
+                 actor_update: str = "dpg", device: torch.device | str = "cpu"):
+        if actor_update not in ("dpg", "crr"):
+            raise ValueError(f"actor_update must be 'dpg' or 'crr', got {actor_update!r}")
         self.device = torch.device(device)
         self.gamma, self.tau, self.policy_noise, self.noise_clip = gamma, tau, policy_noise, noise_clip
         self.policy_frequency, self.exploration_noise = policy_frequency, exploration_noise
         self.critic_input, self.anchor_weight, self.actor_delay = critic_input, anchor_weight, actor_delay
-        self.preactivation_penalty = preactivation_penalty
+        self.preactivation_penalty, self.actor_update = preactivation_penalty, actor_update
         self.net_kwargs = net_kwargs(observation_space, action_space, hidden_dim, feature_dim, obstacle_dim)
         self.critic_kwargs = critic_kwargs(self.net_kwargs, critic_input, critic_layer_norm)
         self.actor = Actor(**self.net_kwargs).to(self.device)
@@ -318,7 +328,8 @@ class TD3:
                    exploration_noise=args.exploration_noise, actor_lr=args.actor_lr, critic_lr=args.critic_lr,
                    aux_lr=args.aux_lr, critic_input=args.critic_input, critic_layer_norm=args.critic_layer_norm,
                    anchor_weight=args.anchor_weight, actor_delay=args.actor_delay,
-                   obstacle_dim=label_layout(args).dim, preactivation_penalty=args.preactivation_penalty, device=device)
+                   obstacle_dim=label_layout(args).dim, preactivation_penalty=args.preactivation_penalty,
+                   actor_update=args.actor_update, device=device)
 
     def start_from(self, actor: Actor) -> None:
         """RL fine-tuning: the actor and its target become a copy of ``actor`` (same sizes), and the anchor too where
@@ -397,19 +408,25 @@ class TD3:
 
     def actor_step(self, batch: Batch, critic_obs: Obs) -> dict[str, float]:
         """One Adam step of the actor on -Q1(s, pi(s)), or with an anchor on -Q1 / mean|Q1| + anchor_weight * MSE(pi(s),
-        pi_init(s)); plus preactivation_penalty * mean(pre-tanh ** 2) where it is > 0."""
+        pi_init(s)); with ``actor_update`` "crr" the first term is MSE(pi(s), a) over the rows where Q1(s, a) >
+        Q1(s, pi(s)) instead; plus preactivation_penalty * mean(pre-tanh ** 2) where it is > 0."""
         self.qf1.requires_grad_(False)  # the actor's loss needs no critic gradients (a visual critic's are costly)
         preactivation = self.actor.preactivation(batch.obs)
         action = torch.tanh(preactivation)  # = self.actor(batch.obs)
-        q = self.qf1(critic_obs, action)
         losses = {}
-        if self.anchor is None:
-            actor_loss = -q.mean()
+        if self.actor_update == "crr":
+            with torch.no_grad():
+                better = (self.qf1(critic_obs, batch.action) > self.qf1(critic_obs, action)).flatten().to(action.dtype)
+            actor_loss = (better * ((action - batch.action) ** 2).mean(1)).sum() / better.sum().clamp_min(1.0)
+            losses["crr_better_share"] = better.mean().item()
         else:
+            q = self.qf1(critic_obs, action)
+            actor_loss = -q.mean() if self.anchor is None else -q.mean() / q.abs().mean().detach().clamp_min(1e-6)
+        if self.anchor is not None:
             with torch.no_grad():
                 initial_action = self.anchor(batch.obs)
             anchor_loss = F.mse_loss(action, initial_action)
-            actor_loss = -q.mean() / q.abs().mean().detach().clamp_min(1e-6) + self.anchor_weight * anchor_loss
+            actor_loss = actor_loss + self.anchor_weight * anchor_loss
             losses["anchor_loss"] = anchor_loss.item()
         if self.preactivation_penalty > 0:
             penalty = preactivation.pow(2).mean()

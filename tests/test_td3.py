@@ -491,3 +491,38 @@ def test_a_saturated_actor_comes_back_only_with_the_preactivation_penalty():
     assert penalised.actor.preactivation(batch.obs).abs().max() < 5 and (penalised.actor(batch.obs).abs() < 0.999).any()
     with pytest.raises(ValueError, match="--preactivation-penalty must be >= 0"):
         td3.resolve_args(td3.Args(preactivation_penalty=-1.0))
+
+
+class _PeakedQ(torch.nn.Module):
+    """A critic whose value peaks at the action ``best`` (every dimension), whatever the state."""
+
+    def __init__(self, best: float):
+        super().__init__()
+        self.best = best
+
+    def forward(self, obs, action):
+        return -((action - self.best) ** 2).sum(1, keepdim=True)
+
+
+@pytest.mark.parametrize("update", ["dpg", "crr"])
+def test_crr_moves_the_actor_only_towards_the_tried_actions_the_critic_rates_above_its_own(update):
+    """The critic prefers 0.8; half the batch tried 0.3 (better than where the actor starts, near 0), half -0.5
+    (worse). TD3's gradient follows the critic to 0.8; CRR's filtered regression goes to about the tried 0.3 (once past
+    it a row's tried action rates below the actor's and drops out; Adam's momentum carries a little further) and
+    ignores the rows that tried -0.5, which a plain regression onto the batch's actions would fit too."""
+    agent = tiny_agent("scalar", actor_update=update, actor_lr=1e-3)
+    agent.qf1 = _PeakedQ(0.8)
+    batch = make_batch("scalar", n=64)
+    tried = torch.where(torch.arange(64)[:, None] % 2 == 0, 0.3, -0.5).expand_as(batch.action).contiguous()
+    batch = batch._replace(action=tried)
+    assert agent.actor(batch.obs).abs().mean() < 0.2
+    for _ in range(1000):
+        losses = agent.actor_step(batch, agent.critic_obs(batch.obs, batch.obstacle_pos))
+    action = agent.actor(batch.obs).detach()
+    good, bad = action[0::2].mean().item(), action[1::2].mean().item()
+    if update == "dpg":
+        assert good == pytest.approx(0.8, abs=0.06) and bad == pytest.approx(0.8, abs=0.06)
+    else:
+        assert 0.25 < good < 0.5 and 0.0 < bad < 0.5 and "crr_better_share" in losses
+    with pytest.raises(ValueError, match="actor_update must be 'dpg' or 'crr'"):
+        tiny_agent("scalar", actor_update="awac")
