@@ -361,7 +361,8 @@ def test_instance_segmentation_gives_each_obstacle_its_level_in_the_label_order(
                                              instance_segmentation=True), "visual")
     try:
         centres = [[0.3, 0.35, 0.55], [0.35, -0.4, 0.5], [-0.3, 0.4, 0.6]]
-        options = dict(OPEN_VIEW, obstacle_pos=centres, obstacle_shapes=OBSTACLE_SHAPES)
+        # reconfigure: both scenes draw their sizes from the seed (the shared fixture's may have been redrawn before)
+        options = dict(OPEN_VIEW, obstacle_pos=centres, obstacle_shapes=OBSTACLE_SHAPES, reconfigure=True)
         for order in ([0, 1, 2], [2, 0, 1]):  # the same obstacles, their slots in another order
             options["obstacle_pos"] = [centres[k] for k in order]
             a = classes.reset(seed=0, options=options)[0]["image"]
