@@ -73,6 +73,7 @@ def check_td3_replays_them(path):
     assert demos.data["obs_image"].dtype == np.uint8 and demos.data["obs_image"].max() > 0
 
 
+@pytest.mark.slow  # about 8 s; recording and replaying the one-sphere task's demonstrations stays in the default run
 def test_demonstrations_of_a_variant_replay_into_its_own_training_environment(tmp_path):
     """--env-id: the expert's clutter episodes (full resets: the sizes come from each seed) replay with the recorded
     rewards into td3.py's buffer of that task, its 27-value label per transition; another task's run refuses them."""

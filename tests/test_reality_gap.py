@@ -228,6 +228,7 @@ def test_an_episode_without_the_gap_is_the_nominal_tasks_episode():
     assert seen == {True, False}
 
 
+@pytest.mark.slow  # about 10 s; DAgger on a variant's id stays in the default run (tests/test_dagger.py, clutter)
 def test_dagger_trains_on_the_randomized_variant_unchanged(tmp_path):
     args = dagger.Args(model="visual", env_id=RANDOMIZED_TASK_ID, num_envs=2, num_workers=0, expert_steps=8,
                        round_steps=8, total_timesteps=16, updates=2, batch_size=4, eval_episodes=1, buffer_size=100,

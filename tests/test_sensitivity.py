@@ -10,6 +10,7 @@ import pytest
 from ms_visavoid.eval import sensitivity
 
 
+@pytest.mark.slow  # about 14 s (six evaluations with cameras); the script's checks and table rows stay in the default run
 def test_a_tiny_run_writes_the_json_and_the_plot(tmp_path):
     out = sensitivity.main(["--policies", "naive", "baselines/policies/dagger_visual_s{seed}.pt@1", "--seeds", "0",
                             "--episodes", "2", "--num-envs", "2", "--num-workers", "0",

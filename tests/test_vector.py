@@ -93,20 +93,14 @@ def test_auto_reset_seeds_follow_the_schedule():
     assert seeds_row0 == sorted(seeds_row0) and seeds_row0[0] == 100
 
 
-def test_worker_errors_are_reported():
+def test_worker_errors_are_reported_and_the_workers_close_cleanly():
     with pytest.raises(RuntimeError, match="unknown argument"):
         make_vec_env(2, "scalar", num_workers=2, task_kwargs=dict(not_an_argument=1))
-    envs = make_vec_env(2, "scalar", num_workers=2)
+    envs = make_vec_env(2, "scalar", num_workers=2)  # one set of workers for both checks: each start costs seconds
     envs.reset(seed=0)
     with pytest.raises(ValueError, match="NaN"):
         envs.step(torch.full((2, 6), float("nan")))
-    envs.close()
-
-
-def test_workers_close_cleanly():
-    envs = make_vec_env(2, "scalar", num_workers=2)
-    envs.reset(seed=0)
-    envs.step(torch.zeros(2, 6))
+    envs.step(torch.zeros(2, 6))  # a refused action loses nothing: the workers step on
     procs = [proc for _, proc, _ in envs.workers]
     envs.close()
     assert [proc.exitcode for proc in procs] == [0, 0] and envs.workers == []
