@@ -121,32 +121,33 @@ class VisAvoidObservation(gym.ObservationWrapper):
                 lut[actor.per_scene_id.long(), k] = 1
         return lut
 
-    def _visible(self, views) -> torch.Tensor:
-        """(N, K) int64: each obstacle's pixels over the cameras' segmentation ``views`` (N, H, W each): a histogram
-        of the ids per row, summed per obstacle."""
+    def _visible(self, seg) -> torch.Tensor:
+        """(N, K) int64: each obstacle's pixels over the cameras' segmentation ``seg`` (N, V, H, W; numpy on the CPU):
+        a histogram of the ids per row, summed per obstacle."""
         ids = len(self.slot)
-        if views[0].device.type == "cpu":
-            rows = np.stack([v.numpy() for v in views], axis=1).reshape(len(views[0]), -1)
+        if isinstance(seg, np.ndarray):
+            rows = seg.reshape(len(seg), -1)
             counts = np.stack([np.bincount(row, minlength=ids) for row in rows])
             return torch.from_numpy(counts @ self.slot_numpy)
-        rows = torch.stack(views, dim=1).flatten(1).long()
+        rows = seg.flatten(1).long()
         offset = torch.arange(len(rows), device=rows.device)[:, None] * ids
         counts = torch.bincount((rows + offset).flatten(), minlength=len(rows) * ids).reshape(len(rows), ids)
         return (counts[:, :, None] * self.slot).sum(1)  # not a matmul: CUDA has none for int64
 
-    def _instance_levels(self, image, views):
-        """``image`` with each obstacle's pixels at its own level, in the label's order (``instance_segmentation``)."""
+    def _instance_levels(self, image, seg):
+        """``image`` with each obstacle's pixels (segmentation ``seg``, N, V, H, W) at its own level, in the label's
+        order (``instance_segmentation``)."""
         base = self.unwrapped
         rank = label_order(base._obstacle_pos).argsort(-1)  # (N, K): each slot's place in the label's order
         if isinstance(image, np.ndarray):
             table = np.concatenate([np.zeros((len(rank), 1), np.uint8),
                                     np.asarray(obstacle_levels(rank.shape[1]), np.uint8)[rank.numpy()]], axis=1)
-            slot = self.slot_index_numpy[np.stack([v.numpy() for v in views], axis=1)]  # (N, V, H, W)
+            slot = self.slot_index_numpy[seg]  # (N, V, H, W)
             levels = np.take_along_axis(table, slot.reshape(len(slot), -1), axis=1).reshape(slot.shape)
             return np.where(slot > 0, levels, image)
         levels = torch.tensor(obstacle_levels(rank.shape[1]), dtype=torch.uint8, device=image.device)[rank.to(image.device)]
         table = torch.cat([torch.zeros_like(levels[:, :1]), levels], dim=1)
-        slot = self.slot_index[torch.stack(views, dim=1).long()]
+        slot = self.slot_index[seg.long()]
         levels = torch.gather(table, 1, slot.flatten(1)).reshape(slot.shape)
         return torch.where(slot > 0, levels, image)
 
@@ -175,13 +176,15 @@ class VisAvoidObservation(gym.ObservationWrapper):
             return torch.cat([obstacle[:, : self.obstacle_dim].float(), state], dim=1)
         data = obs["sensor_data"]
         views = [data[name]["segmentation"][..., 0] for name in self.cameras]  # (N, H, W) each
-        self.visible_px = self._visible(views)
         if views[0].device.type == "cpu":  # numpy's lookup: a fraction of torch's on one 64x64 frame
-            image = self.grey_numpy[np.stack([v.numpy() for v in views], axis=1)]
+            seg = np.stack([v.numpy() for v in views], axis=1)  # (N, V, H, W), stacked once for every use below
+            image = self.grey_numpy[seg]
         else:
-            image = self.grey[torch.stack(views, dim=1).long()]
+            seg = torch.stack(views, dim=1)
+            image = self.grey[seg.long()]
+        self.visible_px = self._visible(seg)
         if self.instances:
-            image = self._instance_levels(image, views)
+            image = self._instance_levels(image, seg)
         if self.noise is not None:  # the reality gap's segmentation and proprioception noise (task.reality_gap)
             image, state = self.noise(image, state)
         out = dict(image=torch.from_numpy(image) if isinstance(image, np.ndarray) else image)
