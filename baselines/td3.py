@@ -35,6 +35,11 @@ Levers beyond the dissertation, off by default (the defaults are its Table 2; ev
   al. 2020), instead of TD3's gradient of -Q1(s, pi(s)): it moves only towards actions the buffer has tried (with
   exploration noise around a fine-tuned student: its perturbations that did better), never along a direction the
   critic extrapolates. ``--anchor-weight`` adds to it as to TD3's.
+- ``--replay-failed-scenes p``: a training row whose episode ended replays, with probability p, a scene the learner
+  failed (the last ``FAILED_SCENES_KEPT`` episode seeds that ended in a contact or a time-out once the actor acts;
+  a replayed scene it then solves leaves them) instead of a fresh one (``VisAvoidVecEnv.set_replay_scenes``): a
+  fine-tuned student's rare failures made a large share of what the critics learn from, as Prioritized Level
+  Replay (Jiang et al. 2021) revisits the levels with the most to learn. The failed scenes are saved with the run.
 - ``--preactivation-penalty w``: the actor's loss adds w * mean(Fc5's output before the tanh, squared), which keeps
   the actor off the tanh's flat ends: a saturated actor (every action at +-1, whatever it sees) gets no gradient
   through the tanh and never comes back (a run of the privileged visual recipe did, docs/results.md); the penalty's
@@ -103,6 +108,8 @@ from ms_visavoid.policies.networks import OBSTACLE_DIM, Actor, Critic, Obs, coun
 from ms_visavoid.spec import MODELS, TASK_ID
 from ms_visavoid.tools.cli import run_command_line
 
+FAILED_SCENES_KEPT = 2000
+"""``--replay-failed-scenes``: how many of the latest failed scenes (episode seeds) are kept for replay."""
 TASK_REWARD = (1.0, 1.0, 1.0, 1.0)
 """``--reward-weights`` of the task's own reward."""
 REWARD_TERMS = ("reward_target", "reward_obstacle", "reward_decoupling", "reward_outcome")
@@ -217,6 +224,9 @@ class Args:
     rows from them (RLPD's symmetric sampling, Ball et al. 2023)"""
     demo_ratio: float = 0.5
     """with --demos: the share of every batch drawn from the demonstrations (the rest from the replay buffer)"""
+    replay_failed_scenes: float = 0.0
+    """the probability that a training row whose episode ended replays a scene the learner failed instead of a fresh
+    one (the module docstring; 0: every episode fresh, the seed schedule of ms_visavoid.vector)"""
     overlap: bool = False
     """the learner updates while the workers step the next transitions (VisAvoidVecEnv.step_async / step_wait):
     each step's actions come from the actor before the previous step's updates, one step staler than without"""
@@ -254,6 +264,8 @@ def resolve_args(args: Args) -> Args:
     if args.demos is not None and (tuple(args.reward_weights) != TASK_REWARD or args.collision_weight != 1.0):
         raise ValueError("--demos replays the recorded rewards of the task; --reward-weights and --collision-weight "
                          "would train on others: use --demos or those")
+    if not 0.0 <= args.replay_failed_scenes <= 1.0:
+        raise ValueError(f"--replay-failed-scenes is a probability in [0, 1], got {args.replay_failed_scenes}")
     if not 0.0 < args.demo_ratio < 1.0:
         raise ValueError(f"--demo-ratio must be in (0, 1), got {args.demo_ratio}")
     if args.init_actor is not None and not Path(args.init_actor).is_file():
@@ -461,11 +473,49 @@ class TD3:
 
 
 # ------------------------------------------------------------------------------------------------ training loop
+def actor_acts(args: Args, global_step: int) -> bool:
+    """Whether the actor chooses the actions: after the warm-up, or from the start when fine-tuning."""
+    return global_step >= args.learning_starts or args.init_actor is not None
+
+
 def choose_action(envs, obs: Obs, agent: TD3, args: Args, global_step: int) -> torch.Tensor:
     """Uniform random actions during the warm-up (unless fine-tuning), else the actor's with exploration noise."""
-    if global_step < args.learning_starts and args.init_actor is None:
+    if not actor_acts(args, global_step):
         return torch.rand((envs.num_envs, *envs.single_action_space.shape)) * 2.0 - 1.0
     return agent.act(obs).cpu()
+
+
+def reset_envs(envs, train_seed: int, state: TrainState, args: Args) -> tuple[Obs, torch.Tensor]:
+    """The training environments' first observations and labels; a resumed run's failed scenes go back to them."""
+    obs, info = envs.reset(seed=train_seed)
+    if args.replay_failed_scenes > 0 and state.failed_scenes:
+        envs.set_replay_scenes(state.failed_scenes, args.replay_failed_scenes)
+    return obs, info["obstacle_label"]
+
+
+def track_failed_scenes(envs, result: tuple, state: TrainState, args: Args, stats: Means) -> None:
+    """``--replay-failed-scenes``, once the actor acts: an ended episode that failed adds its seed to
+    ``state.failed_scenes`` (the latest ``FAILED_SCENES_KEPT``), a replayed one that succeeded takes it out; the
+    environments get the list when it changed. Logs the share of ended episodes that were replays
+    (``train_replayed``) and the number of failed scenes kept (``failed_scenes``)."""
+    if args.replay_failed_scenes == 0 or not actor_acts(args, state.global_step):
+        return
+    _, _, terminated, truncated, info = result
+    final, scenes = info["final_info"], dict.fromkeys(state.failed_scenes)  # an ordered set, oldest first
+    changed = False
+    for i in (terminated | truncated).nonzero().flatten().tolist():
+        seed, success = int(final["episode_seed"][i]), bool(final["success"][i])
+        stats.add({"train_replayed": float(seed in scenes)})
+        if success and seed in scenes:
+            del scenes[seed]
+            changed = True
+        elif not success and seed not in scenes:
+            scenes[seed] = None
+            changed = True
+    if changed:
+        state.failed_scenes = list(scenes)[-FAILED_SCENES_KEPT:]
+        envs.set_replay_scenes(state.failed_scenes, args.replay_failed_scenes)
+    stats.add({"failed_scenes": len(state.failed_scenes)})
 
 
 def collect_step(envs, obs: Obs, label: torch.Tensor, agent: TD3, buffer: ReplayBuffer, nstep: NStepReturns,
@@ -538,8 +588,7 @@ def train_loop(args: Args, agent: TD3, buffer: ReplayBuffer, rng: np.random.Gene
                    f"return {result['episodic_reward']:.2f}, length {result['episode_length']:.1f}")
 
     pbar = tqdm(total=args.total_timesteps, initial=state.global_step, unit="step", dynamic_ncols=True)
-    obs, info = envs.reset(seed=train_seed)
-    label = info["obstacle_label"]
+    obs, label = reset_envs(envs, train_seed, state, args)
     if args.init_actor is not None and state.global_step == 0:
         evaluate()  # the initial policy's own score, the curve's first point
 
@@ -562,6 +611,7 @@ def train_loop(args: Args, agent: TD3, buffer: ReplayBuffer, rng: np.random.Gene
         else:
             result = envs.step(action)
         obs, label = store_step(obs, label, action, result, buffer, nstep, args, stats)
+        track_failed_scenes(envs, result, state, args, stats)
         state.global_step += n
         state.wall_time = wall0 + time.time() - start
         boundary = state.global_step >= min(next_eval, next_ckpt, args.total_timesteps) or over_budget(args, state)

@@ -32,6 +32,8 @@ class FakeVecEnv:
         self.single_observation_space, self.single_action_space = spaces(model)
         self.lengths = None if lengths is None else torch.as_tensor(lengths)
         self.crash_after, self.steps, self.closed = crash_after, 0, False
+        self.replay_calls: list[tuple[list[int], float]] = []
+        """``set_replay_scenes``' arguments, in order (the fake plays fresh scenes whatever it is given)"""
 
     def _new(self, rows):
         k = int(rows.sum())
@@ -55,6 +57,7 @@ class FakeVecEnv:
         n = self.num_envs
         self.obstacle, self.pos = torch.zeros(n, 3), torch.zeros(n, 3)
         self.t, self.ret = torch.zeros(n, dtype=torch.int64), torch.zeros(n)
+        self.episode_seed = self.seed + torch.arange(n)  # row i's k-th episode: seed + i + k * n, as ms_visavoid.vector
         self._new(torch.ones(n, dtype=torch.bool))
         return self._obs(), {"obstacle_pos": self.obstacle.clone(), "obstacle_label": self.obstacle.clone()}
 
@@ -77,12 +80,17 @@ class FakeVecEnv:
         truncated = (self.t >= self.max_steps) & ~terminated
         final_info = {"success": success, "fail": terminated & ~success, "obstacle_pos": self.obstacle.clone(),
                       "obstacle_label": self.obstacle.clone(),
-                      "episode_return": self.ret.clone(), "episode_length": self.t.clone()}
+                      "episode_return": self.ret.clone(), "episode_length": self.t.clone(),
+                      "episode_seed": self.episode_seed.clone()}
         final_obs = self._obs()
         self._new(terminated | truncated)
+        self.episode_seed[terminated | truncated] += self.num_envs
         info = {"final_observation": final_obs, "final_info": final_info, "obstacle_pos": self.obstacle.clone(),
                 "obstacle_label": self.obstacle.clone()}
         return self._obs(), reward, terminated, truncated, info
+
+    def set_replay_scenes(self, seeds, probability):
+        self.replay_calls.append(([int(s) for s in seeds], probability))
 
     def step_async(self, action):
         self.pending = action

@@ -526,3 +526,40 @@ def test_crr_moves_the_actor_only_towards_the_tried_actions_the_critic_rates_abo
         assert 0.25 < good < 0.5 and 0.0 < bad < 0.5 and "crr_better_share" in losses
     with pytest.raises(ValueError, match="actor_update must be 'dpg' or 'crr'"):
         tiny_agent("scalar", actor_update="awac")
+
+
+def test_failed_scenes_are_replayed_until_solved_and_survive_a_resume(tmp_path, monkeypatch):
+    """--replay-failed-scenes: an episode that fails (once the actor acts) puts its seed on the list the environments
+    replay from, a replayed scene that is then solved leaves it; the list is saved with the run and given back to
+    the environments of a resumed one."""
+    state, stats = td3.TrainState(global_step=100), Means()
+    envs = FakeVecEnv(3, "scalar")
+    args = td3.Args(model="scalar", learning_starts=40, replay_failed_scenes=0.5)
+
+    def ended(seeds, success):
+        final = {"episode_seed": torch.tensor(seeds), "success": torch.tensor(success)}
+        return None, None, torch.ones(3, dtype=torch.bool), torch.zeros(3, dtype=torch.bool), {"final_info": final}
+
+    td3.track_failed_scenes(envs, ended([5, 6, 7], [False, True, False]), state, args, stats)
+    assert state.failed_scenes == [5, 7] and envs.replay_calls == [([5, 7], 0.5)]
+    td3.track_failed_scenes(envs, ended([7, 8, 5], [True, False, False]), state, args, stats)
+    assert state.failed_scenes == [5, 8] and envs.replay_calls[-1] == ([5, 8], 0.5)
+    assert stats.pop()["train_replayed"] == pytest.approx(2 / 6)
+    td3.track_failed_scenes(envs, ended([9, 10, 11], [False] * 3), td3.TrainState(global_step=10), args, stats)
+    assert len(envs.replay_calls) == 2  # the warm-up's uniform actions are not the learner's failures
+    monkeypatch.setattr(td3, "FAILED_SCENES_KEPT", 3)
+    td3.track_failed_scenes(envs, ended([9, 10, 11], [False] * 3), state, args, stats)
+    assert state.failed_scenes == [9, 10, 11]  # the latest kept
+    with pytest.raises(ValueError, match="--replay-failed-scenes"):
+        td3.resolve_args(td3.Args(replay_failed_scenes=1.5))
+
+    run_dir = tmp_path / "replay"
+    fn = env_fn()
+    td3.main(loop_args(run_dir, model="scalar", replay_failed_scenes=0.5), env_fn=fn)
+    saved = load_checkpoint(run_dir / "latest.pt")["failed_scenes"]
+    assert saved and fn.made[0].replay_calls[-1] == (saved, 0.5)
+    train_lines = [r for r in read_log(run_dir / "log.jsonl") if r["kind"] == "train"]
+    assert any({"failed_scenes", "train_replayed"} <= r.keys() for r in train_lines)
+    fn = env_fn()
+    td3.main(loop_args(run_dir, model="scalar", replay_failed_scenes=0.5, total_timesteps=240, resume=True), env_fn=fn)
+    assert fn.made[0].replay_calls[0] == (saved, 0.5)

@@ -93,6 +93,36 @@ def test_auto_reset_seeds_follow_the_schedule():
     assert seeds_row0 == sorted(seeds_row0) and seeds_row0[0] == 100
 
 
+def test_scene_replay_plays_the_given_scenes_again_the_same_with_workers():
+    """A learner's failed scenes replayed (td3.py --replay-failed-scenes): with probability 1 every later episode is
+    one of the given seeds' scenes, reset as that seed's first episode was; at 0.5 some are, the draws the same
+    in-process and in workers; 0 gives back the fresh schedule."""
+    envs = make_vec_env(2, "scalar", seed=100, num_workers=0)
+    first, _ = envs.reset(seed=100)
+    envs.set_replay_scenes([101], 1.0)
+    obs, _ = envs.reset(seed=100)
+    policy, replays = NaivePolicy("scalar"), 0
+    for _ in range(150):
+        obs, _, terminated, truncated, info = envs.step(policy(obs))
+        for i in (terminated | truncated).nonzero().flatten().tolist():
+            torch.testing.assert_close(obs[i], first[1])  # the new episode is seed 101's scene
+            replays += 1
+    assert replays >= 2
+    with pytest.raises(ValueError, match=r"in \[0, 1\]"):
+        envs.set_replay_scenes([101], 1.5)
+    envs.set_replay_scenes([101], 0.0)
+    _, _, ends, _ = rollout(envs, steps=120, seed=100)
+    assert all((seed - 100 - row) % 2 == 0 for row, seed, _, _ in ends)  # the fresh schedule again
+    ends_by = {}
+    for workers in (0, 2):
+        envs = make_vec_env(2, "scalar", seed=100, num_workers=workers)
+        envs.set_replay_scenes([7, 9], 0.5)
+        _, _, ends_by[workers], _ = rollout(envs, steps=240, seed=100)
+        envs.close()
+    seeds = [seed for _, seed, _, _ in ends_by[0]]
+    assert ends_by[0] == ends_by[2] and {7, 9} & set(seeds) and set(seeds) - {7, 9}
+
+
 def test_worker_errors_are_reported_and_the_workers_close_cleanly():
     with pytest.raises(RuntimeError, match="unknown argument"):
         make_vec_env(2, "scalar", num_workers=2, task_kwargs=dict(not_an_argument=1))

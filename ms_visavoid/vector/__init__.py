@@ -30,6 +30,11 @@ its result (``step`` is the two in a row), so a learner can update while the wor
 Seeds: the k-th episode of row i is reset with seed ``seed + i + k * num_envs`` (CPU), so a run is
 reproducible and the episodes with seeds ``seed .. seed + E - 1`` are each played exactly once
 (ManiSkill-style fair evaluation; see ``eval/evaluate.py``).
+
+Scene replay (CPU): after ``set_replay_scenes(seeds, p)`` a row that ends plays, with probability p, one of those
+seeds' scenes again instead of its next fresh seed (which it then skips): a learner's failed scenes, replayed
+(td3.py ``--replay-failed-scenes``). The draw is a function of the skipped fresh seed, so it is the same with or
+without workers; ``final_info["episode_seed"]`` is always the seed the episode was reset with.
 """
 
 from __future__ import annotations
@@ -122,7 +127,12 @@ class EnvGroup:
             and not config.sizes_per_episode else None
         """Options of a full reset: a reconfiguration where the obstacle sizes are drawn (from each row's seed)."""
         self.seeds = np.zeros(n, dtype=np.int64)
+        """each row's episode seed (a fresh one, or a replayed scene's)"""
+        self.fresh = np.zeros(n, dtype=np.int64)
+        """each row's place in its fresh schedule (seed + i + k * stride)"""
         self.stride = n
+        self.replay_seeds = np.zeros(0, dtype=np.int64)
+        self.replay_probability = 0.0
         self.returns = torch.zeros(n, device=self.device)
         self.lengths = torch.zeros(n, dtype=torch.int64, device=self.device)
         self.render_hook: Callable[[int, gym.Env], None] | None = None
@@ -131,6 +141,7 @@ class EnvGroup:
 
     def reset(self, seeds, stride: int | None = None):
         self.seeds = np.asarray(seeds, dtype=np.int64).copy()
+        self.fresh = self.seeds.copy()
         self.stride = stride or self.n
         self.returns.zero_()
         self.lengths.zero_()
@@ -139,6 +150,24 @@ class EnvGroup:
             return obs, self._info(info)
         results = [env.reset(seed=int(s), options=self.reset_options) for env, s in zip(self.envs, self.seeds, strict=True)]
         return _cat([r[0] for r in results]), self._info_cat([r[1] for r in results])
+
+    def set_replay_scenes(self, seeds, probability: float) -> None:
+        """Where a row ends, its next episode replays one of ``seeds`` with ``probability`` (module docstring)."""
+        if self.gpu and probability > 0 and len(seeds):
+            raise ValueError("scene replay needs the CPU backend: on a GPU the sub-scenes' later episodes are drawn "
+                             "by the batch's own generator, not from per-row seeds")
+        self.replay_seeds = np.asarray(seeds, dtype=np.int64).reshape(-1).copy()
+        self.replay_probability = float(probability)
+
+    def _next_seed(self, row: int) -> int:
+        """Row ``row``'s next episode seed: its next fresh seed, or (scene replay) a replayed scene's."""
+        self.fresh[row] += self.stride
+        fresh = int(self.fresh[row])
+        if self.replay_probability > 0 and len(self.replay_seeds):
+            draw, pick = np.random.default_rng(fresh).random(2)
+            if draw < self.replay_probability:
+                return int(self.replay_seeds[int(pick * len(self.replay_seeds))])
+        return fresh
 
     @staticmethod
     def _info(info: dict) -> dict:
@@ -174,7 +203,8 @@ class EnvGroup:
         labels = {k: info[k].clone() for k in (*LABEL_KEYS, *VIEW_KEYS) if k in info}
         if done.any():
             idx = done.nonzero().flatten()
-            self.seeds[idx.cpu().numpy()] += self.stride
+            for i in idx.tolist():
+                self.seeds[i] = self._next_seed(i)
             if self.gpu:
                 new_obs, new_info = self.envs[0].reset(options=dict(env_idx=idx))
                 _set_rows(obs, idx, _rows(new_obs, idx))
@@ -226,6 +256,8 @@ def _worker(conn, model: str, n: int, task_kwargs: dict | None, threads: int, en
                 out = group.step(torch.from_numpy(arg))
             elif cmd == "reset":
                 out = group.reset(*arg)
+            elif cmd == "replay":
+                out = group.set_replay_scenes(*arg)
             elif cmd == "share":
                 command, spec, buffer, start = arg
                 shared[command] = (SharedBatch(spec, buffer), start)
@@ -342,6 +374,20 @@ class VisAvoidVecEnv(gym.vector.VectorEnv):
             self._send(conn, "reset", (seeds[start : start + count], self.num_envs))
             start += count
         return self._gather("reset")
+
+    def set_replay_scenes(self, seeds, probability: float) -> None:
+        """Scene replay (module docstring): from now on a row that ends replays one of ``seeds`` (episode seeds of
+        earlier episodes) with ``probability``, else plays its next fresh seed; an empty list or 0 turns it off."""
+        if not 0.0 <= probability <= 1.0:
+            raise ValueError(f"the replay probability must be in [0, 1], got {probability}")
+        seeds = np.asarray(seeds, dtype=np.int64).reshape(-1)
+        if self.local:
+            self.local.set_replay_scenes(seeds, probability)
+            return
+        for conn, _, _ in self.workers:
+            self._send(conn, "replay", (seeds, probability))
+        for conn, _, _ in self.workers:
+            self._receive(conn)
 
     def _gather(self, cmd: str):
         """The workers' replies to ``cmd`` (already sent to every worker) as one batch of tensors. The first reply of
