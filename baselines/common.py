@@ -14,8 +14,9 @@ from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
+import torch
 
-from ms_visavoid.baselines.run_dir import TrainState, log_line, read_log, save_best
+from ms_visavoid.baselines.run_dir import Means, TrainState, log_line, read_log, save_best
 from ms_visavoid.policies import TrainedPolicy
 from ms_visavoid.policies.networks import Obs
 from ms_visavoid.spec import TASK_ID, LabelLayout
@@ -45,6 +46,46 @@ def label_layout(args: Any) -> LabelLayout:
     if args.num_obstacles is None or args.num_obstacles == layout.num_obstacles:
         return layout
     return dataclasses.replace(layout, num_obstacles=args.num_obstacles)
+
+
+FAILED_SCENES_KEPT = 2000
+"""``--replay-failed-scenes``: how many of the latest failed scenes (episode seeds) are kept for replay."""
+
+
+class SceneReplay:
+    """``--replay-failed-scenes`` of td3.py and dagger.py: the scenes the learner failed, replayed by the training
+    environments (``VisAvoidVecEnv.set_replay_scenes``) with ``probability``. An ended episode that failed (a contact
+    or a time-out) adds its seed to ``scenes`` (the run state's list, updated in place, so it is checkpointed; the
+    latest ``FAILED_SCENES_KEPT``), a replayed one that succeeded takes it out; the environments get the list when it
+    changes, and at the start (a resumed run's list). Probability 0: nothing is tracked or replayed."""
+
+    def __init__(self, envs: Any, probability: float, scenes: list[int]):
+        self.envs, self.probability, self.scenes = envs, probability, scenes
+        if probability > 0 and scenes:
+            envs.set_replay_scenes(scenes, probability)
+
+    def track(self, result: tuple, stats: Means, active: bool = True) -> None:
+        """One vector-env step's ``result`` (obs, reward, terminated, truncated, info); ``active``: whether its
+        episodes count (td3.py: once the actor acts). Logs the share of ended episodes that were replays
+        (``train_replayed``) and the number of scenes kept (``failed_scenes``)."""
+        if self.probability == 0 or not active:
+            return
+        _, _, terminated, truncated, info = result
+        final, scenes = info["final_info"], dict.fromkeys(self.scenes)  # an ordered set, oldest first
+        changed = False
+        for i in torch.as_tensor(terminated | truncated).nonzero().flatten().tolist():
+            seed, success = int(final["episode_seed"][i]), bool(final["success"][i])
+            stats.add({"train_replayed": float(seed in scenes)})
+            if success and seed in scenes:
+                del scenes[seed]
+                changed = True
+            elif not success and seed not in scenes:
+                scenes[seed] = None
+                changed = True
+        if changed:
+            self.scenes[:] = list(scenes)[-FAILED_SCENES_KEPT:]
+            self.envs.set_replay_scenes(self.scenes, self.probability)
+        stats.add({"failed_scenes": len(self.scenes)})
 
 
 EnvFn = Callable[[Any, int, int], Any]

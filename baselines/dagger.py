@@ -29,6 +29,8 @@ The rounds:
   student's (deterministic, plus N(0, ``noise``); the teacher's with its ``teacher_noise``), for ``round_steps``
   transitions. Every visited observation is
   stored with the teacher's action for it and the obstacle label, in one aggregate dataset (``LabelledStates``).
+  With ``replay_failed_scenes`` p > 0, from round 1 a row whose episode ended replays with probability p a scene
+  the mixture failed (``ms_visavoid.baselines.common.SceneReplay``), so more of the labels come from those scenes.
 - After each round: ``updates`` Adam steps on batches of ``batch_size`` drawn uniformly from everything gathered;
   loss = MSE(actor(obs), expert action) + ``aux_weight`` * MSE(Fc2(Fc1(image)), obstacle label) (visual model:
   the auxiliary head of the dissertation, trained on the true position as in TD3's feature augmentation); the
@@ -65,7 +67,14 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ms_visavoid.baselines.common import evaluate_and_log, label_layout, make_envs, run_summary, training_envs
+from ms_visavoid.baselines.common import (
+    SceneReplay,
+    evaluate_and_log,
+    label_layout,
+    make_envs,
+    run_summary,
+    training_envs,
+)
 from ms_visavoid.baselines.replay import LabelledStates
 from ms_visavoid.baselines.run_dir import Means, TrainState, begin_run, log_line, parse_resumable, save_latest, start_state
 from ms_visavoid.policies import DetourPolicy, PolicySpec
@@ -130,6 +139,10 @@ class Args:
     """the auxiliary loss on a several-obstacle label: ordered (MSE against the label's order, nearest to the start
     tool point first) or set (MSE under the best order of the predicted obstacles, ``LabelLayout.set_mse``: the loss
     does not depend on an order the image may not show)"""
+    replay_failed_scenes: float = 0.0
+    """from round 1: the probability that a training row whose episode ended replays a scene the mixture failed (a
+    contact or a time-out; solved there later, it leaves the list) instead of a fresh one, so that the rounds label
+    more states of the scenes the student gets wrong (``ms_visavoid.baselines.common.SceneReplay``; 0: all fresh)"""
     detour_focus: float = 0.0
     """teacher detour: the action MSE weighs each state 1 + detour_focus * the teacher's detour weight there (0: going
     straight, 1: to its detour point; DetourPolicy.detour_weight), the weights scaled to mean 1 in each batch (0: every
@@ -198,6 +211,8 @@ def resolve_args(args: Args) -> Args:
         if getattr(args, name) % args.num_envs:
             raise ValueError(f"--{name.replace('_', '-')} ({getattr(args, name)}) must be a multiple of --num-envs "
                              f"({args.num_envs}): rounds end on whole steps of every environment")
+    if not 0.0 <= args.replay_failed_scenes <= 1.0:
+        raise ValueError(f"--replay-failed-scenes is a probability in [0, 1], got {args.replay_failed_scenes}")
     if (not 0.0 <= args.beta <= 1.0 or args.noise < 0 or args.teacher_noise < 0 or args.track_tolerance < 0
             or args.aux_weight < 0):
         raise ValueError(f"need 0 <= beta <= 1 and noise, teacher_noise, track_tolerance, aux_weight >= 0: {args}")
@@ -325,10 +340,10 @@ def label_reset_scenes(envs, teacher, dataset: LabelledStates, scenes: int, seed
 
 def collect_round(envs, obs: Obs, obstacle_label: torch.Tensor, student: DAgger, teacher,
                   dataset: LabelledStates, steps: int, beta: float, noise: float, generator: torch.Generator,
-                  stats: Means, teacher_noise: float = 0.0) -> tuple[Obs, torch.Tensor]:
+                  stats: Means, teacher_noise: float = 0.0, replay: SceneReplay | None = None) -> tuple[Obs, torch.Tensor]:
     """``steps`` transitions under the mixture (teacher with probability ``beta``, its action plus N(0,
     ``teacher_noise``)), every observation stored with the teacher's clean action; returns the observation (and
-    obstacle label) to continue from."""
+    obstacle label) to continue from. ``replay``: the ended episodes' failed scenes tracked for replay."""
     n = envs.num_envs
     for _ in range(steps // n):
         label = teacher(expert_input(obs, obstacle_label))
@@ -341,7 +356,10 @@ def collect_round(envs, obs: Obs, obstacle_label: torch.Tensor, student: DAgger,
             action = torch.where(use_expert, action, student_action)
             stats.add({"label_gap": (student_action - label).abs().mean().item()})
         dataset.add(obs, label, obstacle_label)
-        obs, _, terminated, truncated, info = envs.step(action)
+        result = envs.step(action)
+        obs, _, terminated, truncated, info = result
+        if replay is not None:
+            replay.track(result, stats)
         final = info["final_info"]
         for i in (terminated | truncated).nonzero().flatten().tolist():
             stats.add({"train_return": final["episode_return"][i], "train_success": final["success"][i]})
@@ -362,6 +380,7 @@ def train_loop(args: Args, student: DAgger, dataset: LabelledStates, rng: np.ran
         print(f"labelled {dataset.size:,} reset scenes in {time.time() - start:.0f} s", flush=True)
     obs, info = envs.reset(seed=train_seed)
     obstacle_label = info["obstacle_label"]
+    replay = SceneReplay(envs, args.replay_failed_scenes, state.failed_scenes)
     while state.global_step < args.total_timesteps:
         r = round_of(state.global_step, args)
         steps = args.expert_steps if r == 0 else min(args.round_steps, args.total_timesteps - state.global_step)
@@ -372,7 +391,7 @@ def train_loop(args: Args, student: DAgger, dataset: LabelledStates, rng: np.ran
         stats, round_start = Means(), time.time()
         torch.set_num_threads(1)
         obs, obstacle_label = collect_round(envs, obs, obstacle_label, student, teacher, dataset, steps, beta, args.noise,
-                                          generator, stats, args.teacher_noise)
+                                          generator, stats, args.teacher_noise, replay if r >= 1 else None)
         collect_time = time.time() - round_start
         state.global_step += steps
         torch.set_num_threads(args.torch_threads)

@@ -36,10 +36,10 @@ Levers beyond the dissertation, off by default (the defaults are its Table 2; ev
   exploration noise around a fine-tuned student: its perturbations that did better), never along a direction the
   critic extrapolates. ``--anchor-weight`` adds to it as to TD3's.
 - ``--replay-failed-scenes p``: a training row whose episode ended replays, with probability p, a scene the learner
-  failed (the last ``FAILED_SCENES_KEPT`` episode seeds that ended in a contact or a time-out once the actor acts;
-  a replayed scene it then solves leaves them) instead of a fresh one (``VisAvoidVecEnv.set_replay_scenes``): a
-  fine-tuned student's rare failures made a large share of what the critics learn from, as Prioritized Level
-  Replay (Jiang et al. 2021) revisits the levels with the most to learn. The failed scenes are saved with the run.
+  failed instead of a fresh one (``ms_visavoid.baselines.common.SceneReplay``: the latest episodes that ended in a
+  contact or a time-out once the actor acts; a replayed scene it then solves leaves them): a fine-tuned student's
+  rare failures made a large share of what the critics learn from, as Prioritized Level Replay (Jiang et al. 2021)
+  revisits the levels with the most to learn. The failed scenes are saved with the run.
 - ``--preactivation-penalty w``: the actor's loss adds w * mean(Fc5's output before the tanh, squared), which keeps
   the actor off the tanh's flat ends: a saturated actor (every action at +-1, whatever it sees) gets no gradient
   through the tanh and never comes back (a run of the privileged visual recipe did, docs/results.md); the penalty's
@@ -87,6 +87,7 @@ from tqdm import tqdm
 
 from ms_visavoid.baselines.common import (
     EnvFn,
+    SceneReplay,
     evaluate_and_log,
     label_layout,
     make_envs,
@@ -108,8 +109,6 @@ from ms_visavoid.policies.networks import OBSTACLE_DIM, Actor, Critic, Obs, coun
 from ms_visavoid.spec import MODELS, TASK_ID
 from ms_visavoid.tools.cli import run_command_line
 
-FAILED_SCENES_KEPT = 2000
-"""``--replay-failed-scenes``: how many of the latest failed scenes (episode seeds) are kept for replay."""
 TASK_REWARD = (1.0, 1.0, 1.0, 1.0)
 """``--reward-weights`` of the task's own reward."""
 REWARD_TERMS = ("reward_target", "reward_obstacle", "reward_decoupling", "reward_outcome")
@@ -485,39 +484,6 @@ def choose_action(envs, obs: Obs, agent: TD3, args: Args, global_step: int) -> t
     return agent.act(obs).cpu()
 
 
-def reset_envs(envs, train_seed: int, state: TrainState, args: Args) -> tuple[Obs, torch.Tensor]:
-    """The training environments' first observations and labels; a resumed run's failed scenes go back to them."""
-    obs, info = envs.reset(seed=train_seed)
-    if args.replay_failed_scenes > 0 and state.failed_scenes:
-        envs.set_replay_scenes(state.failed_scenes, args.replay_failed_scenes)
-    return obs, info["obstacle_label"]
-
-
-def track_failed_scenes(envs, result: tuple, state: TrainState, args: Args, stats: Means) -> None:
-    """``--replay-failed-scenes``, once the actor acts: an ended episode that failed adds its seed to
-    ``state.failed_scenes`` (the latest ``FAILED_SCENES_KEPT``), a replayed one that succeeded takes it out; the
-    environments get the list when it changed. Logs the share of ended episodes that were replays
-    (``train_replayed``) and the number of failed scenes kept (``failed_scenes``)."""
-    if args.replay_failed_scenes == 0 or not actor_acts(args, state.global_step):
-        return
-    _, _, terminated, truncated, info = result
-    final, scenes = info["final_info"], dict.fromkeys(state.failed_scenes)  # an ordered set, oldest first
-    changed = False
-    for i in (terminated | truncated).nonzero().flatten().tolist():
-        seed, success = int(final["episode_seed"][i]), bool(final["success"][i])
-        stats.add({"train_replayed": float(seed in scenes)})
-        if success and seed in scenes:
-            del scenes[seed]
-            changed = True
-        elif not success and seed not in scenes:
-            scenes[seed] = None
-            changed = True
-    if changed:
-        state.failed_scenes = list(scenes)[-FAILED_SCENES_KEPT:]
-        envs.set_replay_scenes(state.failed_scenes, args.replay_failed_scenes)
-    stats.add({"failed_scenes": len(state.failed_scenes)})
-
-
 def collect_step(envs, obs: Obs, label: torch.Tensor, agent: TD3, buffer: ReplayBuffer, nstep: NStepReturns,
                  args: Args, global_step: int, stats: Means) -> tuple[Obs, torch.Tensor]:
     """One step of every environment, stored in the buffer (through ``nstep``); returns the next observation and its
@@ -588,7 +554,9 @@ def train_loop(args: Args, agent: TD3, buffer: ReplayBuffer, rng: np.random.Gene
                    f"return {result['episodic_reward']:.2f}, length {result['episode_length']:.1f}")
 
     pbar = tqdm(total=args.total_timesteps, initial=state.global_step, unit="step", dynamic_ncols=True)
-    obs, label = reset_envs(envs, train_seed, state, args)
+    obs, info = envs.reset(seed=train_seed)
+    label = info["obstacle_label"]
+    replay = SceneReplay(envs, args.replay_failed_scenes, state.failed_scenes)
     if args.init_actor is not None and state.global_step == 0:
         evaluate()  # the initial policy's own score, the curve's first point
 
@@ -611,7 +579,7 @@ def train_loop(args: Args, agent: TD3, buffer: ReplayBuffer, rng: np.random.Gene
         else:
             result = envs.step(action)
         obs, label = store_step(obs, label, action, result, buffer, nstep, args, stats)
-        track_failed_scenes(envs, result, state, args, stats)
+        replay.track(result, stats, active=actor_acts(args, state.global_step))
         state.global_step += n
         state.wall_time = wall0 + time.time() - start
         boundary = state.global_step >= min(next_eval, next_ckpt, args.total_timesteps) or over_budget(args, state)

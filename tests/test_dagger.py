@@ -316,3 +316,23 @@ def test_a_run_saved_with_the_old_detour_flags_resumes_with_the_same_teacher():
     assert (args.seed, teacher.trigger, teacher.clearance, teacher.lift, teacher.height_weight) == (3, 0.175, 0.35, 0.5, 0.0)
     expert = args_from_dict(dagger.Args, {"teacher": "expert", "detour_clearance": 0.25}, dagger.upgrade_saved_args)
     assert expert.teacher == "expert"
+
+
+def test_failed_scenes_are_tracked_for_replay_from_round_1_and_saved(tmp_path):
+    """--replay-failed-scenes: round 0 is the teacher's (its failures are not the student's), from round 1 the ended
+    episodes that failed go on the list the environments replay from, which the checkpoint keeps."""
+    made = []
+
+    def env_fn(args, num_envs, seed):
+        made.append(FakeVecEnv(num_envs, args.model, seed, max_steps=6))
+        return made[-1]
+
+    args = dagger.Args(model="scalar", seed=0, num_envs=4, num_workers=0, expert_steps=32, round_steps=32, updates=2,
+                       batch_size=16, eval_episodes=1, buffer_size=1000, run_dir=tmp_path / "run", torch_threads=1,
+                       reset_scenes=0, total_timesteps=96, replay_failed_scenes=0.5)
+    dagger.main(args, env_fn=env_fn)
+    saved = load_checkpoint(tmp_path / "run" / "latest.pt")["failed_scenes"]
+    assert saved and min(saved) >= 4  # round 0 (8 steps a row) ended the first episodes, seeds 0-3: not tracked
+    assert made[0].replay_calls[-1] == (saved, 0.5)
+    with pytest.raises(ValueError, match="--replay-failed-scenes"):
+        dagger.resolve_args(dagger.Args(replay_failed_scenes=-0.1))

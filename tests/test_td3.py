@@ -532,24 +532,25 @@ def test_failed_scenes_are_replayed_until_solved_and_survive_a_resume(tmp_path, 
     """--replay-failed-scenes: an episode that fails (once the actor acts) puts its seed on the list the environments
     replay from, a replayed scene that is then solved leaves it; the list is saved with the run and given back to
     the environments of a resumed one."""
-    state, stats = td3.TrainState(global_step=100), Means()
-    envs = FakeVecEnv(3, "scalar")
-    args = td3.Args(model="scalar", learning_starts=40, replay_failed_scenes=0.5)
+    stats, envs, scenes = Means(), FakeVecEnv(3, "scalar"), []
+    replay = common.SceneReplay(envs, 0.5, scenes)
 
     def ended(seeds, success):
         final = {"episode_seed": torch.tensor(seeds), "success": torch.tensor(success)}
         return None, None, torch.ones(3, dtype=torch.bool), torch.zeros(3, dtype=torch.bool), {"final_info": final}
 
-    td3.track_failed_scenes(envs, ended([5, 6, 7], [False, True, False]), state, args, stats)
-    assert state.failed_scenes == [5, 7] and envs.replay_calls == [([5, 7], 0.5)]
-    td3.track_failed_scenes(envs, ended([7, 8, 5], [True, False, False]), state, args, stats)
-    assert state.failed_scenes == [5, 8] and envs.replay_calls[-1] == ([5, 8], 0.5)
+    replay.track(ended([5, 6, 7], [False, True, False]), stats)
+    assert scenes == [5, 7] and envs.replay_calls == [([5, 7], 0.5)]  # the run state's list, updated in place
+    replay.track(ended([7, 8, 5], [True, False, False]), stats)
+    assert scenes == [5, 8] and envs.replay_calls[-1] == ([5, 8], 0.5)
     assert stats.pop()["train_replayed"] == pytest.approx(2 / 6)
-    td3.track_failed_scenes(envs, ended([9, 10, 11], [False] * 3), td3.TrainState(global_step=10), args, stats)
-    assert len(envs.replay_calls) == 2  # the warm-up's uniform actions are not the learner's failures
-    monkeypatch.setattr(td3, "FAILED_SCENES_KEPT", 3)
-    td3.track_failed_scenes(envs, ended([9, 10, 11], [False] * 3), state, args, stats)
-    assert state.failed_scenes == [9, 10, 11]  # the latest kept
+    replay.track(ended([9, 10, 11], [False] * 3), stats, active=False)  # td3.py's warm-up: uniform actions
+    assert len(envs.replay_calls) == 2 and scenes == [5, 8]
+    monkeypatch.setattr(common, "FAILED_SCENES_KEPT", 3)
+    replay.track(ended([9, 10, 11], [False] * 3), stats)
+    assert scenes == [9, 10, 11]  # the latest kept
+    common.SceneReplay(envs, 0.5, scenes)
+    assert envs.replay_calls[-1] == ([9, 10, 11], 0.5)  # a resumed run's list goes back to the environments
     with pytest.raises(ValueError, match="--replay-failed-scenes"):
         td3.resolve_args(td3.Args(replay_failed_scenes=1.5))
 
