@@ -46,7 +46,7 @@ class TrainState:
     segments: list[dict] = field(default_factory=list)
     """one entry per start or resume: step, commit, command, machine (what a model card needs)"""
     failed_scenes: list[int] = field(default_factory=list)
-    """td3.py ``--replay-failed-scenes``: the episode seeds of the scenes kept for replay, oldest first"""
+    """``--replay-failed-scenes`` (td3.py, dagger.py): the episode seeds of the scenes kept for replay, oldest first"""
 
 
 def args_to_dict(args: Any) -> dict[str, Any]:

@@ -34,7 +34,9 @@ reproducible and the episodes with seeds ``seed .. seed + E - 1`` are each playe
 Scene replay (CPU): after ``set_replay_scenes(seeds, p)`` a row that ends plays, with probability p, one of those
 seeds' scenes again instead of its next fresh seed (which it then skips): a learner's failed scenes, replayed
 (td3.py ``--replay-failed-scenes``). The draw is a function of the skipped fresh seed, so it is the same with or
-without workers; ``final_info["episode_seed"]`` is always the seed the episode was reset with.
+without workers; ``final_info["episode_seed"]`` is always the seed the episode was reset with. On a variant whose
+obstacle sizes belong to the row (an ``obstacle_size_range`` without ``obstacle_size_per_episode``) a replayed seed
+gives its positions with the replaying row's sizes; with per-episode sizes it is the whole scene again.
 """
 
 from __future__ import annotations
