@@ -71,9 +71,17 @@ class SceneReplay:
         if self.probability == 0 or not active:
             return
         _, _, terminated, truncated, info = result
-        final, scenes = info["final_info"], dict.fromkeys(self.scenes)  # an ordered set, oldest first
+        ended = torch.as_tensor(terminated | truncated).nonzero().flatten().tolist()
+        if ended:  # most steps end no episode: the list is rebuilt only at a step where one did
+            self._record(ended, info["final_info"], stats)
+        stats.add({"failed_scenes": len(self.scenes)})
+
+    def _record(self, rows: list[int], final: dict, stats: Means) -> None:
+        """The ended ``rows``' outcomes (``final``: the step's final_info) on the list; the environments get it when
+        it changed."""
+        scenes = dict.fromkeys(self.scenes)  # an ordered set, oldest first
         changed = False
-        for i in torch.as_tensor(terminated | truncated).nonzero().flatten().tolist():
+        for i in rows:
             seed, success = int(final["episode_seed"][i]), bool(final["success"][i])
             stats.add({"train_replayed": float(seed in scenes)})
             if success and seed in scenes:
@@ -85,7 +93,6 @@ class SceneReplay:
         if changed:
             self.scenes[:] = list(scenes)[-FAILED_SCENES_KEPT:]
             self.envs.set_replay_scenes(self.scenes, self.probability)
-        stats.add({"failed_scenes": len(self.scenes)})
 
 
 EnvFn = Callable[[Any, int, int], Any]
